@@ -1,0 +1,469 @@
+r"""The per-vehicle controller other stacks call: ``Controller(params).solve(state)``.
+
+One call per vehicle per control period. The controller builds Problem 1's rows for the
+state (:mod:`cdqp.kernel`), applies the paper's policy (split, merge, deadline
+relaxation, late leader; DESIGN.md §3), solves the final problem with the chosen backend
+and explains its answer in a :class:`Result`. :meth:`Controller.solve_batch` does the
+same for N vehicles at once (compiled, fixed array shapes).
+
+Example
+-------
+>>> from cdqp import Controller
+>>> ctl = Controller()
+>>> r = ctl.solve({"v": 25.0, "gap": 12.0, "v_ahead": 23.0, "a_ahead": -1.0})
+>>> r.role, r.status
+('follower', 'optimal')
+>>> bool(r.accel <= 0.0)  # Lemma 1
+True
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from . import kernel as K
+from .drag import DragModel, ZabatDrag, check_assumption1
+from .errors import ParameterError, StateError
+from .params import FORMS, LEADER_POLICIES, PREDECESSOR_MODELS, Params
+from .problem import Problem1
+from .state import SPEED_TOL, VehicleState, as_state
+
+__all__ = ["BatchResult", "Controller", "Result"]
+
+
+@dataclass(frozen=True, slots=True)
+class Result:
+    """The controller's answer for one vehicle, explaining itself.
+
+    Attributes
+    ----------
+    accel : float
+        Commanded acceleration for the coming period [m/s^2]; always finite.
+    status : {"optimal", "relaxed", "emergency", "solver_failed"}
+        ``relaxed``: the policy dropped a task row (see ``dropped``); ``emergency``: the
+        state was outside the safe set (or its hard rows conflicted) and ``accel`` is
+        the maximum braking the speed bounds allow, with ``violated`` naming the rows;
+        ``solver_failed``: the backend failed, ``message`` says why and ``accel`` is the
+        same safe braking action.
+    role : {"follower", "leader"}
+    active : tuple of str
+        Rows whose bound equals ``accel``.
+    dropped : tuple of str
+        Rows the policy relaxed (``flow`` on a split, ``deadline`` when relaxed,
+        ``flow_leader`` for a late leader).
+    conditions : tuple of str
+        Named conditions found: ``infeasible1`` ... ``infeasible4`` (paper),
+        ``deadline_unreachable``, ``unsafe_state``, ``hard_infeasible``,
+        ``deadline_passed``, ``late_leader``.
+    violated : tuple of str
+        In an emergency, the rows the state or the action violates.
+    lo, hi : float
+        The final feasible interval [m/s^2].
+    deadline_relaxed : bool
+        Carry this into the next state's ``deadline_relaxed``.
+    safety_value : float
+        The safety function of the form in use [m] (``<= 0`` safe; ``-inf`` alone).
+    backend : str
+    message : str
+    solve_time : float
+        Wall time of the backend call [s] (0 for the closed form's inline path).
+    """
+
+    accel: float
+    status: str
+    role: str
+    active: tuple[str, ...]
+    dropped: tuple[str, ...]
+    conditions: tuple[str, ...]
+    violated: tuple[str, ...]
+    lo: float
+    hi: float
+    deadline_relaxed: bool
+    safety_value: float
+    backend: str
+    message: str = ""
+    solve_time: float = 0.0
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """The answers for N vehicles as fixed-shape arrays.
+
+    Attributes
+    ----------
+    accel : ndarray of float, shape (N,)
+    status, role : ndarray of int8, shape (N,)
+        Codes into ``STATUS_NAMES`` / ``ROLE_NAMES``.
+    active, dropped, violated : ndarray of int32, shape (N,)
+        Bit masks over ``ROW_NAMES``.
+    conditions : ndarray of int32, shape (N,)
+        Bit mask over ``COND_NAMES``.
+    lo, hi, safety_value : ndarray of float, shape (N,)
+    deadline_relaxed : ndarray of bool, shape (N,)
+    """
+
+    accel: np.ndarray
+    status: np.ndarray
+    role: np.ndarray
+    active: np.ndarray
+    dropped: np.ndarray
+    conditions: np.ndarray
+    violated: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    deadline_relaxed: np.ndarray
+    safety_value: np.ndarray
+    backend: str = "closed_form"
+    messages: dict[int, str] = field(default_factory=dict)
+
+    ROW_NAMES = K.ROW_NAMES
+    COND_NAMES = K.COND_NAMES
+    STATUS_NAMES = K.STATUS_NAMES
+    ROLE_NAMES = K.ROLE_NAMES
+
+    def __len__(self) -> int:
+        return int(self.accel.shape[0])
+
+    def __getitem__(self, i: int) -> Result:
+        """Vehicle ``i``'s answer as a :class:`Result`."""
+        return Result(
+            accel=float(self.accel[i]), status=K.STATUS_NAMES[self.status[i]],
+            role=K.ROLE_NAMES[self.role[i]],
+            active=K.bits_to_names(int(self.active[i]), K.ROW_NAMES),
+            dropped=K.bits_to_names(int(self.dropped[i]), K.ROW_NAMES),
+            conditions=K.bits_to_names(int(self.conditions[i]), K.COND_NAMES),
+            violated=K.bits_to_names(int(self.violated[i]), K.ROW_NAMES),
+            lo=float(self.lo[i]), hi=float(self.hi[i]),
+            deadline_relaxed=bool(self.deadline_relaxed[i]),
+            safety_value=float(self.safety_value[i]), backend=self.backend,
+            message=self.messages.get(i, ""))
+
+    def has(self, row: str, which: str = "active") -> np.ndarray:
+        """Boolean array: whether row ``row`` is set in ``which`` (active/dropped/violated)."""
+        return (getattr(self, which) >> K.ROW_NAMES.index(row)) & 1 == 1
+
+    def condition(self, name: str) -> np.ndarray:
+        """Boolean array: whether condition ``name`` was found."""
+        return (self.conditions >> K.COND_NAMES.index(name)) & 1 == 1
+
+
+def _code(value: str, allowed: tuple[str, ...], field_name: str) -> int:
+    if value not in allowed:
+        raise ParameterError(field_name, value, f"must be one of {list(allowed)}")
+    return allowed.index(value)
+
+
+class Controller:
+    """Constraint-driven controller of one vehicle class (paper Problem 1 + policy).
+
+    Parameters
+    ----------
+    params : Params, optional
+        Vehicle parameters (defaults: ``Params()``).
+    drag : DragModel, optional
+        Drag model for the gradient-flow row (default :class:`~cdqp.drag.ZabatDrag`).
+        It is checked against Assumption 1 over the box ``[v_min, v_max] x [delta, 2 km]``.
+    form : {"sampled", "continuous"}
+        ``sampled`` (default): the sampled-data safe set of ``docs/derivation.md``,
+        which keeps ``gap >= delta`` at every instant under zero-order hold;
+        ``continuous``: the paper's Definition 1 verbatim (boundary implications), for
+        analysis and reproduction.
+    predecessor : {"communicated", "worst_case"}
+        What the vehicle assumes the vehicle ahead does over the coming period: its
+        communicated ``a_ahead`` (Assumption 3; the worst case is used when a state
+        has no ``a_ahead``), or ``a_min`` (no communication).
+    leader_policy : {"brake", "cruise"}
+        A leader's choice among feasible actions: ``brake`` (the paper's simulation,
+        ``a_min`` until ``v_min``) or ``cruise`` (closest to 0).
+    backend : str
+        QP backend name (see :func:`cdqp.solvers.available_backends`); the closed form
+        ``"closed_form"`` is the default and the oracle of the others.
+    backend_options : dict, optional
+        Options passed to the backend.
+
+    Raises
+    ------
+    ParameterError
+        On an unknown option value or a drag model that breaks Assumption 1.
+    UnknownBackendError
+        On an unknown or not-installed backend, listing the installed ones.
+    """
+
+    def __init__(self, params: Params | None = None, drag: DragModel | None = None, *,
+                 form: str = "sampled", predecessor: str = "communicated",
+                 leader_policy: str = "brake", backend: str = "closed_form",
+                 backend_options: Mapping[str, Any] | None = None) -> None:
+        self.params = params if params is not None else Params()
+        if not isinstance(self.params, Params):
+            raise ParameterError("params", type(self.params).__name__, "must be a Params")
+        self.drag = drag if drag is not None else ZabatDrag()
+        if not isinstance(self.drag, DragModel):
+            raise ParameterError("drag", type(self.drag).__name__, "must be a DragModel")
+        check_assumption1(self.drag, self.params)
+        self.form = form
+        self.predecessor = predecessor
+        self.leader_policy = leader_policy
+        self._form = _code(form, FORMS, "form")
+        self._pred = _code(predecessor, PREDECESSOR_MODELS, "predecessor")
+        self._leader = _code(leader_policy, LEADER_POLICIES, "leader_policy")
+        from .solvers import get_backend  # solvers know nothing of the controller
+
+        self.backend_name = backend
+        self.backend = get_backend(backend, **dict(backend_options or {}))
+        p = self.params
+        self._pargs = (p.v_min, p.v_max, p.a_min, p.a_max, p.delta, p.dt, p.safety_eps)
+        self._kparams = self.drag.kernel_params()
+
+    def __repr__(self) -> str:
+        return (f"Controller(params={self.params!r}, drag={type(self.drag).__name__}, "
+                f"form={self.form!r}, predecessor={self.predecessor!r}, "
+                f"leader_policy={self.leader_policy!r}, backend={self.backend_name!r})")
+
+    # ---- scalar path ---------------------------------------------------------------
+    def _ratio(self, v: float, gap: float) -> float:
+        code = self.drag.kernel_code
+        if code:
+            return K.flow_ratio_builtin(code, *self._kparams, v, gap)
+        r = float(self.drag.flow_ratio(v, gap))
+        if not (math.isfinite(r) and r >= 0.0):
+            raise StateError("gap", gap, f"drag model gives flow ratio {r} at v={v}")
+        return r
+
+    def _bounds(self, s: VehicleState):
+        has_ahead = s.gap is not None
+        has_dl = s.deadline is not None
+        ratio = self._ratio(s.v, s.gap) if has_ahead else 0.0  # type: ignore[arg-type]
+        return K.build_bounds(
+            self._form, self._pred, *self._pargs, s.v, has_ahead,
+            s.gap if has_ahead else 0.0, s.v_ahead if has_ahead else 0.0,
+            s.a_ahead if s.a_ahead is not None else math.nan, ratio, has_dl,
+            s.position if has_dl else 0.0, s.exit_position if has_dl else 0.0,
+            s.deadline if has_dl else 0.0, s.t if has_dl else 0.0)
+
+    def problem(self, state: VehicleState | Mapping[str, Any]) -> Problem1:
+        """Problem 1 as built for ``state``, before the policy (for inspection).
+
+        For a vehicle with somebody ahead this is the follower problem (hard rows,
+        ``flow`` and ``deadline``); alone, the leader problem (``flow_leader``).
+        """
+        s = as_state(state)
+        s.check(self.params)
+        bounds, _, _, _ = self._bounds(s)
+        excl = K.FLOW_LEADER if s.has_ahead else K.FLOW
+        mask = K.ALL_MASK & ~(1 << excl)
+        if not s.has_ahead:
+            mask &= ~((1 << K.SAFETY) | (1 << K.SAFETY_IN_STEP))
+        return Problem1(bounds, mask)
+
+    def solve(self, state: VehicleState | Mapping[str, Any]) -> Result:
+        """Decide one vehicle's acceleration for the coming period.
+
+        Parameters
+        ----------
+        state : VehicleState or mapping
+            See :class:`~cdqp.state.VehicleState` for the fields and units.
+
+        Returns
+        -------
+        Result
+
+        Raises
+        ------
+        StateError
+            On a malformed state (non-finite value, negative gap, speed outside
+            ``[v_min, v_max]``, ...). A well-formed state outside the safe set is not an
+            error: it gets ``status="emergency"``.
+        """
+        s = as_state(state)
+        s.check(self.params)
+        bounds, g, h_d, passed = self._bounds(s)
+        has_ahead = s.gap is not None
+        a, status, role, act, dropped, cond, violated, lo, hi, relaxed = K.decide(
+            bounds, g, h_d, passed, has_ahead, s.deadline is not None,
+            s.deadline_relaxed, self._leader)
+        message = ""
+        solve_time = 0.0
+        if not self.backend.is_closed_form and status != K.EMERGENCY:
+            a, act, status, message, solve_time = self._solve_with_backend(
+                bounds, a, role, dropped, has_ahead, cond, lo, hi, act, status)
+        return Result(
+            accel=a, status=K.STATUS_NAMES[status], role=K.ROLE_NAMES[role],
+            active=K.bits_to_names(act, K.ROW_NAMES),
+            dropped=K.bits_to_names(dropped, K.ROW_NAMES),
+            conditions=K.bits_to_names(cond, K.COND_NAMES),
+            violated=K.bits_to_names(violated, K.ROW_NAMES), lo=lo, hi=hi,
+            deadline_relaxed=relaxed, safety_value=g, backend=self.backend_name,
+            message=message, solve_time=solve_time)
+
+    def _final_problem(self, bounds, role: int, dropped: int, has_ahead: bool,
+                       cond: int, a_closed: float, lo: float, hi: float) -> Problem1:
+        mask = K.ALL_MASK & ~dropped
+        mask &= ~(1 << (K.FLOW_LEADER if role == K.FOLLOWER else K.FLOW))
+        if not has_ahead:
+            mask &= ~((1 << K.SAFETY) | (1 << K.SAFETY_IN_STEP))
+        problem = Problem1(bounds, mask)
+        if role == K.LEADER:
+            # the leader's choice as a QP objective 1/2 (a - target)^2
+            if (cond >> K.LATE_LEADER) & 1:
+                target = bounds[K.ACCEL_MAX]
+            elif self._leader == K.LEADER_BRAKE:
+                target = bounds[K.ACCEL_MIN]
+            else:
+                target = 0.0
+        else:
+            target = 0.0
+        problem.target = target  # type: ignore[attr-defined]
+        return problem
+
+    def _solve_with_backend(self, bounds, a_closed, role, dropped, has_ahead, cond, lo, hi,
+                            act, status):
+        problem = self._final_problem(bounds, role, dropped, has_ahead, cond, a_closed, lo,
+                                      hi)
+        qp = problem.to_qp()
+        target = getattr(problem, "target", 0.0)
+        if target != 0.0:
+            qp = type(qp)(P=qp.P, q=np.array([-target]), G=qp.G, h=qp.h, lb=qp.lb,
+                          ub=qp.ub, row_names=qp.row_names, var_names=qp.var_names)
+        t0 = time.perf_counter()
+        sol = self.backend.solve(qp)
+        elapsed = time.perf_counter() - t0
+        tol = self.backend.tolerance
+        if sol.found and sol.x is not None:
+            x = float(sol.x[0])
+            if math.isfinite(x) and lo - tol * (1 + abs(lo)) <= x <= hi + tol * (1 + abs(hi)):
+                x = min(max(x, lo), hi)  # within the solver's tolerance of the interval
+                return x, K.active_rows(bounds, problem.mask, x), status, "", elapsed
+            msg = (f"{self.backend_name} returned a={x!r} outside the feasible interval "
+                   f"[{lo:.9g}, {hi:.9g}]")
+        else:
+            msg = f"{self.backend_name} failed: {sol.status} {sol.message}".strip()
+        backup = max(bounds[K.ACCEL_MIN], bounds[K.SPEED_MIN])
+        return backup, K.active_rows(bounds, problem.mask, backup), 3, msg, elapsed
+
+    # ---- vectorised path -----------------------------------------------------------
+    def solve_batch(self, v, gap=None, v_ahead=None, a_ahead=None, *, position=None,
+                    exit_position=None, deadline=None, t=None,
+                    deadline_relaxed=None) -> BatchResult:
+        """Decide N vehicles' accelerations at once (compiled; both cores).
+
+        Parameters
+        ----------
+        v : array_like, shape (N,)
+            Speeds [m/s].
+        gap, v_ahead : array_like, shape (N,), optional
+            Bumper-to-bumper gaps [m] and speeds of the vehicles ahead [m/s]; ``NaN``
+            (in both) marks a vehicle with nobody ahead. Omitted: nobody ahead of anyone.
+        a_ahead : array_like, shape (N,), optional
+            Communicated accelerations of the vehicles ahead [m/s^2]; ``NaN`` = not
+            communicated (worst case).
+        position, exit_position, deadline, t : array_like, shape (N,), optional
+            Deadline data [m, m, s, s]; ``NaN`` in ``deadline`` = no deadline.
+        deadline_relaxed : array_like of bool, shape (N,), optional
+
+        Returns
+        -------
+        BatchResult
+
+        Raises
+        ------
+        StateError
+            Naming the field, the first offending index and value, and the rule.
+        """
+        v = _as_1d("v", v)
+        n = v.shape[0]
+        nan = np.full(n, np.nan)
+        gap = nan if gap is None else _as_1d("gap", gap, n)
+        v_ahead = nan if v_ahead is None else _as_1d("v_ahead", v_ahead, n)
+        a_ahead = nan if a_ahead is None else _as_1d("a_ahead", a_ahead, n)
+        deadline = nan if deadline is None else _as_1d("deadline", deadline, n)
+        has_dl = ~np.isnan(deadline)
+        zeros = np.zeros(n)
+        position = zeros if position is None else _as_1d("position", position, n)
+        exit_position = zeros if exit_position is None else _as_1d(
+            "exit_position", exit_position, n)
+        t = zeros if t is None else _as_1d("t", t, n)
+        relaxed = (np.zeros(n, dtype=np.bool_) if deadline_relaxed is None
+                   else np.ascontiguousarray(deadline_relaxed, dtype=np.bool_))
+        has_ahead = ~np.isnan(gap)
+        self._check_batch(v, gap, v_ahead, a_ahead, has_ahead, has_dl, position,
+                          exit_position, deadline, t)
+        ratio = nan
+        code = self.drag.kernel_code
+        if code == 0:
+            with np.errstate(invalid="ignore"):
+                ratio = np.where(has_ahead, self.drag.flow_ratio(v, np.where(has_ahead, gap,
+                                                                             1.0)), 0.0)
+            bad = ~np.isfinite(ratio) | (ratio < 0)
+            if bad.any():
+                i = int(np.argmax(bad))
+                raise StateError(f"gap[{i}]", gap[i], f"drag model gives ratio {ratio[i]}")
+        out = _alloc(n)
+        K.solve_batch_kernel(
+            self._form, self._pred, self._leader, *self._pargs, code, *self._kparams,
+            v, has_ahead, np.where(has_ahead, gap, 0.0), np.where(has_ahead, v_ahead, 0.0),
+            a_ahead, np.ascontiguousarray(ratio, dtype=float), has_dl, position,
+            exit_position, np.where(has_dl, deadline, 0.0), t, relaxed, *out)
+        res = BatchResult(*out, backend=self.backend_name)
+        if not self.backend.is_closed_form:
+            res = self.backend.solve_batch_problems(self, res, v, has_ahead, gap, v_ahead,
+                                                    a_ahead, has_dl, position,
+                                                    exit_position, deadline, t, relaxed)
+        return res
+
+    def _check_batch(self, v, gap, v_ahead, a_ahead, has_ahead, has_dl, position,
+                     exit_position, deadline, t) -> None:
+        p = self.params
+        lo, hi = p.v_min - SPEED_TOL, p.v_max + SPEED_TOL
+
+        def first(mask: np.ndarray, name: str, arr: np.ndarray, rule: str) -> None:
+            if mask.any():
+                i = int(np.argmax(mask))
+                raise StateError(f"{name}[{i}]", float(arr[i]), rule)
+
+        first(~np.isfinite(v), "v", v, "must be finite")
+        first((v < lo) | (v > hi), "v", v, f"must be within [v_min, v_max] = [{p.v_min}, "
+              f"{p.v_max}] m/s (eq. vConst)")
+        first(np.isnan(v_ahead) != ~has_ahead, "v_ahead", v_ahead,
+              "must be NaN exactly where gap is NaN (nobody ahead)")
+        first(has_ahead & ~np.isfinite(gap), "gap", gap, "must be finite (NaN = nobody ahead)")
+        first(has_ahead & (gap < 0), "gap", gap, "must be >= 0 [m]")
+        first(has_ahead & ~np.isfinite(v_ahead), "v_ahead", v_ahead, "must be finite")
+        first(has_ahead & ((v_ahead < lo) | (v_ahead > hi)), "v_ahead", v_ahead,
+              f"must be within [v_min, v_max] = [{p.v_min}, {p.v_max}] m/s")
+        comm = ~np.isnan(a_ahead)
+        first(comm & ~has_ahead, "a_ahead", a_ahead, "given but there is no vehicle ahead")
+        first(comm & ~np.isfinite(a_ahead), "a_ahead", a_ahead, "must be finite")
+        first(comm & ((a_ahead < p.a_min - 1e-9) | (a_ahead > p.a_max + 1e-9)), "a_ahead",
+              a_ahead, f"must be within [a_min, a_max] = [{p.a_min}, {p.a_max}] m/s^2")
+        with np.errstate(invalid="ignore"):
+            vn = v_ahead + a_ahead * p.dt
+        first(comm & ((vn < lo - 1e-9) | (vn > hi + 1e-9)), "a_ahead", a_ahead,
+              f"would take the vehicle ahead outside [v_min, v_max] within dt={p.dt} s")
+        for name, arr in (("position", position), ("exit_position", exit_position),
+                          ("t", t), ("deadline", deadline)):
+            first(has_dl & ~np.isfinite(arr), name, arr, "must be finite where a deadline "
+                  "is given")
+
+
+def _as_1d(name: str, value: Any, n: int | None = None) -> np.ndarray:
+    try:
+        arr = np.ascontiguousarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise StateError(name, value, "must be an array of real numbers") from None
+    if arr.ndim != 1:
+        raise StateError(name, arr.shape, "must be one-dimensional, shape (N,)")
+    if n is not None and arr.shape[0] != n:
+        raise StateError(name, arr.shape, f"must have shape ({n},) like v")
+    return arr
+
+
+def _alloc(n: int) -> tuple[np.ndarray, ...]:
+    return (np.empty(n), np.empty(n, np.int8), np.empty(n, np.int8), np.empty(n, np.int32),
+            np.empty(n, np.int32), np.empty(n, np.int32), np.empty(n, np.int32),
+            np.empty(n), np.empty(n), np.empty(n, np.bool_), np.empty(n))

@@ -1,0 +1,77 @@
+"""The exceptions cdqp raises.
+
+Every error cdqp raises on purpose derives from :class:`CdqpError`, so callers from
+other stacks can catch one type. Messages name the field, the value and the rule it
+broke. A well-formed state outside the safe set is *not* an error: the controller
+answers it with an ``emergency`` status (see :mod:`cdqp.controller`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = [
+    "BackendError",
+    "CdqpError",
+    "ConfigError",
+    "DragModelError",
+    "ParameterError",
+    "StateError",
+    "UnknownBackendError",
+    "VariantNotSupportedError",
+]
+
+
+class CdqpError(Exception):
+    """Base class of every error cdqp raises on purpose."""
+
+
+class ParameterError(CdqpError, ValueError):
+    """An impossible or malformed parameter (``Params``, drag model, controller option).
+
+    Parameters
+    ----------
+    field : str
+        Name of the offending field.
+    value : object
+        The value that was given.
+    rule : str
+        The rule the value broke, in words.
+    """
+
+    def __init__(self, field: str, value: Any, rule: str) -> None:
+        self.field = field
+        self.value = value
+        self.rule = rule
+        super().__init__(f"{field}={value!r}: {rule}")
+
+
+class StateError(ParameterError):
+    """A malformed vehicle state (non-finite number, negative gap, speed out of bounds...)."""
+
+
+class ConfigError(ParameterError):
+    """A malformed configuration file or override (unknown key, wrong type, bad value)."""
+
+
+class DragModelError(ParameterError):
+    """A drag model that breaks Assumption 1 of the paper over the parameter box."""
+
+
+class BackendError(CdqpError):
+    """A QP backend failed or returned an answer that does not pass cdqp's checks."""
+
+
+class UnknownBackendError(CdqpError, KeyError):
+    """An unknown or not-installed backend name.
+
+    The message lists the installed backends and the ``pip install`` that would bring
+    the missing one.
+    """
+
+    def __str__(self) -> str:  # KeyError quotes its message; keep it readable
+        return str(self.args[0]) if self.args else ""
+
+
+class VariantNotSupportedError(CdqpError):
+    """A problem variant the chosen backend cannot solve (e.g. the closed form on a 2-D QP)."""

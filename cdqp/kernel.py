@@ -1,0 +1,581 @@
+r"""The one implementation of Problem 1's rows, its closed form and the paper's policy.
+
+Everything here is a plain scalar function of floats, written so that it runs unchanged
+as pure Python (the scalar path of :meth:`cdqp.Controller.solve`) and compiled by numba
+(the vectorised :meth:`cdqp.Controller.solve_batch` and the fleet simulator). One source
+of the math, two speeds. The derivations are in ``docs/derivation.md``; the equation
+labels below are the paper's.
+
+Rows
+----
+Problem 1 has one decision variable, the acceleration ``a`` [m/s^2]. Every constraint is
+a row ``a <= bound`` (an *upper* row) or ``a >= bound`` (a *lower* row, i.e. the QP row
+``-a <= -bound``); a row that does not apply to the current state has bound ``+inf``
+(upper) or ``-inf`` (lower) here and is dropped before any QP solver sees it.
+
+====  ==================  =====  =====  =====================================
+ k    name                sense  kind   source
+====  ==================  =====  =====  =====================================
+ 0    ``accel_min``       lower  hard   eq. aConst
+ 1    ``speed_min``       lower  hard   eq. vConst (Definition 1)
+ 2    ``deadline``        lower  task   eq. deadline
+ 3    ``accel_max``       upper  hard   eq. aConst
+ 4    ``speed_max``       upper  hard   eq. vConst (Definition 1)
+ 5    ``safety``          upper  hard   eq. rearSafety (Definition 1)
+ 6    ``safety_in_step``  upper  hard   eq. safeDist between samples
+ 7    ``flow``            upper  task   eq. flowConstraint (followers)
+ 8    ``flow_leader``     upper  task   eq. flowConstraint0 (leaders)
+====  ==================  =====  =====  =====================================
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numba.extending import register_jitable
+
+__all__ = [
+    "COND_NAMES",
+    "N_ROWS",
+    "ROLE_NAMES",
+    "ROW_EQUATIONS",
+    "ROW_IS_UPPER",
+    "ROW_KINDS",
+    "ROW_NAMES",
+    "STATUS_NAMES",
+    "build_bounds",
+    "decide",
+    "rear_safety_paper",
+    "rear_safety_sampled",
+    "sampled_margin",
+]
+
+INF = math.inf
+
+# ---- row table --------------------------------------------------------------------
+ACCEL_MIN, SPEED_MIN, DEADLINE, ACCEL_MAX, SPEED_MAX, SAFETY, SAFETY_IN_STEP, FLOW, \
+    FLOW_LEADER = range(9)
+N_ROWS = 9
+ROW_NAMES = ("accel_min", "speed_min", "deadline", "accel_max", "speed_max", "safety",
+             "safety_in_step", "flow", "flow_leader")
+ROW_IS_UPPER = (False, False, False, True, True, True, True, True, True)
+ROW_KINDS = ("hard", "hard", "task", "hard", "hard", "hard", "hard", "task", "task")
+ROW_EQUATIONS = ("eq. aConst", "eq. vConst", "eq. deadline", "eq. aConst", "eq. vConst",
+                 "eq. rearSafety", "eq. safeDist (between samples)", "eq. flowConstraint",
+                 "eq. flowConstraint0")
+LOWER_MASK = (1 << ACCEL_MIN) | (1 << SPEED_MIN) | (1 << DEADLINE)
+HARD_MASK = ((1 << ACCEL_MIN) | (1 << SPEED_MIN) | (1 << ACCEL_MAX) | (1 << SPEED_MAX)
+             | (1 << SAFETY) | (1 << SAFETY_IN_STEP))
+ALL_MASK = (1 << N_ROWS) - 1
+
+# ---- conditions, statuses, roles, option codes --------------------------------------
+INFEASIBLE1, INFEASIBLE2, INFEASIBLE3, INFEASIBLE4, DEADLINE_UNREACHABLE, UNSAFE_STATE, \
+    HARD_INFEASIBLE, DEADLINE_PASSED, LATE_LEADER = range(9)
+COND_NAMES = ("infeasible1", "infeasible2", "infeasible3", "infeasible4",
+              "deadline_unreachable", "unsafe_state", "hard_infeasible", "deadline_passed",
+              "late_leader")
+OPTIMAL, RELAXED, EMERGENCY = 0, 1, 2
+STATUS_NAMES = ("optimal", "relaxed", "emergency", "solver_failed")
+FOLLOWER, LEADER = 0, 1
+ROLE_NAMES = ("follower", "leader")
+FORM_SAMPLED, FORM_CONTINUOUS = 0, 1
+PRED_COMMUNICATED, PRED_WORST_CASE = 0, 1
+LEADER_BRAKE, LEADER_CRUISE = 0, 1
+
+#: feasibility tolerance of the interval [m/s^2]
+FEAS_TOL = 1e-9
+#: a state with safety function above this [m] is outside the safe set
+SAFE_TOL = 1e-9
+#: "on the boundary" tolerance of the paper's continuous-time implications [m] or [m/s]
+BOUNDARY_TOL = 1e-9
+
+
+# ---- the safety functions ------------------------------------------------------------
+
+
+@register_jitable
+def rear_safety_paper(v, gap, v_ahead, v_min, a_min, delta):
+    r"""The paper's rear-end safety function ``g_s`` [m] (eq. rearSafety), safe iff ``<= 0``.
+
+    With ``p_hat = -gap`` and ``v_hat = v - v_ahead``:
+    ``g_s = p_hat + delta`` if ``v_hat <= 0``, else
+    ``p_hat + delta + v_hat (v_min - v)/a_min + v_hat^2/(2 a_min)``.
+    """
+    v_hat = v - v_ahead
+    g = delta - gap
+    if v_hat > 0.0:
+        g += v_hat * (v_min - v) / a_min + v_hat * v_hat / (2.0 * a_min)
+    return g
+
+
+@register_jitable
+def sampled_margin(x, brake, dt):
+    r"""Margin ``m(x)`` [m] of the sampled safe set, ``x = v - v_min >= 0``.
+
+    ``m(x) = x dt/2 - x^2/(2|a_min|)`` for ``x <= |a_min| dt / 2``, else
+    ``|a_min| dt^2 / 8``: an upper bound, non-decreasing in ``x``, on how much further
+    a follower travels when it brakes to ``v_min`` with a zero-order-held acceleration
+    than with a continuous one (docs/derivation.md, Lemma S1).
+    """
+    if x <= 0.0:
+        return 0.0
+    c = 0.5 * brake * dt
+    if x <= c:
+        return x * dt * 0.5 - x * x / (2.0 * brake)
+    return brake * dt * dt * 0.125
+
+
+@register_jitable
+def rear_safety_sampled(v, gap, v_ahead, v_min, a_min, delta, dt):
+    """Sampled-data safety function ``g_s + m(v - v_min)`` [m]; safe iff ``<= 0``."""
+    return rear_safety_paper(v, gap, v_ahead, v_min, a_min, delta) + sampled_margin(
+        v - v_min, -a_min, dt)
+
+
+@register_jitable
+def predecessor_step(v_p, a_p, dt, v_min, brake, worst):
+    """Displacement [m] and end speed [m/s] of the vehicle ahead over one period.
+
+    Worst case: it brakes at ``a_min`` and stops braking at ``v_min`` (the paper's worst
+    case, Theorem 1). Communicated: it holds ``a_p`` for the period.
+    """
+    if worst:
+        tau = (v_p - v_min) / brake
+        if tau >= dt:
+            return v_p * dt - 0.5 * brake * dt * dt, v_p - brake * dt
+        if tau < 0.0:
+            tau = 0.0
+        return v_p * tau - 0.5 * brake * tau * tau + v_min * (dt - tau), v_min
+    return v_p * dt + 0.5 * a_p * dt * dt, v_p + a_p * dt
+
+
+@register_jitable
+def sampled_safety_bound(v, gap, disp_p, v_p_end, v_min, brake, dt, delta):
+    r"""Largest ``a`` [m/s^2] whose end-of-period state is in the sampled safe set.
+
+    Solves ``psi(w) = K`` for the follower's end speed excess ``w = v + a dt - v_min``,
+    with ``K = gap + disp_p - dt v_min - dt (v - v_min)/2 - delta`` and
+    ``psi(w) = dt w / 2 + max(0, w^2 - y^2)/(2|a_min|) + m(w)``, ``y = v_p_end - v_min``
+    (docs/derivation.md, eq. S4). ``psi`` is increasing, piecewise quadratic; the root
+    is found piece by piece in closed form. For ``K < 0`` no ``w >= 0`` works and the
+    bound returned lies below the speed row's bound (the slope of ``psi`` at 0 is ``dt``).
+    """
+    x = v - v_min
+    y = v_p_end - v_min
+    if y < 0.0:
+        y = 0.0
+    K = gap + disp_p - dt * v_min - 0.5 * dt * x - delta
+    if K <= 0.0:
+        w = K / dt
+    else:
+        c = 0.5 * brake * dt
+        top = brake * dt * dt * 0.125  # m(w) for w >= c
+        if c <= y:
+            psi_b1 = dt * c - c * c / (2.0 * brake)
+            psi_b2 = 0.5 * dt * y + top
+            if K <= psi_b1:  # w <= c <= y
+                w = 2.0 * brake * K / (brake * dt + math.sqrt(brake * brake * dt * dt
+                                                               - 2.0 * brake * K))
+            elif K <= psi_b2:  # c < w <= y
+                w = 2.0 * (K - top) / dt
+            else:  # w > y >= c
+                w = -c + math.sqrt(y * y + 2.0 * brake * K)
+        else:
+            psi_b1 = dt * y - y * y / (2.0 * brake)
+            psi_b2 = dt * c - y * y / (2.0 * brake)
+            if K <= psi_b1:  # w <= y < c
+                w = 2.0 * brake * K / (brake * dt + math.sqrt(brake * brake * dt * dt
+                                                               - 2.0 * brake * K))
+            elif K <= psi_b2:  # y < w <= c
+                w = (K + y * y / (2.0 * brake)) / dt
+            else:  # w > c > y
+                w = -c + math.sqrt(y * y + 2.0 * brake * K)
+    return (w - x) / dt
+
+
+@register_jitable
+def in_step_bound(v_hat, gap, a_p, dt, delta):
+    r"""Bound keeping ``gap >= delta`` *inside* the period when the vehicle ahead holds ``a_p``.
+
+    ``gap(tau) = gap - v_hat tau + (a_p - a) tau^2 / 2``; ``gap(tau) >= delta`` for all
+    ``tau`` in ``(0, dt]`` iff ``a <= inf_tau 2 (G - v_hat tau)/tau^2 + a_p`` with
+    ``G = gap - delta``; the infimum is interior, ``a_p - v_hat^2/(2G)``, exactly when
+    ``v_hat dt >= 2 G`` (otherwise it is the end point, implied by the safety row).
+    """
+    G = gap - delta
+    if v_hat <= 0.0 or v_hat * dt < 2.0 * G:
+        return INF
+    if G <= 0.0:
+        return -INF
+    return a_p - v_hat * v_hat / (2.0 * G)
+
+
+@register_jitable
+def continuous_safety_bound(v, gap, v_p, a_p, v_min, a_min, delta, tol):
+    r"""The paper's ``g_s = 0 => dg_s/dt <= 0`` as a row (Definition 1, eq. safetyDerivative).
+
+    On the boundary (``g_s >= -tol``) with ``v_hat > 0``:
+    ``dg/dt = v_hat + (a (v - v_min) - a_p (v_p - v_min))/|a_min| <= 0``, i.e.
+    ``a <= (a_p (v_p - v_min) - |a_min| v_hat) / (v - v_min)``. Off the boundary, or with
+    ``v_hat <= 0`` (then ``dg/dt = v_hat <= 0`` whatever ``a``), there is no row.
+    """
+    v_hat = v - v_p
+    if v_hat <= 0.0:
+        return INF
+    if rear_safety_paper(v, gap, v_p, v_min, a_min, delta) < -tol:
+        return INF
+    denom = v - v_min
+    if denom < 1e-12:
+        denom = 1e-12
+    return (a_p * (v_p - v_min) + a_min * v_hat) / denom
+
+
+# ---- building the rows -------------------------------------------------------------
+
+
+@register_jitable
+def build_bounds(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps,
+                 v, has_ahead, gap, v_ahead, a_ahead, ratio,
+                 has_deadline, position, exit_position, deadline, t):
+    """All nine row bounds of Problem 1 for one vehicle, plus diagnostics.
+
+    Parameters are floats/bools; ``a_ahead`` is NaN when not communicated (the worst
+    case ``a_min`` is then used whatever ``pred_model`` says), ``ratio`` is the flow
+    ratio ``|F_phat|/F_v`` [1/s] at ``(v, gap)``.
+
+    Returns
+    -------
+    bounds : tuple of 9 floats
+        In the order of ``ROW_NAMES``; ``-inf``/``+inf`` marks an absent row.
+    g : float
+        Value of the form's safety function [m] (``-inf`` with nobody ahead).
+    h_d : float
+        Deadline function ``(S - p) - (t_f - t) v`` [m] (``-inf`` without a deadline).
+    passed : bool
+        Whether the deadline has passed before the vehicle reached its exit.
+    """
+    brake = -a_min
+    sampled = form == FORM_SAMPLED
+    lo_speed = -INF
+    hi_speed = INF
+    if sampled:
+        lo_speed = (v_min - v) / dt
+        hi_speed = (v_max - v) / dt
+    else:
+        if v <= v_min + BOUNDARY_TOL:
+            lo_speed = 0.0
+        if v >= v_max - BOUNDARY_TOL:
+            hi_speed = 0.0
+    safety = INF
+    in_step = INF
+    flow = INF
+    flow_leader = 0.0
+    g = -INF
+    if has_ahead:
+        communicated = pred_model == PRED_COMMUNICATED and not math.isnan(a_ahead)
+        a_p = a_ahead if communicated else a_min
+        flow = ratio * (v - v_ahead)
+        if sampled:
+            g = rear_safety_sampled(v, gap, v_ahead, v_min, a_min, delta, dt)
+            disp, v_end = predecessor_step(v_ahead, a_p, dt, v_min, brake, not communicated)
+            safety = sampled_safety_bound(v, gap, disp, v_end, v_min, brake, dt,
+                                          delta + safety_eps)
+            if communicated:
+                in_step = in_step_bound(v - v_ahead, gap, a_p, dt, delta + safety_eps)
+        else:
+            g = rear_safety_paper(v, gap, v_ahead, v_min, a_min, delta)
+            safety = continuous_safety_bound(v, gap, v_ahead, a_p, v_min, a_min, delta,
+                                             BOUNDARY_TOL)
+    lo_deadline = -INF
+    h_d = -INF
+    passed = False
+    if has_deadline:
+        remaining = exit_position - position
+        if remaining > 0.0:
+            horizon = deadline - t
+            h_d = remaining - horizon * v
+            if sampled:
+                if horizon > 0.5 * dt:
+                    lo_deadline = h_d / (dt * (horizon - 0.5 * dt))
+                else:
+                    passed = True
+            else:
+                if horizon > 0.0:
+                    if h_d >= -BOUNDARY_TOL:
+                        lo_deadline = 0.0
+                else:
+                    passed = True
+    bounds = (a_min, lo_speed, lo_deadline, a_max, hi_speed, safety, in_step, flow,
+              flow_leader)
+    return bounds, g, h_d, passed
+
+
+# ---- the closed form and the policy ------------------------------------------------------
+
+
+@register_jitable
+def interval(bounds, mask):
+    """``[lo, hi]`` of the rows selected by bit ``mask`` (absent rows are ``+-inf``)."""
+    lo = -INF
+    hi = INF
+    for k in range(N_ROWS):
+        if (mask >> k) & 1:
+            b = bounds[k]
+            if (LOWER_MASK >> k) & 1:
+                if b > lo:
+                    lo = b
+            elif b < hi:
+                hi = b
+    return lo, hi
+
+
+@register_jitable
+def closest_to_zero(lo, hi):
+    """The point of ``[lo, hi]`` closest to 0 (Problem 1's minimiser of ``a^2/2``)."""
+    a = 0.0
+    if a < lo:
+        a = lo
+    if a > hi:
+        a = hi
+    return a
+
+
+@register_jitable
+def conflicts(bounds, mask):
+    """Bit mask of the named conditions behind an empty interval of rows ``mask``.
+
+    Pairs (lower row, upper row) with ``lower > upper`` map to the paper's conditions:
+    (speed_min, flow) -> infeasible1, (accel_min, flow) -> infeasible2,
+    (deadline, flow or flow_leader) -> infeasible3, (deadline, safety) -> infeasible4,
+    (deadline, accel_max or speed_max) -> deadline_unreachable; a conflict between two
+    hard rows -> hard_infeasible.
+    """
+    cond = 0
+    for lo_k in (ACCEL_MIN, SPEED_MIN, DEADLINE):
+        if not (mask >> lo_k) & 1:
+            continue
+        for hi_k in (ACCEL_MAX, SPEED_MAX, SAFETY, SAFETY_IN_STEP, FLOW, FLOW_LEADER):
+            if not (mask >> hi_k) & 1:
+                continue
+            if bounds[lo_k] > bounds[hi_k] + FEAS_TOL:
+                if hi_k == FLOW or hi_k == FLOW_LEADER:
+                    if lo_k == SPEED_MIN:
+                        cond |= 1 << INFEASIBLE1
+                    elif lo_k == ACCEL_MIN:
+                        cond |= 1 << INFEASIBLE2
+                    else:
+                        cond |= 1 << INFEASIBLE3
+                elif lo_k == DEADLINE:
+                    if hi_k == SAFETY or hi_k == SAFETY_IN_STEP:
+                        cond |= 1 << INFEASIBLE4
+                    else:
+                        cond |= 1 << DEADLINE_UNREACHABLE
+                else:
+                    cond |= 1 << HARD_INFEASIBLE
+    return cond
+
+
+@register_jitable
+def active_rows(bounds, mask, a):
+    """Bit mask of the rows of ``mask`` whose bound equals ``a`` (to rounding)."""
+    act = 0
+    tol = FEAS_TOL * (1.0 + abs(a))
+    for k in range(N_ROWS):
+        if (mask >> k) & 1 and abs(bounds[k] - a) <= tol:
+            act |= 1 << k
+    return act
+
+
+@register_jitable
+def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_policy):
+    """The paper's policy on top of Problem 1 (paper §III and §IV; DESIGN.md §3).
+
+    1. A state outside the safe set (``g > 0``), or whose hard rows conflict, gets an
+       ``emergency``: maximum braking within the speed bounds.
+    2. With a vehicle ahead, Problem 1 as a follower (hard rows, ``flow``, ``deadline``
+       unless relaxed). If it is empty: a conflict involving the deadline
+       (infeasible3/4, or an unreachable deadline) relaxes the deadline (§IV); if it is
+       still empty (infeasible1/2), the vehicle becomes the leader of a new platoon,
+       keeping rear-end safety to the vehicle physically ahead.
+    3. A leader (nobody ahead, or split) uses ``flow_leader`` (``a <= 0``). If its
+       deadline conflicts with ``flow_leader`` the flow row gives way; a *late* leader
+       (deadline relaxed and ``h_d > 0``) drops the flow row and accelerates as much as
+       the hard rows allow until the deadline holds again, when the deadline returns.
+    4. The action is the point of the final interval closest to 0 for followers; for
+       leaders ``brake`` (the paper's simulation: lowest feasible, i.e. ``a_min`` until
+       ``v_min``) or ``cruise`` (closest to 0).
+
+    Returns
+    -------
+    tuple
+        ``(a, status, role, active, dropped, cond, violated, lo, hi, relaxed_out)``;
+        masks are bit masks over ``ROW_NAMES`` / ``COND_NAMES``.
+    """
+    cond = 0
+    dropped = 0
+    if passed:
+        cond |= 1 << DEADLINE_PASSED
+    present = 0
+    for k in range(N_ROWS):
+        b = bounds[k]
+        if (LOWER_MASK >> k) & 1:
+            if b > -INF:
+                present |= 1 << k
+        elif b < INF:
+            present |= 1 << k
+    if not has_ahead:
+        present &= ~((1 << FLOW) | (1 << SAFETY) | (1 << SAFETY_IN_STEP))
+    hard = present & HARD_MASK
+    lo_h, hi_h = interval(bounds, hard)
+    if (has_ahead and g > SAFE_TOL) or lo_h > hi_h + FEAS_TOL:
+        if has_ahead and g > SAFE_TOL:
+            cond |= 1 << UNSAFE_STATE
+        if lo_h > hi_h + FEAS_TOL:
+            cond |= conflicts(bounds, hard) | (1 << HARD_INFEASIBLE)
+        lo_b, hi_b = interval(bounds, present & ((1 << ACCEL_MIN) | (1 << SPEED_MIN)))
+        a = lo_b
+        violated = 0
+        for k in range(N_ROWS):
+            if (present >> k) & 1:
+                b = bounds[k]
+                if (LOWER_MASK >> k) & 1:
+                    if b > a + FEAS_TOL:
+                        violated |= 1 << k
+                elif b < a - FEAS_TOL:
+                    violated |= 1 << k
+        if (cond >> UNSAFE_STATE) & 1:
+            violated |= 1 << SAFETY
+        act = active_rows(bounds, present & ((1 << ACCEL_MIN) | (1 << SPEED_MIN)), a)
+        return (a, EMERGENCY, FOLLOWER if has_ahead else LEADER, act,
+                violated & present & ~(1 << SAFETY), cond, violated, lo_h, hi_h, relaxed)
+
+    if relaxed:
+        dropped |= 1 << DEADLINE
+    role = LEADER
+    if has_ahead:
+        mask = present & ~(1 << FLOW_LEADER) & ~dropped
+        lo, hi = interval(bounds, mask)
+        if lo > hi + FEAS_TOL:
+            c = conflicts(bounds, mask)
+            cond |= c
+            deadline_bits = ((1 << INFEASIBLE3) | (1 << INFEASIBLE4)
+                             | (1 << DEADLINE_UNREACHABLE))
+            if c & deadline_bits:
+                dropped |= 1 << DEADLINE
+                relaxed = True
+                mask &= ~(1 << DEADLINE)
+                lo, hi = interval(bounds, mask)
+        if lo <= hi + FEAS_TOL:
+            role = FOLLOWER
+            a = closest_to_zero(lo, hi)
+            act = active_rows(bounds, mask, a)
+            status = RELAXED if dropped else OPTIMAL
+            return (a, status, role, act, dropped & present, cond, 0, lo, hi, relaxed)
+        dropped |= 1 << FLOW  # split: leader of a new platoon
+    # ---- leader ----
+    base = present & ~(1 << FLOW)
+    if relaxed and has_deadline and h_d <= 0.0:
+        # back on time: try to restore the deadline
+        lo_t, hi_t = interval(bounds, base & ~(1 << DEADLINE))
+        lo_d, hi_d = interval(bounds, base)
+        if lo_d <= hi_d + FEAS_TOL:
+            relaxed = False
+            dropped &= ~(1 << DEADLINE)
+    late = relaxed and has_deadline and h_d > 0.0
+    if late:
+        cond |= 1 << LATE_LEADER
+        dropped |= (1 << FLOW_LEADER) | (1 << DEADLINE)
+    mask = base & ~dropped
+    lo, hi = interval(bounds, mask)
+    if lo > hi + FEAS_TOL:
+        c = conflicts(bounds, mask)
+        cond |= c
+        if c & (1 << INFEASIBLE3):  # deadline against a <= 0: the flow row gives way
+            dropped |= 1 << FLOW_LEADER
+            mask &= ~(1 << FLOW_LEADER)
+            lo, hi = interval(bounds, mask)
+        if lo > hi + FEAS_TOL:  # deadline against safety or physics: relax it
+            dropped |= 1 << DEADLINE
+            relaxed = True
+            mask &= ~(1 << DEADLINE)
+            lo, hi = interval(bounds, mask)
+    if late:
+        a = hi
+    elif leader_policy == LEADER_BRAKE:
+        a = lo
+    else:
+        a = closest_to_zero(lo, hi)
+    if a > hi:
+        a = hi
+    act = active_rows(bounds, mask, a)
+    status = RELAXED if dropped & present else OPTIMAL
+    return (a, status, LEADER, act, dropped & present, cond, 0, lo, hi, relaxed)
+
+
+@register_jitable
+def flow_ratio_builtin(code, p0, p1, p2, p3, v, gap):
+    """Compiled flow ratio ``|F_phat|/F_v`` [1/s] of the shipped drag models (by code)."""
+    if code == 1:  # Zabat: v |eta'| / (2 (1 - eta))
+        e = p1 * math.exp(-p2 * gap / p0)
+        return v * (p2 / p0) * e / (2.0 * (1.0 - e))
+    if code == 2:  # Hussein & Rakha: v a b d^(b-1) / (2 min(1, a d^b + c))
+        d = gap if gap > p3 else p3
+        raw = p0 * d ** p1 + p2
+        if gap <= p3 or raw >= 1.0:
+            return 0.0
+        return v * p0 * p1 * d ** (p1 - 1.0) / (2.0 * raw)
+    return 0.0
+
+
+# ---- compiled versions ---------------------------------------------------------------
+build_bounds_nb = numba.njit(cache=True)(build_bounds)
+decide_nb = numba.njit(cache=True)(decide)
+
+
+@numba.njit(cache=True, parallel=True)
+def solve_batch_kernel(form, pred_model, leader_policy, v_min, v_max, a_min, a_max, delta,
+                       dt, safety_eps, model_code, mp0, mp1, mp2, mp3,
+                       v, has_ahead, gap, v_ahead, a_ahead, ratio_in,
+                       has_deadline, position, exit_position, deadline, t, relaxed_in,
+                       out_a, out_status, out_role, out_active, out_dropped, out_cond,
+                       out_violated, out_lo, out_hi, out_relaxed, out_g):
+    """Vectorised Problem 1 + policy over N vehicles (all arrays length N)."""
+    n = v.shape[0]
+    for i in numba.prange(n):
+        if has_ahead[i]:
+            if model_code == 0:
+                r = ratio_in[i]
+            else:
+                r = flow_ratio_builtin(model_code, mp0, mp1, mp2, mp3, v[i], gap[i])
+        else:
+            r = 0.0
+        bounds, g, h_d, passed = build_bounds(
+            form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps,
+            v[i], has_ahead[i], gap[i], v_ahead[i], a_ahead[i], r,
+            has_deadline[i], position[i], exit_position[i], deadline[i], t[i])
+        a, status, role, act, dropped, cond, violated, lo, hi, rel = decide(
+            bounds, g, h_d, passed, has_ahead[i], has_deadline[i], relaxed_in[i],
+            leader_policy)
+        out_a[i] = a
+        out_status[i] = status
+        out_role[i] = role
+        out_active[i] = act
+        out_dropped[i] = dropped
+        out_cond[i] = cond
+        out_violated[i] = violated
+        out_lo[i] = lo
+        out_hi[i] = hi
+        out_relaxed[i] = rel
+        out_g[i] = g
+
+
+def bits_to_names(bits: int, names: tuple[str, ...]) -> tuple[str, ...]:
+    """The names of the set bits of ``bits``, in table order."""
+    return tuple(name for k, name in enumerate(names) if (bits >> k) & 1)
+
+
+def names_array(bits: np.ndarray, names: tuple[str, ...]) -> list[tuple[str, ...]]:
+    """:func:`bits_to_names` over an integer array."""
+    return [bits_to_names(int(b), names) for b in bits]

@@ -1,0 +1,129 @@
+"""Vehicle and controller parameters (paper §II, DESIGN.md §2 and §5).
+
+Units are SI throughout: metres [m], seconds [s], metres per second [m/s], metres per
+second squared [m/s^2]. The paper gives no numeric values; the defaults below are the
+documented choices of DESIGN.md §5.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+from .errors import ParameterError
+
+__all__ = ["FORMS", "LEADER_POLICIES", "PREDECESSOR_MODELS", "Params", "check_finite"]
+
+#: Forms of the safe set: the paper's continuous-time form, or the sampled-data form.
+FORMS = ("sampled", "continuous")
+#: What a follower assumes the vehicle ahead does during the coming control period.
+PREDECESSOR_MODELS = ("communicated", "worst_case")
+#: How a platoon leader picks its action among the feasible ones (paper §III, end).
+LEADER_POLICIES = ("brake", "cruise")
+
+
+def check_finite(field: str, value: Any, exc: type[ParameterError] = ParameterError) -> float:
+    """Return ``value`` as a float, or raise ``exc`` naming ``field`` if it is not finite."""
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise exc(field, value, "must be a real number") from None
+    if not math.isfinite(x):
+        raise exc(field, value, "must be finite")
+    return x
+
+
+@dataclass(frozen=True, slots=True)
+class Params:
+    """Physical and sampling parameters of one vehicle class.
+
+    Parameters
+    ----------
+    v_min : float
+        Minimum speed [m/s], ``v_min > 0`` (eq. vConst).
+    v_max : float
+        Maximum speed [m/s], ``v_max > v_min`` (eq. vConst).
+    a_min : float
+        Maximum safe deceleration [m/s^2], ``a_min < 0`` (eq. aConst).
+    a_max : float
+        Maximum acceleration [m/s^2], ``a_max > 0`` (eq. aConst).
+    delta : float
+        Minimum bumper-to-bumper distance [m], ``delta > 0`` (eq. safeDist).
+    dt : float
+        Control period [s] over which an acceleration is held (zero-order hold).
+    vehicle_length : float
+        Length of every vehicle [m], ``>= 0``. ``0`` reproduces the paper, which treats
+        vehicles as points. Positions are front bumpers; see :mod:`cdqp.state`.
+    safety_eps : float
+        Numerical margin [m] added to ``delta`` when the sampled safety row is built, so
+        that rounding in the state update can never push a vehicle out of the certified
+        set. It is not used to judge whether a state is safe.
+
+    Raises
+    ------
+    ParameterError
+        If a value is not finite or breaks its rule; the message names the field.
+
+    Examples
+    --------
+    >>> from cdqp import Params
+    >>> Params().v_min
+    20.0
+    >>> Params(dt=0.05).dt
+    0.05
+    """
+
+    v_min: float = 20.0
+    v_max: float = 33.0
+    a_min: float = -3.0
+    a_max: float = 2.0
+    delta: float = 2.5
+    dt: float = 0.1
+    vehicle_length: float = 0.0
+    safety_eps: float = 1e-6
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            object.__setattr__(self, f.name, check_finite(f.name, getattr(self, f.name)))
+        if self.v_min <= 0:
+            raise ParameterError("v_min", self.v_min, "must be > 0 (eq. vConst: 0 < v_min)")
+        if self.v_max <= self.v_min:
+            raise ParameterError(
+                "v_max", self.v_max, f"must be > v_min={self.v_min} (eq. vConst)"
+            )
+        if self.a_min >= 0:
+            raise ParameterError("a_min", self.a_min, "must be < 0 (eq. aConst)")
+        if self.a_max <= 0:
+            raise ParameterError("a_max", self.a_max, "must be > 0 (eq. aConst)")
+        if self.delta <= 0:
+            raise ParameterError("delta", self.delta, "must be > 0 (eq. safeDist)")
+        if self.dt <= 0:
+            raise ParameterError("dt", self.dt, "must be > 0 [s]")
+        if self.vehicle_length < 0:
+            raise ParameterError("vehicle_length", self.vehicle_length, "must be >= 0 [m]")
+        if not 0 <= self.safety_eps < self.delta:
+            raise ParameterError("safety_eps", self.safety_eps, "must be in [0, delta) [m]")
+
+    def replace(self, **changes: Any) -> Params:
+        """Return a copy with ``changes`` applied (validated again).
+
+        Raises
+        ------
+        TypeError
+            If a keyword is not a field of :class:`Params`.
+        """
+        names = {f.name for f in fields(self)}
+        unknown = sorted(set(changes) - names)
+        if unknown:
+            raise TypeError(f"unknown Params field(s) {unknown}; known: {sorted(names)}")
+        return replace(self, **changes)
+
+    def as_dict(self) -> dict[str, float]:
+        """The parameters as a plain ``{name: value}`` dict."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @property
+    def brake(self) -> float:
+        """``|a_min|`` [m/s^2]."""
+        return -self.a_min

@@ -1,0 +1,62 @@
+"""The closed-form backend: Problem 1's feasible set is an interval (paper §III).
+
+For a one-variable QP ``min 1/2 p a^2 + q a`` with rows ``g_k a <= h_k`` and bounds
+``lb <= a <= ub``, every row with ``g_k > 0`` is an upper bound ``h_k/g_k``, every row
+with ``g_k < 0`` a lower bound, and a row with ``g_k = 0`` is satisfied or not whatever
+``a``. The minimiser is the projection of the unconstrained minimiser ``-q/p`` onto
+``[lo, hi]``; the problem is infeasible when ``lo > hi``. No iterations, no tolerance
+beyond rounding. Problems with more than one variable are refused
+(:class:`~cdqp.errors.VariantNotSupportedError`), never answered wrongly.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from ..errors import VariantNotSupportedError
+from ..kernel import FEAS_TOL
+from ..problem import QP
+from .base import Backend, Solution
+
+__all__ = ["ClosedFormBackend", "interval_of"]
+
+
+def interval_of(qp: QP) -> tuple[float, float]:
+    """``(lo, hi)`` of a one-variable QP's feasible set (``lo > hi``: infeasible)."""
+    if qp.n != 1:
+        raise VariantNotSupportedError(
+            f"the closed form solves one-variable problems; this one has {qp.n} "
+            f"variables {list(qp.var_names)}: choose a QP backend")
+    lo, hi = float(qp.lb[0]), float(qp.ub[0])
+    for g, h in zip(qp.G[:, 0], qp.h, strict=True):
+        if g > 0:
+            hi = min(hi, h / g)
+        elif g < 0:
+            lo = max(lo, h / g)
+        elif h < -FEAS_TOL:
+            return math.inf, -math.inf
+    return lo, hi
+
+
+class ClosedFormBackend(Backend):
+    """Projection of ``-q/p`` onto the feasible interval (exact, no iterations)."""
+
+    name = "closed_form"
+    is_closed_form = True
+
+    def solve(self, qp: QP) -> Solution:
+        t0 = time.perf_counter()
+        lo, hi = interval_of(qp)
+        p = float(qp.P[0, 0])
+        if p <= 0:
+            raise VariantNotSupportedError(f"closed form needs P > 0, got P={p}")
+        if lo > hi + FEAS_TOL * (1 + abs(hi)):
+            return Solution(None, False, "infeasible", f"empty interval [{lo}, {hi}]",
+                            solve_time=time.perf_counter() - t0)
+        a = min(max(-float(qp.q[0]) / p, lo), hi)
+        x = np.array([a])
+        return Solution(x, True, "optimal", primal_residual=qp.violation(x),
+                        solve_time=time.perf_counter() - t0)

@@ -1,0 +1,187 @@
+r"""Vehicle states and the one sign convention of cdqp.
+
+Conventions (stated once, used everywhere)
+------------------------------------------
+* Vehicles drive in the direction of increasing position on one lane and are indexed
+  front to back: vehicle ``i - 1`` is the vehicle *ahead* of vehicle ``i``.
+* ``position`` [m] is the **front bumper** of a vehicle.
+* ``gap`` [m] is the **bumper-to-bumper** distance from vehicle ``i``'s front bumper to
+  the rear bumper of the vehicle ahead:
+  ``gap = position_{i-1} - vehicle_length - position_i``; it is what a range sensor
+  measures. ``gap >= 0`` for a well-formed state; ``gap >= delta`` is safe distance.
+* The paper's relative coordinates (eq. phat, eq. vhat) follow from it:
+  :math:`\hat p_i = -\mathrm{gap} < 0` (the vehicle length is absorbed, so that
+  ``vehicle_length = 0`` reproduces the paper's point vehicles exactly) and
+  :math:`\hat v_i = v_i - v_{i-1}`; ``v_hat > 0`` means vehicle ``i`` is closing in.
+* ``a_ahead`` [m/s^2] is the acceleration the vehicle ahead has decided for the coming
+  control period (Assumption 3, communicated predecessor model).
+
+A vehicle with nobody ahead (the lead of the lane) has ``gap = v_ahead = None``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
+from typing import Any
+
+from .errors import StateError
+from .params import Params, check_finite
+
+__all__ = ["SPEED_TOL", "VehicleState", "as_state"]
+
+#: States within this distance [m/s] of a speed bound are taken as on the bound
+#: (floating-point rounding in ``v + a dt``); it never admits a state further out.
+SPEED_TOL = 1e-9
+
+_OPTIONAL_FLOATS = ("gap", "v_ahead", "a_ahead", "position", "exit_position", "deadline", "t")
+_DEADLINE_FIELDS = ("position", "exit_position", "deadline", "t")
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleState:
+    """What one vehicle knows when it decides.
+
+    Parameters
+    ----------
+    v : float
+        Own speed [m/s], within ``[v_min, v_max]``.
+    gap : float or None
+        Bumper-to-bumper distance to the vehicle ahead [m], ``>= 0``; ``None`` if nobody
+        is ahead.
+    v_ahead : float or None
+        Speed of the vehicle ahead [m/s]; required with ``gap``.
+    a_ahead : float or None
+        Acceleration the vehicle ahead applies over the coming period [m/s^2]
+        (communicated predecessor model); if absent, the worst case ``a_min`` is used.
+    position, exit_position : float or None
+        Own front-bumper position and exit position ``S_i`` [m] (eq. deadline).
+    deadline : float or None
+        Arrival deadline ``t_f`` [s] (eq. deadline).
+    t : float or None
+        Current time [s]. The four deadline fields come together or not at all.
+    deadline_relaxed : bool
+        Whether the policy has already relaxed this vehicle's deadline (carried by the
+        caller from the previous :class:`~cdqp.controller.Result`).
+
+    Examples
+    --------
+    >>> VehicleState(v=25.0, gap=30.0, v_ahead=24.0).v_hat
+    1.0
+    """
+
+    v: float
+    gap: float | None = None
+    v_ahead: float | None = None
+    a_ahead: float | None = None
+    position: float | None = None
+    exit_position: float | None = None
+    deadline: float | None = None
+    t: float | None = None
+    deadline_relaxed: bool = False
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "v", check_finite("v", self.v, StateError))
+        for name in _OPTIONAL_FLOATS:
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, check_finite(name, value, StateError))
+        if self.v < 0:
+            raise StateError("v", self.v, "must be >= 0 [m/s]")
+        if (self.gap is None) != (self.v_ahead is None):
+            present = "gap" if self.v_ahead is None else "v_ahead"
+            missing = "v_ahead" if self.v_ahead is None else "gap"
+            raise StateError(missing, None, f"is required when {present} is given")
+        if self.gap is not None and self.gap < 0:
+            raise StateError("gap", self.gap, "must be >= 0 [m] (bumper-to-bumper distance)")
+        if self.a_ahead is not None and self.gap is None:
+            raise StateError("a_ahead", self.a_ahead, "given but there is no vehicle ahead")
+        given = [name for name in _DEADLINE_FIELDS if getattr(self, name) is not None]
+        if given and len(given) != len(_DEADLINE_FIELDS):
+            missing = [n for n in _DEADLINE_FIELDS if n not in given]
+            raise StateError(missing[0], None,
+                             f"deadline fields {list(_DEADLINE_FIELDS)} come together "
+                             f"(given: {given})")
+        if not isinstance(self.deadline_relaxed, bool):
+            raise StateError("deadline_relaxed", self.deadline_relaxed, "must be a bool")
+
+    @property
+    def has_ahead(self) -> bool:
+        """Whether there is a vehicle ahead."""
+        return self.gap is not None
+
+    @property
+    def has_deadline(self) -> bool:
+        """Whether the deadline fields are given."""
+        return self.deadline is not None
+
+    @property
+    def p_hat(self) -> float:
+        """Paper's relative position ``p_hat = -gap`` [m] (eq. phat)."""
+        if self.gap is None:
+            raise StateError("gap", None, "p_hat needs a vehicle ahead")
+        return -self.gap
+
+    @property
+    def v_hat(self) -> float:
+        """Paper's relative speed ``v - v_ahead`` [m/s] (eq. vhat); > 0 means closing in."""
+        if self.v_ahead is None:
+            raise StateError("v_ahead", None, "v_hat needs a vehicle ahead")
+        return self.v - self.v_ahead
+
+    def check(self, params: Params) -> None:
+        """Check the state against ``params`` (speed bounds, communicated action).
+
+        Raises
+        ------
+        StateError
+            If ``v`` or ``v_ahead`` is outside ``[v_min, v_max]``, or ``a_ahead`` is
+            outside ``[a_min, a_max]`` or would take the vehicle ahead out of its speed
+            bounds within one period.
+        """
+        lo, hi = params.v_min - SPEED_TOL, params.v_max + SPEED_TOL
+        if not lo <= self.v <= hi:
+            raise StateError("v", self.v,
+                             f"must be within [v_min, v_max] = [{params.v_min}, "
+                             f"{params.v_max}] m/s (eq. vConst)")
+        if self.v_ahead is not None and not lo <= self.v_ahead <= hi:
+            raise StateError("v_ahead", self.v_ahead,
+                             f"must be within [v_min, v_max] = [{params.v_min}, "
+                             f"{params.v_max}] m/s: the safe set of eq. rearSafety assumes "
+                             "the vehicle ahead obeys eq. vConst")
+        if self.a_ahead is not None and self.v_ahead is not None:
+            tol = 1e-9
+            if not params.a_min - tol <= self.a_ahead <= params.a_max + tol:
+                raise StateError("a_ahead", self.a_ahead,
+                                 f"must be within [a_min, a_max] = [{params.a_min}, "
+                                 f"{params.a_max}] m/s^2 (eq. aConst)")
+            v_next = self.v_ahead + self.a_ahead * params.dt
+            if not lo - tol <= v_next <= hi + tol:
+                raise StateError("a_ahead", self.a_ahead,
+                                 f"would take the vehicle ahead to {v_next:.9g} m/s within "
+                                 f"dt={params.dt} s, outside [v_min, v_max]")
+
+
+_FIELD_NAMES = frozenset(f.name for f in fields(VehicleState))
+
+
+def as_state(state: VehicleState | Mapping[str, Any]) -> VehicleState:
+    """Accept a :class:`VehicleState` or a plain mapping with the same keys.
+
+    Raises
+    ------
+    StateError
+        On an unknown or missing key, or any value the state rejects.
+    """
+    if isinstance(state, VehicleState):
+        return state
+    if isinstance(state, Mapping):
+        unknown = sorted(set(state) - _FIELD_NAMES)
+        if unknown:
+            raise StateError(unknown[0], state[unknown[0]],
+                             f"unknown state key; known: {sorted(_FIELD_NAMES)}")
+        if "v" not in state:
+            raise StateError("v", None, "is required")
+        return VehicleState(**state)
+    raise StateError("state", type(state).__name__, "must be a VehicleState or a mapping")
+
