@@ -1,0 +1,70 @@
+"""The ``cdqp`` command line: one sub-command per job.
+
+Each sub-command lives in its own module, which provides ``add_arguments(parser)`` and
+``run(args) -> int`` (the exit status); this file only dispatches, importing a
+sub-command's module when it is used (so ``cdqp --help`` stays fast and an optional
+dependency is only needed by the command that uses it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from .errors import CdqpError
+
+__all__ = ["main"]
+
+#: sub-command -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "simulate": ("cdqp.sim.cli", "run a scenario (the paper's open highway: 'paper')"),
+    "verify": ("cdqp.verify.cli", "check the paper's theorems numerically"),
+    "bench": ("cdqp.bench.cli", "benchmarks: solvers, controller, simulator, sumo"),
+    "sumo": ("cdqp.integrations.sumo_cli", "co-simulate a scenario in Eclipse SUMO"),
+    "sweep": ("cdqp.sweep.cli", "parameter/seed sweeps on Dask"),
+    "solve": ("cdqp.solve_cli", "solve Problem 1 for one state given on the command line"),
+}
+
+
+def _build_parser() -> tuple[argparse.ArgumentParser, dict]:
+    parser = argparse.ArgumentParser(
+        prog="cdqp", description="Constraint-driven QP control of automated vehicles.")
+    parser.add_argument("--version", action="store_true", help="print the version")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    modules = {}
+    for name, (module_name, help_text) in COMMANDS.items():
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            if exc.name and exc.name.startswith("cdqp"):
+                continue  # sub-command not part of this build
+            raise
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        module.add_arguments(p)
+        modules[name] = module
+    return parser, modules
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``cdqp`` console script; returns the exit status."""
+    parser, modules = _build_parser()
+    args = parser.parse_args(argv)
+    if args.version:
+        from . import __version__
+
+        print(__version__)
+        return 0
+    if not args.command:
+        parser.print_help()
+        return 2
+    try:
+        return int(modules[args.command].run(args) or 0)
+    except CdqpError as exc:
+        print(f"cdqp {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
