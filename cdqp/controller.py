@@ -100,9 +100,9 @@ class BatchResult:
     accel : ndarray of float, shape (N,)
     status, role : ndarray of int8, shape (N,)
         Codes into ``STATUS_NAMES`` / ``ROLE_NAMES``.
-    active, dropped, violated : ndarray of int32, shape (N,)
+    active, dropped, violated : ndarray of int16, shape (N,)
         Bit masks over ``ROW_NAMES``.
-    conditions : ndarray of int32, shape (N,)
+    conditions : ndarray of int16, shape (N,)
         Bit mask over ``COND_NAMES``.
     lo, hi, safety_value : ndarray of float, shape (N,)
     deadline_relaxed : ndarray of bool, shape (N,)
@@ -129,6 +129,12 @@ class BatchResult:
 
     def __len__(self) -> int:
         return int(self.accel.shape[0])
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        """The eleven result arrays, in field order (for buffer reuse)."""
+        return (self.accel, self.status, self.role, self.active, self.dropped,
+                self.conditions, self.violated, self.lo, self.hi, self.deadline_relaxed,
+                self.safety_value)
 
     def __getitem__(self, i: int) -> Result:
         """Vehicle ``i``'s answer as a :class:`Result`."""
@@ -349,8 +355,11 @@ class Controller:
     # ---- vectorised path -----------------------------------------------------------
     def solve_batch(self, v, gap=None, v_ahead=None, a_ahead=None, *, position=None,
                     exit_position=None, deadline=None, t=None,
-                    deadline_relaxed=None) -> BatchResult:
+                    deadline_relaxed=None, out: BatchResult | None = None) -> BatchResult:
         """Decide N vehicles' accelerations at once (compiled; both cores).
+
+        The rows are built from the raw states inside the compiled kernel; nothing is
+        done per vehicle in Python.
 
         Parameters
         ----------
@@ -361,10 +370,12 @@ class Controller:
             (in both) marks a vehicle with nobody ahead. Omitted: nobody ahead of anyone.
         a_ahead : array_like, shape (N,), optional
             Communicated accelerations of the vehicles ahead [m/s^2]; ``NaN`` = not
-            communicated (worst case).
+            communicated (worst case ``a_min``).
         position, exit_position, deadline, t : array_like, shape (N,), optional
             Deadline data [m, m, s, s]; ``NaN`` in ``deadline`` = no deadline.
         deadline_relaxed : array_like of bool, shape (N,), optional
+        out : BatchResult, optional
+            A previous result of the same N whose arrays are reused (no allocation).
 
         Returns
         -------
@@ -377,78 +388,76 @@ class Controller:
         """
         v = _as_1d("v", v)
         n = v.shape[0]
-        nan = np.full(n, np.nan)
-        gap = nan if gap is None else _as_1d("gap", gap, n)
-        v_ahead = nan if v_ahead is None else _as_1d("v_ahead", v_ahead, n)
-        a_ahead = nan if a_ahead is None else _as_1d("a_ahead", a_ahead, n)
-        deadline = nan if deadline is None else _as_1d("deadline", deadline, n)
-        has_dl = ~np.isnan(deadline)
-        zeros = np.zeros(n)
-        position = zeros if position is None else _as_1d("position", position, n)
-        exit_position = zeros if exit_position is None else _as_1d(
-            "exit_position", exit_position, n)
-        t = zeros if t is None else _as_1d("t", t, n)
-        relaxed = (np.zeros(n, dtype=np.bool_) if deadline_relaxed is None
-                   else np.ascontiguousarray(deadline_relaxed, dtype=np.bool_))
-        has_ahead = ~np.isnan(gap)
-        self._check_batch(v, gap, v_ahead, a_ahead, has_ahead, has_dl, position,
-                          exit_position, deadline, t)
-        ratio = nan
-        code = self.drag.kernel_code
-        if code == 0:
+        dummy = np.zeros(1)
+        use_gap = gap is not None or v_ahead is not None
+        gap = _as_1d("gap", gap, n) if gap is not None else (
+            np.full(n, np.nan) if use_gap else dummy)
+        v_ahead = _as_1d("v_ahead", v_ahead, n) if v_ahead is not None else (
+            np.full(n, np.nan) if use_gap else dummy)
+        use_a = a_ahead is not None
+        a_ahead = _as_1d("a_ahead", a_ahead, n) if use_a else dummy
+        use_dl = deadline is not None
+        if use_dl:
+            deadline = _as_1d("deadline", deadline, n)
+            missing = [k for k, x in (("position", position), ("exit_position", exit_position),
+                                      ("t", t)) if x is None]
+            if missing:
+                raise StateError(missing[0], None, "is required with deadline")
+            position = _as_1d("position", position, n)
+            exit_position = _as_1d("exit_position", exit_position, n)
+            t = _as_1d("t", t, n)
+        else:
+            position = exit_position = deadline = t = dummy
+        use_rel = deadline_relaxed is not None
+        relaxed = (np.ascontiguousarray(deadline_relaxed, dtype=np.bool_) if use_rel
+                   else np.zeros(1, np.bool_))
+        if use_rel and relaxed.shape != (n,):
+            raise StateError("deadline_relaxed", relaxed.shape, f"must have shape ({n},)")
+        p = self.params
+        code, i = K.validate_batch(p.v_min - SPEED_TOL, p.v_max + SPEED_TOL, p.a_min,
+                                   p.a_max, p.dt, v, use_gap, gap, v_ahead, use_a, a_ahead,
+                                   use_dl, position, exit_position, deadline, t)
+        if code:
+            field_name, rule = K.BATCH_ERRORS[code]
+            value = {"v": v, "gap": gap, "v_ahead": v_ahead, "a_ahead": a_ahead,
+                     "position": position, "exit_position": exit_position,
+                     "t": t, "deadline": deadline}[field_name][i]
+            raise StateError(f"{field_name}[{i}]", float(value),
+                             f"{rule}; v in [{p.v_min}, {p.v_max}] m/s, a in "
+                             f"[{p.a_min}, {p.a_max}] m/s^2")
+        ratio = dummy
+        kcode = self.drag.kernel_code
+        if kcode == 0 and use_gap:
+            ahead = ~np.isnan(gap)
             with np.errstate(invalid="ignore"):
-                ratio = np.where(has_ahead, self.drag.flow_ratio(v, np.where(has_ahead, gap,
-                                                                             1.0)), 0.0)
+                ratio = np.where(ahead, self.drag.flow_ratio(v, np.where(ahead, gap, 1.0)), 0.0)
             bad = ~np.isfinite(ratio) | (ratio < 0)
             if bad.any():
-                i = int(np.argmax(bad))
-                raise StateError(f"gap[{i}]", gap[i], f"drag model gives ratio {ratio[i]}")
-        out = _alloc(n)
+                j = int(np.argmax(bad))
+                raise StateError(f"gap[{j}]", float(gap[j]),
+                                 f"drag model gives flow ratio {ratio[j]}")
+            ratio = np.ascontiguousarray(ratio, dtype=float)
+        if out is not None and len(out) == n and out.backend == self.backend_name:
+            arrays = out.arrays()
+        else:
+            arrays = _alloc(n)
         K.solve_batch_kernel(
-            self._form, self._pred, self._leader, *self._pargs, code, *self._kparams,
-            v, has_ahead, np.where(has_ahead, gap, 0.0), np.where(has_ahead, v_ahead, 0.0),
-            a_ahead, np.ascontiguousarray(ratio, dtype=float), has_dl, position,
-            exit_position, np.where(has_dl, deadline, 0.0), t, relaxed, *out)
-        res = BatchResult(*out, backend=self.backend_name)
+            self._form, self._pred, self._leader, *self._pargs, kcode, *self._kparams,
+            v, use_gap, gap, v_ahead, use_a, a_ahead, ratio, use_dl, position,
+            exit_position, deadline, t, use_rel, relaxed, *arrays)
+        res = BatchResult(*arrays, backend=self.backend_name)
         if not self.backend.is_closed_form:
-            res = self.backend.solve_batch_problems(self, res, v, has_ahead, gap, v_ahead,
-                                                    a_ahead, has_dl, position,
-                                                    exit_position, deadline, t, relaxed)
+            nan = np.full(n, np.nan)
+            has_ahead = ~np.isnan(gap) if use_gap else np.zeros(n, np.bool_)
+            has_dl = ~np.isnan(deadline) if use_dl else np.zeros(n, np.bool_)
+            full = (lambda x, used: x if used else nan)  # noqa: E731
+            res = self.backend.solve_batch_problems(
+                self, res, v, has_ahead, np.where(has_ahead, full(gap, use_gap), 0.0),
+                np.where(has_ahead, full(v_ahead, use_gap), 0.0), full(a_ahead, use_a),
+                has_dl, full(position, use_dl), full(exit_position, use_dl),
+                np.where(has_dl, full(deadline, use_dl), 0.0), full(t, use_dl),
+                relaxed if use_rel else np.zeros(n, np.bool_))
         return res
-
-    def _check_batch(self, v, gap, v_ahead, a_ahead, has_ahead, has_dl, position,
-                     exit_position, deadline, t) -> None:
-        p = self.params
-        lo, hi = p.v_min - SPEED_TOL, p.v_max + SPEED_TOL
-
-        def first(mask: np.ndarray, name: str, arr: np.ndarray, rule: str) -> None:
-            if mask.any():
-                i = int(np.argmax(mask))
-                raise StateError(f"{name}[{i}]", float(arr[i]), rule)
-
-        first(~np.isfinite(v), "v", v, "must be finite")
-        first((v < lo) | (v > hi), "v", v, f"must be within [v_min, v_max] = [{p.v_min}, "
-              f"{p.v_max}] m/s (eq. vConst)")
-        first(np.isnan(v_ahead) != ~has_ahead, "v_ahead", v_ahead,
-              "must be NaN exactly where gap is NaN (nobody ahead)")
-        first(has_ahead & ~np.isfinite(gap), "gap", gap, "must be finite (NaN = nobody ahead)")
-        first(has_ahead & (gap < 0), "gap", gap, "must be >= 0 [m]")
-        first(has_ahead & ~np.isfinite(v_ahead), "v_ahead", v_ahead, "must be finite")
-        first(has_ahead & ((v_ahead < lo) | (v_ahead > hi)), "v_ahead", v_ahead,
-              f"must be within [v_min, v_max] = [{p.v_min}, {p.v_max}] m/s")
-        comm = ~np.isnan(a_ahead)
-        first(comm & ~has_ahead, "a_ahead", a_ahead, "given but there is no vehicle ahead")
-        first(comm & ~np.isfinite(a_ahead), "a_ahead", a_ahead, "must be finite")
-        first(comm & ((a_ahead < p.a_min - 1e-9) | (a_ahead > p.a_max + 1e-9)), "a_ahead",
-              a_ahead, f"must be within [a_min, a_max] = [{p.a_min}, {p.a_max}] m/s^2")
-        with np.errstate(invalid="ignore"):
-            vn = v_ahead + a_ahead * p.dt
-        first(comm & ((vn < lo - 1e-9) | (vn > hi + 1e-9)), "a_ahead", a_ahead,
-              f"would take the vehicle ahead outside [v_min, v_max] within dt={p.dt} s")
-        for name, arr in (("position", position), ("exit_position", exit_position),
-                          ("t", t), ("deadline", deadline)):
-            first(has_dl & ~np.isfinite(arr), name, arr, "must be finite where a deadline "
-                  "is given")
 
 
 def _as_1d(name: str, value: Any, n: int | None = None) -> np.ndarray:
@@ -464,6 +473,6 @@ def _as_1d(name: str, value: Any, n: int | None = None) -> np.ndarray:
 
 
 def _alloc(n: int) -> tuple[np.ndarray, ...]:
-    return (np.empty(n), np.empty(n, np.int8), np.empty(n, np.int8), np.empty(n, np.int32),
-            np.empty(n, np.int32), np.empty(n, np.int32), np.empty(n, np.int32),
+    return (np.empty(n), np.empty(n, np.int8), np.empty(n, np.int8), np.empty(n, np.int16),
+            np.empty(n, np.int16), np.empty(n, np.int16), np.empty(n, np.int16),
             np.empty(n), np.empty(n), np.empty(n, np.bool_), np.empty(n))

@@ -316,19 +316,57 @@ def build_bounds(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety
 
 
 @register_jitable
+def _lo(b, mask, k, lo):
+    if (mask >> k) & 1 and b > lo:
+        return b
+    return lo
+
+
+@register_jitable
+def _hi(b, mask, k, hi):
+    if (mask >> k) & 1 and b < hi:
+        return b
+    return hi
+
+
+@register_jitable
 def interval(bounds, mask):
     """``[lo, hi]`` of the rows selected by bit ``mask`` (absent rows are ``+-inf``)."""
-    lo = -INF
-    hi = INF
-    for k in range(N_ROWS):
-        if (mask >> k) & 1:
-            b = bounds[k]
-            if (LOWER_MASK >> k) & 1:
-                if b > lo:
-                    lo = b
-            elif b < hi:
-                hi = b
+    lo = _lo(bounds[0], mask, 0, -INF)
+    lo = _lo(bounds[1], mask, 1, lo)
+    lo = _lo(bounds[2], mask, 2, lo)
+    hi = _hi(bounds[3], mask, 3, INF)
+    hi = _hi(bounds[4], mask, 4, hi)
+    hi = _hi(bounds[5], mask, 5, hi)
+    hi = _hi(bounds[6], mask, 6, hi)
+    hi = _hi(bounds[7], mask, 7, hi)
+    hi = _hi(bounds[8], mask, 8, hi)
     return lo, hi
+
+
+@register_jitable
+def present_rows(bounds):
+    """Bit mask of the rows that apply (finite bound)."""
+    m = 0
+    if bounds[0] > -INF:
+        m |= 1
+    if bounds[1] > -INF:
+        m |= 2
+    if bounds[2] > -INF:
+        m |= 4
+    if bounds[3] < INF:
+        m |= 8
+    if bounds[4] < INF:
+        m |= 16
+    if bounds[5] < INF:
+        m |= 32
+    if bounds[6] < INF:
+        m |= 64
+    if bounds[7] < INF:
+        m |= 128
+    if bounds[8] < INF:
+        m |= 256
+    return m
 
 
 @register_jitable
@@ -378,14 +416,21 @@ def conflicts(bounds, mask):
 
 
 @register_jitable
+def _act(b, mask, k, a, tol):
+    if (mask >> k) & 1 and abs(b - a) <= tol:
+        return 1 << k
+    return 0
+
+
+@register_jitable
 def active_rows(bounds, mask, a):
     """Bit mask of the rows of ``mask`` whose bound equals ``a`` (to rounding)."""
-    act = 0
     tol = FEAS_TOL * (1.0 + abs(a))
-    for k in range(N_ROWS):
-        if (mask >> k) & 1 and abs(bounds[k] - a) <= tol:
-            act |= 1 << k
-    return act
+    return (_act(bounds[0], mask, 0, a, tol) | _act(bounds[1], mask, 1, a, tol)
+            | _act(bounds[2], mask, 2, a, tol) | _act(bounds[3], mask, 3, a, tol)
+            | _act(bounds[4], mask, 4, a, tol) | _act(bounds[5], mask, 5, a, tol)
+            | _act(bounds[6], mask, 6, a, tol) | _act(bounds[7], mask, 7, a, tol)
+            | _act(bounds[8], mask, 8, a, tol))
 
 
 @register_jitable
@@ -417,14 +462,7 @@ def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_poli
     dropped = 0
     if passed:
         cond |= 1 << DEADLINE_PASSED
-    present = 0
-    for k in range(N_ROWS):
-        b = bounds[k]
-        if (LOWER_MASK >> k) & 1:
-            if b > -INF:
-                present |= 1 << k
-        elif b < INF:
-            present |= 1 << k
+    present = present_rows(bounds)
     if not has_ahead:
         present &= ~((1 << FLOW) | (1 << SAFETY) | (1 << SAFETY_IN_STEP))
     hard = present & HARD_MASK
@@ -534,30 +572,139 @@ build_bounds_nb = numba.njit(cache=True)(build_bounds)
 decide_nb = numba.njit(cache=True)(decide)
 
 
+#: codes of :func:`validate_batch` -> (field, rule)
+BATCH_ERRORS = (
+    ("", ""),
+    ("v", "must be finite"),
+    ("v", "must be within [v_min, v_max] (eq. vConst)"),
+    ("v_ahead", "must be NaN exactly where gap is NaN (nobody ahead)"),
+    ("gap", "must be finite (NaN = nobody ahead)"),
+    ("gap", "must be >= 0 [m]"),
+    ("v_ahead", "must be finite"),
+    ("v_ahead", "must be within [v_min, v_max]: the safe set assumes the vehicle ahead "
+                "obeys eq. vConst"),
+    ("a_ahead", "given but there is no vehicle ahead"),
+    ("a_ahead", "must be finite (NaN = not communicated)"),
+    ("a_ahead", "must be within [a_min, a_max] (eq. aConst)"),
+    ("a_ahead", "would take the vehicle ahead outside [v_min, v_max] within dt"),
+    ("position", "must be finite where a deadline is given"),
+    ("exit_position", "must be finite where a deadline is given"),
+    ("t", "must be finite where a deadline is given"),
+    ("deadline", "must be finite or NaN (no deadline)"),
+)
+
+
+@numba.njit(cache=True)
+def validate_batch(v_lo, v_hi, a_lo, a_hi, dt, v, use_gap, gap, v_ahead, use_a, a_ahead,
+                   use_dl, position, exit_position, deadline, t):
+    """First malformed entry of a batch: ``(code, index)`` (``(0, -1)`` if none).
+
+    ``code`` indexes :data:`BATCH_ERRORS`. One pass over the arrays.
+    """
+    n = v.shape[0]
+    for i in range(n):
+        vi = v[i]
+        if not math.isfinite(vi):
+            return 1, i
+        if vi < v_lo or vi > v_hi:
+            return 2, i
+        ahead = False
+        if use_gap:
+            g = gap[i]
+            va = v_ahead[i]
+            ahead = not math.isnan(g)
+            if ahead == math.isnan(va):
+                return 3, i
+            if ahead:
+                if not math.isfinite(g):
+                    return 4, i
+                if g < 0.0:
+                    return 5, i
+                if not math.isfinite(va):
+                    return 6, i
+                if va < v_lo or va > v_hi:
+                    return 7, i
+        if use_a:
+            aa = a_ahead[i]
+            if not math.isnan(aa):
+                if not ahead:
+                    return 8, i
+                if not math.isfinite(aa):
+                    return 9, i
+                if aa < a_lo - 1e-9 or aa > a_hi + 1e-9:
+                    return 10, i
+                vn = v_ahead[i] + aa * dt
+                if vn < v_lo - 1e-9 or vn > v_hi + 1e-9:
+                    return 11, i
+        if use_dl:
+            d = deadline[i]
+            if not math.isnan(d):
+                if not math.isfinite(position[i]):
+                    return 12, i
+                if not math.isfinite(exit_position[i]):
+                    return 13, i
+                if not math.isfinite(t[i]):
+                    return 14, i
+                if not math.isfinite(d):
+                    return 15, i
+    return 0, -1
+
+
 @numba.njit(cache=True, parallel=True)
 def solve_batch_kernel(form, pred_model, leader_policy, v_min, v_max, a_min, a_max, delta,
                        dt, safety_eps, model_code, mp0, mp1, mp2, mp3,
-                       v, has_ahead, gap, v_ahead, a_ahead, ratio_in,
-                       has_deadline, position, exit_position, deadline, t, relaxed_in,
+                       v, use_gap, gap, v_ahead, use_a, a_ahead, ratio_in,
+                       use_dl, position, exit_position, deadline, t, use_relaxed,
+                       relaxed_in,
                        out_a, out_status, out_role, out_active, out_dropped, out_cond,
                        out_violated, out_lo, out_hi, out_relaxed, out_g):
-    """Vectorised Problem 1 + policy over N vehicles (all arrays length N)."""
+    """Vectorised Problem 1 + policy over N vehicles, from raw (validated) arrays.
+
+    NaN in ``gap`` marks a vehicle with nobody ahead, NaN in ``a_ahead`` an action not
+    communicated, NaN in ``deadline`` no deadline; ``use_*`` flags say whether the
+    optional arrays are given at all (unused ones may have length 1).
+    """
     n = v.shape[0]
     for i in numba.prange(n):
-        if has_ahead[i]:
+        has_ahead = False
+        g_i = 0.0
+        va_i = 0.0
+        if use_gap:
+            g_i = gap[i]
+            if not math.isnan(g_i):
+                has_ahead = True
+                va_i = v_ahead[i]
+            else:
+                g_i = 0.0
+        aa_i = math.nan
+        if use_a:
+            aa_i = a_ahead[i]
+        r = 0.0
+        if has_ahead:
             if model_code == 0:
                 r = ratio_in[i]
             else:
-                r = flow_ratio_builtin(model_code, mp0, mp1, mp2, mp3, v[i], gap[i])
-        else:
-            r = 0.0
+                r = flow_ratio_builtin(model_code, mp0, mp1, mp2, mp3, v[i], g_i)
+        has_dl = False
+        p_i = 0.0
+        s_i = 0.0
+        d_i = 0.0
+        t_i = 0.0
+        if use_dl:
+            d_i = deadline[i]
+            if not math.isnan(d_i):
+                has_dl = True
+                p_i = position[i]
+                s_i = exit_position[i]
+                t_i = t[i]
+        rel = False
+        if use_relaxed:
+            rel = relaxed_in[i]
         bounds, g, h_d, passed = build_bounds(
             form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps,
-            v[i], has_ahead[i], gap[i], v_ahead[i], a_ahead[i], r,
-            has_deadline[i], position[i], exit_position[i], deadline[i], t[i])
-        a, status, role, act, dropped, cond, violated, lo, hi, rel = decide(
-            bounds, g, h_d, passed, has_ahead[i], has_deadline[i], relaxed_in[i],
-            leader_policy)
+            v[i], has_ahead, g_i, va_i, aa_i, r, has_dl, p_i, s_i, d_i, t_i)
+        a, status, role, act, dropped, cond, violated, lo, hi, rel_out = decide(
+            bounds, g, h_d, passed, has_ahead, has_dl, rel, leader_policy)
         out_a[i] = a
         out_status[i] = status
         out_role[i] = role
@@ -567,13 +714,24 @@ def solve_batch_kernel(form, pred_model, leader_policy, v_min, v_max, a_min, a_m
         out_violated[i] = violated
         out_lo[i] = lo
         out_hi[i] = hi
-        out_relaxed[i] = rel
+        out_relaxed[i] = rel_out
         out_g[i] = g
 
 
+_ROW_NAME_TABLE: dict[int, tuple[str, ...]] = {}
+_COND_NAME_TABLE: dict[int, tuple[str, ...]] = {}
+
+
 def bits_to_names(bits: int, names: tuple[str, ...]) -> tuple[str, ...]:
-    """The names of the set bits of ``bits``, in table order."""
-    return tuple(name for k, name in enumerate(names) if (bits >> k) & 1)
+    """The names of the set bits of ``bits``, in table order (cached per mask)."""
+    table = _ROW_NAME_TABLE if names is ROW_NAMES else _COND_NAME_TABLE
+    try:
+        return table[bits]
+    except KeyError:
+        out = tuple(name for k, name in enumerate(names) if (bits >> k) & 1)
+        if names is ROW_NAMES or names is COND_NAMES:
+            table[bits] = out
+        return out
 
 
 def names_array(bits: np.ndarray, names: tuple[str, ...]) -> list[tuple[str, ...]]:
