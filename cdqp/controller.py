@@ -339,11 +339,16 @@ class Controller:
         t0 = time.perf_counter()
         sol = self.backend.solve(qp)
         elapsed = time.perf_counter() - t0
-        tol = self.backend.tolerance
+        tol = self.backend.check_tolerance
         if sol.found and sol.x is not None:
             x = float(sol.x[0])
             if math.isfinite(x) and lo - tol * (1 + abs(lo)) <= x <= hi + tol * (1 + abs(hi)):
                 x = min(max(x, lo), hi)  # within the solver's tolerance of the interval
+                # ... and of a bound: put it on the bound, so ``active`` names that row
+                if abs(x - lo) <= tol * (1 + abs(lo)):
+                    x = lo
+                elif abs(x - hi) <= tol * (1 + abs(hi)):
+                    x = hi
                 return x, K.active_rows(bounds, problem.mask, x), status, "", elapsed
             msg = (f"{self.backend_name} returned a={x!r} outside the feasible interval "
                    f"[{lo:.9g}, {hi:.9g}]")

@@ -5,8 +5,11 @@ For a one-variable QP ``min 1/2 p a^2 + q a`` with rows ``g_k a <= h_k`` and bou
 with ``g_k < 0`` a lower bound, and a row with ``g_k = 0`` is satisfied or not whatever
 ``a``. The minimiser is the projection of the unconstrained minimiser ``-q/p`` onto
 ``[lo, hi]``; the problem is infeasible when ``lo > hi``. No iterations, no tolerance
-beyond rounding. Problems with more than one variable are refused
+beyond rounding. Problems with more than one variable, and variants of Problem 1 marked
+in ``QP.meta["variant"]`` (:mod:`cdqp.variants`), are refused
 (:class:`~cdqp.errors.VariantNotSupportedError`), never answered wrongly.
+
+**Warm start:** not applicable (no iterations).
 """
 
 from __future__ import annotations
@@ -21,7 +24,10 @@ from ..kernel import FEAS_TOL
 from ..problem import QP
 from .base import Backend, Solution
 
-__all__ = ["ClosedFormBackend", "interval_of"]
+__all__ = ["KNOWN_VARIANTS", "ClosedFormBackend", "interval_of"]
+
+#: ``QP.meta["variant"]`` values the closed form serves: only Problem 1 itself
+KNOWN_VARIANTS = frozenset({"problem1"})
 
 
 def interval_of(qp: QP) -> tuple[float, float]:
@@ -48,7 +54,21 @@ class ClosedFormBackend(Backend):
     is_closed_form = True
 
     def solve(self, qp: QP) -> Solution:
+        """Project ``-q/p`` onto the interval of ``qp``.
+
+        Raises
+        ------
+        VariantNotSupportedError
+            For a QP with more than one variable, ``P <= 0``, or a variant
+            (``qp.meta["variant"]``) other than Problem 1.
+        """
         t0 = time.perf_counter()
+        variant = qp.meta.get("variant", "problem1")
+        if variant not in KNOWN_VARIANTS:
+            raise VariantNotSupportedError(
+                f"variant={variant!r}: the closed form is the oracle of the paper's "
+                f"Problem 1 only; solve this variant with a QP backend "
+                f"(see cdqp.solvers.available_backends())")
         lo, hi = interval_of(qp)
         p = float(qp.P[0, 0])
         if p <= 0:

@@ -1,0 +1,120 @@
+r"""Clarabel backend: primal-dual interior-point conic solver, native API.
+
+Algorithm: a homogeneous-embedding interior-point method with a quadratic objective
+(Goulart & Chen, "Clarabel: an interior-point solver for conic programs with quadratic
+objectives", arXiv:2405.12762, 2024), on
+``min 1/2 x'Px + q'x  s.t.  A x + s = b,  s >= 0`` with ``A = [G; I; -I]`` and
+``b = [h; ub; -lb]`` (bound rows whose value is a ``1e20`` placeholder are left out).
+
+**Warm start: not supported** (interior-point methods restart from a central point).
+**Data updates: supported** (clarabel >= 0.10, checked at run time with
+``is_data_update_allowed``): one ``DefaultSolver`` is built per sparsity pattern and
+later problems with the same pattern are passed by ``update(q=, b=)`` (and ``P=``/``A=``
+when those values change), which skips the symbolic factorisation.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import clarabel
+import numpy as np
+import scipy.sparse as sp
+
+from .base import BIG, Backend, RawResult, solver_options
+
+__all__ = ["ClarabelBackend"]
+
+
+def _conic(P, q, G, h, lb, ub):
+    """``(P_triu, A, b, ub_idx, lb_idx)`` for Clarabel; sparse or dense input."""
+    n = q.shape[0]
+    iu = np.flatnonzero(np.abs(ub) < BIG)
+    il = np.flatnonzero(np.abs(lb) < BIG)
+    eye = sp.identity(n, format="csr")
+    Gs = G if sp.issparse(G) else sp.csr_matrix(G)
+    A = sp.vstack([Gs, eye[iu], -eye[il]], format="csc")
+    Ps = P if sp.issparse(P) else sp.csc_matrix(P)
+    b = np.concatenate([h, ub[iu], -lb[il]])
+    return sp.triu(Ps, format="csc"), A, b, iu, il
+
+
+class ClarabelBackend(Backend):
+    """Clarabel's ``DefaultSolver``, kept per pattern and updated (see module docstring).
+
+    Parameters
+    ----------
+    tolerance : float
+        Mapped to ``tol_gap_abs``/``tol_gap_rel`` (``tolerance**2``) and ``tol_feas``.
+    **options
+        Further ``DefaultSettings`` attributes (override the tolerance's).
+    """
+
+    name = "clarabel"
+    sparse = True
+
+    def __init__(self, tolerance: float = 1e-8, warm_start: bool = True,
+                 **options: Any) -> None:
+        super().__init__(tolerance, warm_start, **options)
+        self.settings = clarabel.DefaultSettings()
+        self.settings.verbose = False
+        for k, v in {**solver_options("clarabel", self.tolerance), **options}.items():
+            setattr(self.settings, k, v)
+        self._cache: dict[Any, Any] = {}
+
+    def _prepare(self, P, q, G, h, lb, ub, key):
+        t0 = time.perf_counter()
+        Pt, A, b, iu, il = _conic(P, q, G, h, lb, ub)
+        dense = not sp.issparse(G)
+        k = (key, iu.tobytes(), il.tobytes(),
+             (G != 0).tobytes() if dense else None, (P != 0).tobytes() if dense else None)
+        c = self._cache.get(k)
+        if c is not None and c[0].is_data_update_allowed():
+            s, Px, Ax = c
+            upd: dict[str, Any] = {"q": q.copy(), "b": b}
+            if not np.array_equal(Px, Pt.data):
+                upd["P"] = Pt.data.copy()
+            if not np.array_equal(Ax, A.data):
+                upd["A"] = A.data.copy()
+            s.update(**upd)
+            self._cache[k] = (s, Pt.data.copy(), A.data.copy())
+        else:
+            cones = [clarabel.NonnegativeConeT(A.shape[0])] if A.shape[0] else []
+            s = clarabel.DefaultSolver(Pt, q.copy(), A, b, cones, self.settings)
+            if len(self._cache) >= 16:
+                self._cache.pop(next(iter(self._cache)))
+            self._cache[k] = (s, Pt.data.copy(), A.data.copy())
+        return s, iu, il, time.perf_counter() - t0
+
+    def _solve_data(self, P, q, G, h, lb, ub, x0, key) -> RawResult:
+        s, iu, il, build = self._prepare(P, q, G, h, lb, ub, key)
+        t0 = time.perf_counter()
+        r = s.solve()
+        elapsed = time.perf_counter() - t0
+        status = str(r.status)
+        if r.status != clarabel.SolverStatus.Solved:
+            word = "infeasible" if "PrimalInfeasible" in status else status
+            return RawResult(None, False, word, f"Clarabel status: {status}",
+                             iterations=int(r.iterations), build_time=build,
+                             solve_time=elapsed, raw=r)
+        z = np.asarray(r.z, dtype=float)
+        m = G.shape[0]
+        z_box = np.zeros(q.shape[0])
+        z_box[iu] += z[m:m + iu.size]
+        z_box[il] -= z[m + iu.size:]
+        return RawResult(np.asarray(r.x, dtype=float), True, "solved", z=z[:m].copy(),
+                         z_box=z_box, iterations=int(r.iterations), build_time=build,
+                         solve_time=elapsed, raw=r)
+
+    def raw_call(self, qp):
+        """``update(q, b)`` + ``solve()`` on a solver already built for ``qp``."""
+        s, _, _, _ = self._prepare(qp.P, qp.q, qp.G, qp.h, qp.lb, qp.ub, (qp.n, qp.m))
+        _, _, b, _, _ = _conic(qp.P, qp.q, qp.G, qp.h, qp.lb, qp.ub)
+        q = qp.q.copy()
+
+        def call():
+            s.update(q=q, b=b)
+            return s.solve()
+
+        return call
