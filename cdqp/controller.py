@@ -19,9 +19,12 @@ True
 
 from __future__ import annotations
 
+import itertools
 import math
+import os
 import time
 from collections.abc import Mapping
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -446,10 +449,10 @@ class Controller:
             arrays = out.arrays()
         else:
             arrays = _alloc(n)
-        K.solve_batch_kernel(
-            self._form, self._pred, self._leader, *self._pargs, kcode, *self._kparams,
-            v, use_gap, gap, v_ahead, use_a, a_ahead, ratio, use_dl, position,
-            exit_position, deadline, t, use_rel, relaxed, *arrays)
+        args = (self._form, self._pred, self._leader, *self._pargs, kcode, *self._kparams,
+                v, use_gap, gap, v_ahead, use_a, a_ahead, ratio, use_dl, position,
+                exit_position, deadline, t, use_rel, relaxed, *arrays)
+        _run_chunked(K.solve_batch_kernel, n, args)
         res = BatchResult(*arrays, backend=self.backend_name)
         if not self.backend.is_closed_form:
             nan = np.full(n, np.nan)
@@ -463,6 +466,27 @@ class Controller:
                 np.where(has_dl, full(deadline, use_dl), 0.0), full(t, use_dl),
                 relaxed if use_rel else np.zeros(n, np.bool_))
         return res
+
+
+#: below this many vehicles one thread is faster than two
+PARALLEL_MIN = 20_000
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _run_chunked(kernel, n: int, args: tuple) -> None:
+    """Run a GIL-free ``kernel(start, stop, *args)`` over ``[0, n)`` on all cores."""
+    global _POOL
+    workers = os.cpu_count() or 1
+    if n < PARALLEL_MIN or workers == 1:
+        kernel(0, n, *args)
+        return
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="cdqp")
+    edges = np.linspace(0, n, workers + 1).astype(np.int64)
+    futures = [_POOL.submit(kernel, int(a), int(b), *args)
+               for a, b in itertools.pairwise(edges)]
+    for f in futures:
+        f.result()
 
 
 def _as_1d(name: str, value: Any, n: int | None = None) -> np.ndarray:

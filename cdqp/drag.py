@@ -334,7 +334,8 @@ def get_drag_model(name: str, **kwargs: Any) -> DragModel:
     try:
         cls = _MODELS[name]
     except KeyError:
-        raise DragModelError("drag", name, f"unknown drag model; known: {sorted(_MODELS)}")
+        raise DragModelError(
+            "drag", name, f"unknown drag model; known: {sorted(_MODELS)}") from None
     return cls(**kwargs)
 
 

@@ -95,7 +95,7 @@ BOUNDARY_TOL = 1e-9
 # ---- the safety functions ------------------------------------------------------------
 
 
-@register_jitable
+@register_jitable(inline="always")
 def rear_safety_paper(v, gap, v_ahead, v_min, a_min, delta):
     r"""The paper's rear-end safety function ``g_s`` [m] (eq. rearSafety), safe iff ``<= 0``.
 
@@ -110,7 +110,7 @@ def rear_safety_paper(v, gap, v_ahead, v_min, a_min, delta):
     return g
 
 
-@register_jitable
+@register_jitable(inline="always")
 def sampled_margin(x, brake, dt):
     r"""Margin ``m(x)`` [m] of the sampled safe set, ``x = v - v_min >= 0``.
 
@@ -127,14 +127,14 @@ def sampled_margin(x, brake, dt):
     return brake * dt * dt * 0.125
 
 
-@register_jitable
+@register_jitable(inline="always")
 def rear_safety_sampled(v, gap, v_ahead, v_min, a_min, delta, dt):
     """Sampled-data safety function ``g_s + m(v - v_min)`` [m]; safe iff ``<= 0``."""
     return rear_safety_paper(v, gap, v_ahead, v_min, a_min, delta) + sampled_margin(
         v - v_min, -a_min, dt)
 
 
-@register_jitable
+@register_jitable(inline="always")
 def predecessor_step(v_p, a_p, dt, v_min, brake, worst):
     """Displacement [m] and end speed [m/s] of the vehicle ahead over one period.
 
@@ -151,7 +151,7 @@ def predecessor_step(v_p, a_p, dt, v_min, brake, worst):
     return v_p * dt + 0.5 * a_p * dt * dt, v_p + a_p * dt
 
 
-@register_jitable
+@register_jitable(inline="always")
 def sampled_safety_bound(v, gap, disp_p, v_p_end, v_min, brake, dt, delta):
     r"""Largest ``a`` [m/s^2] whose end-of-period state is in the sampled safe set.
 
@@ -195,7 +195,7 @@ def sampled_safety_bound(v, gap, disp_p, v_p_end, v_min, brake, dt, delta):
     return (w - x) / dt
 
 
-@register_jitable
+@register_jitable(inline="always")
 def in_step_bound(v_hat, gap, a_p, dt, delta):
     r"""Bound keeping ``gap >= delta`` *inside* the period when the vehicle ahead holds ``a_p``.
 
@@ -212,7 +212,7 @@ def in_step_bound(v_hat, gap, a_p, dt, delta):
     return a_p - v_hat * v_hat / (2.0 * G)
 
 
-@register_jitable
+@register_jitable(inline="always")
 def continuous_safety_bound(v, gap, v_p, a_p, v_min, a_min, delta, tol):
     r"""The paper's ``g_s = 0 => dg_s/dt <= 0`` as a row (Definition 1, eq. safetyDerivative).
 
@@ -235,7 +235,7 @@ def continuous_safety_bound(v, gap, v_p, a_p, v_min, a_min, delta, tol):
 # ---- building the rows -------------------------------------------------------------
 
 
-@register_jitable
+@register_jitable(inline="always")
 def build_bounds(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps,
                  v, has_ahead, gap, v_ahead, a_ahead, ratio,
                  has_deadline, position, exit_position, deadline, t):
@@ -315,21 +315,21 @@ def build_bounds(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety
 # ---- the closed form and the policy ------------------------------------------------------
 
 
-@register_jitable
+@register_jitable(inline="always")
 def _lo(b, mask, k, lo):
     if (mask >> k) & 1 and b > lo:
         return b
     return lo
 
 
-@register_jitable
+@register_jitable(inline="always")
 def _hi(b, mask, k, hi):
     if (mask >> k) & 1 and b < hi:
         return b
     return hi
 
 
-@register_jitable
+@register_jitable(inline="always")
 def interval(bounds, mask):
     """``[lo, hi]`` of the rows selected by bit ``mask`` (absent rows are ``+-inf``)."""
     lo = _lo(bounds[0], mask, 0, -INF)
@@ -344,7 +344,7 @@ def interval(bounds, mask):
     return lo, hi
 
 
-@register_jitable
+@register_jitable(inline="always")
 def present_rows(bounds):
     """Bit mask of the rows that apply (finite bound)."""
     m = 0
@@ -369,18 +369,13 @@ def present_rows(bounds):
     return m
 
 
-@register_jitable
+@register_jitable(inline="always")
 def closest_to_zero(lo, hi):
     """The point of ``[lo, hi]`` closest to 0 (Problem 1's minimiser of ``a^2/2``)."""
-    a = 0.0
-    if a < lo:
-        a = lo
-    if a > hi:
-        a = hi
-    return a
+    return min(max(0.0, lo), hi)
 
 
-@register_jitable
+@register_jitable  # not inlined: numba's inliner mis-scopes its loop variables
 def conflicts(bounds, mask):
     """Bit mask of the named conditions behind an empty interval of rows ``mask``.
 
@@ -415,14 +410,14 @@ def conflicts(bounds, mask):
     return cond
 
 
-@register_jitable
+@register_jitable(inline="always")
 def _act(b, mask, k, a, tol):
     if (mask >> k) & 1 and abs(b - a) <= tol:
         return 1 << k
     return 0
 
 
-@register_jitable
+@register_jitable(inline="always")
 def active_rows(bounds, mask, a):
     """Bit mask of the rows of ``mask`` whose bound equals ``a`` (to rounding)."""
     tol = FEAS_TOL * (1.0 + abs(a))
@@ -433,7 +428,7 @@ def active_rows(bounds, mask, a):
             | _act(bounds[8], mask, 8, a, tol))
 
 
-@register_jitable
+@register_jitable(inline="always")
 def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_policy):
     """The paper's policy on top of Problem 1 (paper §III and §IV; DESIGN.md §3).
 
@@ -472,8 +467,7 @@ def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_poli
             cond |= 1 << UNSAFE_STATE
         if lo_h > hi_h + FEAS_TOL:
             cond |= conflicts(bounds, hard) | (1 << HARD_INFEASIBLE)
-        lo_b, hi_b = interval(bounds, present & ((1 << ACCEL_MIN) | (1 << SPEED_MIN)))
-        a = lo_b
+        a, _ = interval(bounds, present & ((1 << ACCEL_MIN) | (1 << SPEED_MIN)))
         violated = 0
         for k in range(N_ROWS):
             if (present >> k) & 1:
@@ -494,7 +488,9 @@ def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_poli
     role = LEADER
     if has_ahead:
         mask = present & ~(1 << FLOW_LEADER) & ~dropped
-        lo, hi = interval(bounds, mask)
+        # the follower interval is the hard one narrowed by the two task rows
+        lo = _lo(bounds[DEADLINE], mask, DEADLINE, lo_h)
+        hi = _hi(bounds[FLOW], mask, FLOW, hi_h)
         if lo > hi + FEAS_TOL:
             c = conflicts(bounds, mask)
             cond |= c
@@ -516,7 +512,6 @@ def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_poli
     base = present & ~(1 << FLOW)
     if relaxed and has_deadline and h_d <= 0.0:
         # back on time: try to restore the deadline
-        lo_t, hi_t = interval(bounds, base & ~(1 << DEADLINE))
         lo_d, hi_d = interval(bounds, base)
         if lo_d <= hi_d + FEAS_TOL:
             relaxed = False
@@ -552,7 +547,7 @@ def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_poli
     return (a, status, LEADER, act, dropped & present, cond, 0, lo, hi, relaxed)
 
 
-@register_jitable
+@register_jitable(inline="always")
 def flow_ratio_builtin(code, p0, p1, p2, p3, v, gap):
     """Compiled flow ratio ``|F_phat|/F_v`` [1/s] of the shipped drag models (by code)."""
     if code == 1:  # Zabat: v |eta'| / (2 (1 - eta))
@@ -650,9 +645,9 @@ def validate_batch(v_lo, v_hi, a_lo, a_hi, dt, v, use_gap, gap, v_ahead, use_a, 
     return 0, -1
 
 
-@numba.njit(cache=True, parallel=True)
-def solve_batch_kernel(form, pred_model, leader_policy, v_min, v_max, a_min, a_max, delta,
-                       dt, safety_eps, model_code, mp0, mp1, mp2, mp3,
+@numba.njit(cache=True, nogil=True)
+def solve_batch_kernel(start, stop, form, pred_model, leader_policy, v_min, v_max, a_min,
+                       a_max, delta, dt, safety_eps, model_code, mp0, mp1, mp2, mp3,
                        v, use_gap, gap, v_ahead, use_a, a_ahead, ratio_in,
                        use_dl, position, exit_position, deadline, t, use_relaxed,
                        relaxed_in,
@@ -662,10 +657,10 @@ def solve_batch_kernel(form, pred_model, leader_policy, v_min, v_max, a_min, a_m
 
     NaN in ``gap`` marks a vehicle with nobody ahead, NaN in ``a_ahead`` an action not
     communicated, NaN in ``deadline`` no deadline; ``use_*`` flags say whether the
-    optional arrays are given at all (unused ones may have length 1).
+    optional arrays are given at all (unused ones may have length 1). Works on the index
+    range ``[start, stop)`` without the GIL, so callers split N over threads.
     """
-    n = v.shape[0]
-    for i in numba.prange(n):
+    for i in range(start, stop):
         has_ahead = False
         g_i = 0.0
         va_i = 0.0
