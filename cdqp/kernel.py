@@ -279,11 +279,18 @@ def build_bounds(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety
         flow = ratio * (v - v_ahead)
         if sampled:
             g = rear_safety_sampled(v, gap, v_ahead, v_min, a_min, delta, dt)
+            # rounding margin, never more than the state's own slack (so the backup
+            # action stays feasible: docs/derivation.md, Theorem S)
+            eps = -g
+            if eps > safety_eps:
+                eps = safety_eps
+            if eps < 0.0:
+                eps = 0.0
             disp, v_end = predecessor_step(v_ahead, a_p, dt, v_min, brake, not communicated)
             safety = sampled_safety_bound(v, gap, disp, v_end, v_min, brake, dt,
-                                          delta + safety_eps)
+                                          delta + eps)
             if communicated:
-                in_step = in_step_bound(v - v_ahead, gap, a_p, dt, delta + safety_eps)
+                in_step = in_step_bound(v - v_ahead, gap, a_p, dt, delta + eps)
         else:
             g = rear_safety_paper(v, gap, v_ahead, v_min, a_min, delta)
             safety = continuous_safety_bound(v, gap, v_ahead, a_p, v_min, a_min, delta,
