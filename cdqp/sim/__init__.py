@@ -1,0 +1,43 @@
+"""Fleet simulation of the paper's open-highway experiment (paper §IV).
+
+* :class:`Scenario`, :func:`draw_candidates`, :func:`entry_feasible` — configuration,
+  traffic and the discard rule, shared with other engines (``docs/simulator.md``);
+* :func:`load_scenario` — built-ins (``"paper"``), TOML files, ``key=value`` overrides;
+* :func:`simulate` — the compiled fleet step; :func:`summarize` and :func:`write_run`
+  turn a :class:`SimResult` into ``summary.json``, Parquet files and figures.
+
+Heavy optional parts (plots, Parquet) are imported only when used.
+"""
+
+from __future__ import annotations
+
+from .config import load_scenario
+from .engine import SimResult, simulate
+from .scenario import Candidates, EntryDecision, Scenario, draw_candidates, entry_feasible
+
+__all__ = [
+    "Candidates",
+    "EntryDecision",
+    "Scenario",
+    "SimResult",
+    "draw_candidates",
+    "entry_feasible",
+    "load_scenario",
+    "simulate",
+    "summarize",
+    "write_run",
+]
+
+
+def summarize(result: SimResult) -> dict:
+    """The run's summary (``summary.json``); see :func:`cdqp.sim.metrics.summarize`."""
+    from .metrics import summarize as _summarize
+
+    return _summarize(result)
+
+
+def write_run(result: SimResult, out_dir, **kwargs):
+    """Write a run's outputs atomically; see :func:`cdqp.sim.output.write_run`."""
+    from .output import write_run as _write_run
+
+    return _write_run(result, out_dir, **kwargs)

@@ -1,0 +1,491 @@
+r"""The compiled fleet step (numba): exits, admissions, decisions, bookkeeping, motion.
+
+Layout. Vehicles on the road live in fixed-capacity arrays ordered front to back
+(index 0 = the vehicle nearest the road end): ``vf[field, i]`` floats, ``vi[field, i]``
+ints. Per-candidate statistics live in ``sf[field, id]`` / ``si[field, id]`` (``id`` =
+index in :class:`~cdqp.sim.scenario.Candidates`). Counters are one int64 array ``cnt``
+with fixed offsets; run-wide float accumulators are ``gl``. Events and trajectory rows
+go into preallocated buffers that the Python driver flushes when full.
+
+One control period ``[t_k, t_k + dt)`` with ``t_k = k dt``:
+
+1. **exits** — vehicles that reached their exit during the previous period are removed
+   (their exit instant was found analytically under the zero-order hold);
+2. **admissions** — candidates with ``arrival_time <= t_k`` enter in arrival order if
+   :func:`~cdqp.sim.scenario.entry_code` admits them, else they are discarded; the
+   vehicle arrays are re-sequenced (binary search + shift);
+3. **one pass, front to back** — vehicle ``i`` decides from the snapshot at ``t_k`` and,
+   with the communicated predecessor model, the action ``a_{i-1}`` just decided
+   (Assumption 3): Problem 1 + the paper's policy (:func:`cdqp.kernel.decide`). Then the
+   bookkeeping (roles, platoon ids, events, counters, energy, between-sample gap
+   minimum) and the exact ZOH update ``p += v dt + a dt^2/2``, ``v += a dt``. The
+   snapshot values of vehicle ``i`` are kept in scalars, so vehicle ``i + 1`` still sees
+   the state at ``t_k``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from .. import kernel as K
+from ._decide import decide_vehicle, entry_code
+
+# ---- layouts ---------------------------------------------------------------------------
+# vehicle floats
+P, V, A, S, TF = range(5)
+NVF = 5
+# vehicle ints
+ID, ROLE, PID, RELAXED, LATE, EMERG, EXITING = range(7)
+NVI = 7
+# candidate stats, floats
+ENTRY_T, EXIT_T, DEADLINE_T, ENERGY, ENERGY_BASE, PLATOON_T, MIN_GAP, TIME_ON, DIST = \
+    range(9)
+NSF = 9
+SF_NAMES = ("entry_time", "exit_time", "deadline", "energy", "energy_baseline",
+            "platoon_time", "min_gap", "time_on_road", "distance")
+# candidate stats, ints
+STATE, MISSED, REASON = range(3)
+NSI = 3
+PENDING, ON_ROAD, EXITED, DISCARDED = range(4)
+STATE_NAMES = ("pending", "on_road", "exited", "discarded")
+# counters
+(C_N, C_STEPS, C_VSTEPS, C_ENTERED, C_DISCARDED, C_EXITED, C_SPLITS, C_MERGES, C_RELAX,
+ C_RESTORE, C_LATE, C_EMERG_EP, C_EMERG_STEPS, C_COLL_SAMPLE, C_COLL_BETWEEN, C_INPL_STEPS,
+ C_LEADER_STEPS, C_NEXT_PID, C_NEXT_CAND, C_MISSED) = range(20)
+COUNTER_NAMES = ("n_on_road", "steps", "vehicle_steps", "entered", "discarded", "exited",
+                 "splits", "merges", "deadline_relaxations", "deadline_restorations",
+                 "late_leader_episodes", "emergency_episodes", "emergency_steps",
+                 "collisions_at_samples", "collisions_between_samples",
+                 "platoon_vehicle_steps", "leader_vehicle_steps", "platoons_started",
+                 "candidates_processed", "deadline_misses")
+O_ACT = 20
+O_DROP = O_ACT + K.N_ROWS
+O_COND = O_DROP + K.N_ROWS
+O_STATUS = O_COND + len(K.COND_NAMES)
+O_PHIST = O_STATUS + len(K.STATUS_NAMES)
+MAX_PLATOON = 64
+N_CNT = O_PHIST + MAX_PLATOON + 1
+# run-wide float accumulators
+G_MIN_GAP, G_MIN_GAP_BETWEEN, G_V_OVER, G_V_UNDER, G_A_OVER, G_A_UNDER, G_ENERGY, \
+    G_ENERGY_BASE, G_VTIME, G_PTIME = range(10)
+NG = 10
+# config floats / ints
+(F_VMIN, F_VMAX, F_AMIN, F_AMAX, F_DELTA, F_DT, F_EPS, F_LEN, F_MP0, F_MP1, F_MP2, F_MP3,
+ F_KDRAG, F_PGAP, F_PVTOL) = range(15)
+NCF = 15
+I_FORM, I_PRED, I_LEADER, I_CODE, I_REC_EVERY, I_NSTEPS = range(6)
+NCI = 6
+# events
+EV_ENTRY, EV_EXIT, EV_DISCARD, EV_SPLIT, EV_MERGE, EV_RELAX, EV_RESTORE, EV_LATE_START, \
+    EV_LATE_END, EV_EMERGENCY, EV_COLLISION, EV_DEADLINE_MISS = range(12)
+EVENT_NAMES = ("entry", "exit", "discard", "split", "merge", "deadline_relaxed",
+               "deadline_restored", "late_leader_start", "late_leader_end", "emergency",
+               "collision", "deadline_miss")
+EVENTS_PER_VEHICLE_STEP = 7
+# records
+R_T, R_P, R_V, R_A, R_AAPP, R_GAP, R_G = range(7)
+NRF = 7
+RI_VID, RI_ROLE, RI_PID, RI_STATUS, RI_ACT, RI_DROP, RI_COND, RI_INPL = range(8)
+NRI = 8
+# external decisions (Python backends)
+X_A, X_G = 0, 1
+NXF = 2
+XI_STATUS, XI_ROLE, XI_ACT, XI_DROP, XI_COND, XI_REL = range(6)
+NXI = 6
+# reasons run_chunk returns early
+OK, NEED_VEHICLES, NEED_RECORDS, NEED_EVENTS = range(4)
+
+#: gaps below delta by more than this [m] count as collisions (float rounding allowance)
+COLLISION_TOL = 1e-9
+
+
+@numba.njit(cache=True)
+def drag_coefficient(code, mp0, mp1, mp2, mp3, gap):
+    """``C_D(gap)/C_D0`` of the shipped models (codes of :mod:`cdqp.drag`); inf = free."""
+    if not gap < math.inf:
+        return 1.0
+    if code == 1:
+        return 1.0 - mp1 * math.exp(-mp2 * gap / mp0)
+    if code == 2:
+        d = gap if gap > mp3 else mp3
+        c = mp0 * d ** mp1 + mp2
+        return c if c < 1.0 else 1.0
+    return 1.0
+
+
+@numba.njit(cache=True)
+def min_gap_in_step(gap, v, v_a, a, a_a, dt):
+    """Minimum over ``tau in [0, dt]`` of ``gap + (v_a - v) tau + (a_a - a) tau^2 / 2``."""
+    rel_v = v_a - v
+    rel_a = a_a - a
+    end = gap + rel_v * dt + 0.5 * rel_a * dt * dt
+    m = gap if gap < end else end
+    if rel_a > 0.0 and rel_v < 0.0:
+        tau = -rel_v / rel_a
+        if tau < dt:
+            mid = gap + rel_v * tau + 0.5 * rel_a * tau * tau
+            if mid < m:
+                m = mid
+    return m
+
+
+@numba.njit(cache=True)
+def crossing_time(dist, v, a):
+    """Time [s] to cover ``dist >= 0`` from speed ``v > 0`` at constant ``a``."""
+    disc = v * v + 2.0 * a * dist
+    if disc < 0.0:
+        disc = 0.0
+    return 2.0 * dist / (v + math.sqrt(disc))
+
+
+@numba.njit(cache=True)
+def push_event(ev_f, ev_i, bufn, t, x, vid, kind, detail):
+    j = bufn[1]
+    ev_f[0, j] = t
+    ev_f[1, j] = x
+    ev_i[0, j] = vid
+    ev_i[1, j] = kind
+    ev_i[2, j] = detail
+    bufn[1] = j + 1
+
+
+@numba.njit(cache=True)
+def arrivals_due(cand, cnt, t):
+    """Number of candidates whose arrival time is ``<= t`` and not yet processed."""
+    j = cnt[C_NEXT_CAND]
+    m = cand.shape[1]
+    c = 0
+    while j + c < m and cand[0, j + c] <= t + 1e-9:
+        c += 1
+    return c
+
+
+@numba.njit(cache=True)
+def capacity_check(k, vf, cnt, cf, ci, cand, ev_f, rec_f, bufn):
+    """``OK`` or the buffer that must grow before step ``k`` can run."""
+    t = k * cf[F_DT]
+    n = cnt[C_N]
+    n_arr = arrivals_due(cand, cnt, t)
+    if n + n_arr > vf.shape[1]:
+        return NEED_VEHICLES
+    every = ci[I_REC_EVERY]
+    if every > 0 and k % every == 0 and bufn[0] + n + n_arr > rec_f.shape[1]:
+        return NEED_RECORDS
+    if bufn[1] + EVENTS_PER_VEHICLE_STEP * (n + n_arr) + 2 * n_arr + 2 > ev_f.shape[1]:
+        return NEED_EVENTS
+    return OK
+
+
+@numba.njit(cache=True)
+def remove_exited(t_now, vf, vi, sf, si, cnt, ev_f, ev_i, bufn):
+    """Remove the vehicles flagged ``EXITING``; record exits and deadline misses."""
+    n = cnt[C_N]
+    j = 0
+    for i in range(n):
+        vid = vi[ID, i]
+        if vi[EXITING, i]:
+            si[STATE, vid] = EXITED
+            cnt[C_EXITED] += 1
+            t_exit = sf[EXIT_T, vid]
+            push_event(ev_f, ev_i, bufn, t_exit, vf[S, i], vid, EV_EXIT, 0)
+            if t_exit > sf[DEADLINE_T, vid] + 1e-9:
+                si[MISSED, vid] = 1
+                cnt[C_MISSED] += 1
+                push_event(ev_f, ev_i, bufn, t_exit, t_exit - sf[DEADLINE_T, vid], vid,
+                           EV_DEADLINE_MISS, 0)
+            continue
+        if j != i:
+            for f in range(NVF):
+                vf[f, j] = vf[f, i]
+            for f in range(NVI):
+                vi[f, j] = vi[f, i]
+        j += 1
+    cnt[C_N] = j
+
+
+@numba.njit(cache=True)
+def admit(k, vf, vi, sf, si, cnt, cf, ci, cand, ev_f, ev_i, bufn):
+    """Exits of the last period, then admissions/discards of the candidates due at ``t_k``."""
+    t = k * cf[F_DT]
+    remove_exited(t, vf, vi, sf, si, cnt, ev_f, ev_i, bufn)
+    m = cand.shape[1]
+    L = cf[F_LEN]
+    v_min = cf[F_VMIN]
+    while cnt[C_NEXT_CAND] < m and cand[0, cnt[C_NEXT_CAND]] <= t + 1e-9:
+        vid = cnt[C_NEXT_CAND]
+        cnt[C_NEXT_CAND] = vid + 1
+        p0 = cand[1, vid]
+        s_exit = cand[2, vid]
+        v0 = cand[3, vid]
+        n = cnt[C_N]
+        # first index whose position is < p0 (positions are descending)
+        lo = 0
+        hi = n
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if vf[P, mid] >= p0:
+                lo = mid + 1
+            else:
+                hi = mid
+        j = lo
+        has_a = j > 0
+        has_b = j < n
+        pa = vf[P, j - 1] if has_a else 0.0
+        va = vf[V, j - 1] if has_a else 0.0
+        pb = vf[P, j] if has_b else 0.0
+        vb = vf[V, j] if has_b else 0.0
+        code = entry_code(ci[I_FORM], v_min, cf[F_VMAX], cf[F_AMIN], cf[F_AMAX],
+                          cf[F_DELTA], cf[F_DT], cf[F_EPS], L, p0, v0, has_a, pa, va,
+                          has_b, pb, vb)
+        if code != 0:
+            si[STATE, vid] = DISCARDED
+            si[REASON, vid] = code
+            cnt[C_DISCARDED] += 1
+            push_event(ev_f, ev_i, bufn, t, p0, vid, EV_DISCARD, code)
+            continue
+        for q in range(n, j, -1):
+            for f in range(NVF):
+                vf[f, q] = vf[f, q - 1]
+            for f in range(NVI):
+                vi[f, q] = vi[f, q - 1]
+        dist = s_exit - p0
+        fast = dist / v0
+        tf = t + fast + cand[4, vid] * (dist / v_min - fast)
+        vf[P, j] = p0
+        vf[V, j] = v0
+        vf[A, j] = 0.0
+        vf[S, j] = s_exit
+        vf[TF, j] = tf
+        vi[ID, j] = vid
+        vi[ROLE, j] = -1
+        vi[PID, j] = -1
+        vi[RELAXED, j] = 0
+        vi[LATE, j] = 0
+        vi[EMERG, j] = 0
+        vi[EXITING, j] = 0
+        cnt[C_N] = n + 1
+        si[STATE, vid] = ON_ROAD
+        sf[ENTRY_T, vid] = t
+        sf[DEADLINE_T, vid] = tf
+        sf[MIN_GAP, vid] = math.inf
+        cnt[C_ENTERED] += 1
+        push_event(ev_f, ev_i, bufn, t, p0, vid, EV_ENTRY, vi[ID, j - 1] if has_a else -1)
+
+
+@numba.njit(cache=True)
+def _flush_platoon(cnt, size):
+    if size >= 2:
+        if size > MAX_PLATOON:
+            size = MAX_PLATOON
+        cnt[O_PHIST + size] += 1
+
+
+@numba.njit(cache=True)
+def step_pass(k, vf, vi, sf, si, cnt, gl, cf, ci, ev_f, ev_i, rec_f, rec_i, bufn,
+              xf, xi, use_external):
+    """Decide (or take ``xf``/``xi`` decisions), book-keep and move every vehicle."""
+    dt = cf[F_DT]
+    t = k * dt
+    v_min = cf[F_VMIN]
+    v_max = cf[F_VMAX]
+    a_min = cf[F_AMIN]
+    a_max = cf[F_AMAX]
+    delta = cf[F_DELTA]
+    eps = cf[F_EPS]
+    L = cf[F_LEN]
+    mp0 = cf[F_MP0]
+    mp1 = cf[F_MP1]
+    mp2 = cf[F_MP2]
+    mp3 = cf[F_MP3]
+    kdrag = cf[F_KDRAG]
+    pgap = delta + cf[F_PGAP]
+    pvtol = cf[F_PVTOL]
+    form = ci[I_FORM]
+    pred = ci[I_PRED]
+    lpol = ci[I_LEADER]
+    code = ci[I_CODE]
+    every = ci[I_REC_EVERY]
+    record = every > 0 and k % every == 0
+    communicated = pred == K.PRED_COMMUNICATED
+    n = cnt[C_N]
+    prev_p = 0.0
+    prev_v = 0.0
+    prev_id = -1
+    chain = 0
+    for i in range(n):
+        p = vf[P, i]
+        v = vf[V, i]
+        vid = vi[ID, i]
+        has_ahead = i > 0
+        gap = math.inf
+        v_a = 0.0
+        a_a = 0.0
+        if has_ahead:
+            gap = prev_p - L - p
+            v_a = prev_v
+            a_a = vf[A, i - 1]  # decided earlier in this pass
+        if use_external:
+            a = xf[X_A, i]
+            gval = xf[X_G, i]
+            status = xi[XI_STATUS, i]
+            role = xi[XI_ROLE, i]
+            act = xi[XI_ACT, i]
+            dropped = xi[XI_DROP, i]
+            cond = xi[XI_COND, i]
+            rel = xi[XI_REL, i] != 0
+        else:
+            a_comm = a_a if communicated else math.nan
+            a, status, role, act, dropped, cond, rel, gval = decide_vehicle(
+                form, pred, lpol, v_min, v_max, a_min, a_max, delta, dt, eps, code, mp0,
+                mp1, mp2, mp3, v, has_ahead, gap, v_a, a_comm, p, vf[S, i], vf[TF, i], t,
+                vi[RELAXED, i] != 0)
+        vf[A, i] = a
+        # ---- roles, platoons, events --------------------------------------------------
+        prev_role = vi[ROLE, i]
+        if role == K.LEADER:
+            cnt[C_LEADER_STEPS] += 1
+            if prev_role != K.LEADER:
+                vi[PID, i] = cnt[C_NEXT_PID]
+                cnt[C_NEXT_PID] += 1
+                if prev_role == K.FOLLOWER and has_ahead:
+                    cnt[C_SPLITS] += 1
+                    push_event(ev_f, ev_i, bufn, t, p, vid, EV_SPLIT, cond)
+        else:
+            vi[PID, i] = vi[PID, i - 1] if has_ahead else -1
+            if prev_role == K.LEADER and has_ahead:
+                cnt[C_MERGES] += 1
+                push_event(ev_f, ev_i, bufn, t, p, vid, EV_MERGE, prev_id)
+        vi[ROLE, i] = role
+        was_relaxed = vi[RELAXED, i] != 0
+        if rel and not was_relaxed:
+            cnt[C_RELAX] += 1
+            push_event(ev_f, ev_i, bufn, t, p, vid, EV_RELAX, cond)
+        elif was_relaxed and not rel:
+            cnt[C_RESTORE] += 1
+            push_event(ev_f, ev_i, bufn, t, p, vid, EV_RESTORE, 0)
+        vi[RELAXED, i] = 1 if rel else 0
+        late = (cond >> K.LATE_LEADER) & 1
+        if late and not vi[LATE, i]:
+            cnt[C_LATE] += 1
+            push_event(ev_f, ev_i, bufn, t, p, vid, EV_LATE_START, 0)
+        elif vi[LATE, i] and not late:
+            push_event(ev_f, ev_i, bufn, t, p, vid, EV_LATE_END, 0)
+        vi[LATE, i] = late
+        if status == K.EMERGENCY:
+            cnt[C_EMERG_STEPS] += 1
+            if not vi[EMERG, i]:
+                cnt[C_EMERG_EP] += 1
+                push_event(ev_f, ev_i, bufn, t, p, vid, EV_EMERGENCY, cond)
+            vi[EMERG, i] = 1
+        else:
+            vi[EMERG, i] = 0
+        # ---- counters -------------------------------------------------------------------
+        cnt[C_VSTEPS] += 1
+        cnt[O_STATUS + status] += 1
+        for r in range(K.N_ROWS):
+            if (act >> r) & 1:
+                cnt[O_ACT + r] += 1
+            if (dropped >> r) & 1:
+                cnt[O_DROP + r] += 1
+        for c in range(len(K.COND_NAMES)):
+            if (cond >> c) & 1:
+                cnt[O_COND + c] += 1
+        in_pl = False
+        if has_ahead:
+            dv = v - v_a
+            in_pl = role == K.FOLLOWER and gap <= pgap and abs(dv) <= pvtol
+            if gap < gl[G_MIN_GAP]:
+                gl[G_MIN_GAP] = gap
+            if gap < sf[MIN_GAP, vid]:
+                sf[MIN_GAP, vid] = gap
+            mg = min_gap_in_step(gap, v, v_a, a, a_a, dt)
+            if mg < gl[G_MIN_GAP_BETWEEN]:
+                gl[G_MIN_GAP_BETWEEN] = mg
+            if gap < delta - COLLISION_TOL:
+                cnt[C_COLL_SAMPLE] += 1
+            if mg < delta - COLLISION_TOL:
+                cnt[C_COLL_BETWEEN] += 1
+                push_event(ev_f, ev_i, bufn, t, mg, vid, EV_COLLISION, prev_id)
+        if in_pl:
+            chain += 1
+            cnt[C_INPL_STEPS] += 1
+            sf[PLATOON_T, vid] += dt
+            gl[G_PTIME] += dt
+        else:
+            _flush_platoon(cnt, chain)
+            chain = 1
+        if a - a_max > gl[G_A_OVER]:
+            gl[G_A_OVER] = a - a_max
+        if a_min - a > gl[G_A_UNDER]:
+            gl[G_A_UNDER] = a_min - a
+        # ---- record -------------------------------------------------------------------
+        if record:
+            j = bufn[0]
+            rec_f[R_T, j] = t
+            rec_f[R_P, j] = p
+            rec_f[R_V, j] = v
+            rec_f[R_A, j] = a
+            rec_f[R_AAPP, j] = a  # applied = commanded (no actuator model, no clipping)
+            rec_f[R_GAP, j] = gap if has_ahead else math.nan
+            rec_f[R_G, j] = gval
+            rec_i[RI_VID, j] = vid
+            rec_i[RI_ROLE, j] = role
+            rec_i[RI_PID, j] = vi[PID, i]
+            rec_i[RI_STATUS, j] = status
+            rec_i[RI_ACT, j] = act
+            rec_i[RI_DROP, j] = dropped
+            rec_i[RI_COND, j] = cond
+            rec_i[RI_INPL, j] = 1 if in_pl else 0
+            bufn[0] = j + 1
+        # ---- energy and motion (exact zero-order hold) ---------------------------------
+        ds = v * dt + 0.5 * a * dt * dt
+        f_free = kdrag * v * v
+        e_base = f_free * ds
+        e = e_base * drag_coefficient(code, mp0, mp1, mp2, mp3, gap) if has_ahead else e_base
+        sf[ENERGY, vid] += e
+        sf[ENERGY_BASE, vid] += e_base
+        sf[TIME_ON, vid] += dt
+        sf[DIST, vid] += ds
+        gl[G_ENERGY] += e
+        gl[G_ENERGY_BASE] += e_base
+        gl[G_VTIME] += dt
+        p_new = p + ds
+        v_new = v + a * dt
+        vf[P, i] = p_new
+        vf[V, i] = v_new
+        if v_new - v_max > gl[G_V_OVER]:
+            gl[G_V_OVER] = v_new - v_max
+        if v_min - v_new > gl[G_V_UNDER]:
+            gl[G_V_UNDER] = v_min - v_new
+        if p_new >= vf[S, i]:
+            vi[EXITING, i] = 1
+            sf[EXIT_T, vid] = t + crossing_time(vf[S, i] - p, v, a)
+        prev_p = p
+        prev_v = v
+        prev_id = vid
+    _flush_platoon(cnt, chain)
+    cnt[C_STEPS] += 1
+
+
+@numba.njit(cache=True)
+def run_chunk(k0, k1, vf, vi, sf, si, cnt, gl, cf, ci, cand, ev_f, ev_i, rec_f, rec_i,
+              bufn, xf, xi):
+    """Run steps ``k0 .. k1 - 1``; return ``(next k, reason)`` (reason ``OK`` if done)."""
+    k = k0
+    while k < k1:
+        reason = capacity_check(k, vf, cnt, cf, ci, cand, ev_f, rec_f, bufn)
+        if reason != OK:
+            return k, reason
+        admit(k, vf, vi, sf, si, cnt, cf, ci, cand, ev_f, ev_i, bufn)
+        step_pass(k, vf, vi, sf, si, cnt, gl, cf, ci, ev_f, ev_i, rec_f, rec_i, bufn,
+                  xf, xi, False)
+        k += 1
+    return k, OK
+
+
+def empty_external() -> tuple[np.ndarray, np.ndarray]:
+    """Placeholder decision arrays for the compiled path."""
+    return np.zeros((NXF, 1)), np.zeros((NXI, 1), np.int64)

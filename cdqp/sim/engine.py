@@ -1,0 +1,342 @@
+"""Run a scenario: the Python driver around the compiled fleet step.
+
+:func:`simulate` draws the candidates (:func:`~cdqp.sim.scenario.draw_candidates`),
+allocates the kernel's arrays and runs :func:`cdqp.sim._kernel.run_chunk` chunk by
+chunk (a progress bar can follow), flushing the event and trajectory buffers when they
+fill and growing the vehicle arrays if the road holds more vehicles than foreseen. With
+``backend="closed_form"`` no Python runs per vehicle or per step inside a chunk. Any
+other backend routes each decision through :meth:`cdqp.Controller.solve` (Python, front
+to back so the communicated predecessor model holds) — slow but correct; the
+bookkeeping and motion stay compiled and identical.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .. import kernel as K
+from ..params import FORMS, LEADER_POLICIES, PREDECESSOR_MODELS
+from . import _kernel as SK
+from .scenario import Candidates, Scenario, draw_candidates
+
+__all__ = ["SimResult", "simulate"]
+
+
+@dataclass(frozen=True)
+class SimResult:
+    """Everything a run produced, as arrays (see :mod:`cdqp.sim.output` for the files).
+
+    Attributes
+    ----------
+    scenario : Scenario
+    seed : int or None
+    candidates : Candidates
+    records : dict of str -> ndarray, or None
+        Trajectory rows (``t, vehicle_id, position, speed, accel, accel_applied, gap,
+        safety_value, role, platoon_id, status, active, dropped, conditions,
+        in_platoon``) when recording was on.
+    events : dict of str -> ndarray
+        ``time, vehicle_id, kind, value, detail`` (codes; names in
+        :data:`cdqp.sim._kernel.EVENT_NAMES`).
+    vehicles : dict of str -> ndarray
+        Per-candidate statistics (``state``, ``entry_time``, ``exit_time``,
+        ``deadline``, ``energy``, ``energy_baseline``, ``platoon_time``, ``min_gap``,
+        ``time_on_road``, ``distance``, ``deadline_missed``, ``discard_reason``).
+    counters : dict of str -> int
+    activity : dict of str -> dict
+        Counts of vehicle-steps per active row, dropped row, condition and status.
+    platoon_size_hist : ndarray of int64
+        ``hist[s]``: platoon-steps with a platoon of ``s`` vehicles (last bin: ``>=``).
+    totals : dict of str -> float
+        Run-wide minimum gaps, bound excesses, energies, vehicle-time, platoon time.
+    final_t : float
+        Time at the end of the run [s].
+    wall_time, sim_time : float
+        Total wall time of :func:`simulate` and the part spent stepping [s]
+        (excludes compilation/cache loading, drawing and result assembly).
+    """
+
+    scenario: Scenario
+    seed: int | None
+    candidates: Candidates
+    records: dict[str, np.ndarray] | None
+    events: dict[str, np.ndarray]
+    vehicles: dict[str, np.ndarray]
+    counters: dict[str, int]
+    activity: dict[str, dict[str, int]]
+    platoon_size_hist: np.ndarray
+    totals: dict[str, float]
+    final_t: float
+    wall_time: float
+    sim_time: float
+    vehicle_steps: int = 0
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def _config_arrays(sc: Scenario, record_every: int) -> tuple[np.ndarray, np.ndarray]:
+    p = sc.params
+    cf = np.zeros(SK.NCF)
+    cf[SK.F_VMIN], cf[SK.F_VMAX], cf[SK.F_AMIN], cf[SK.F_AMAX] = (p.v_min, p.v_max,
+                                                                  p.a_min, p.a_max)
+    cf[SK.F_DELTA], cf[SK.F_DT], cf[SK.F_EPS], cf[SK.F_LEN] = (p.delta, p.dt, p.safety_eps,
+                                                               p.vehicle_length)
+    cf[SK.F_MP0:SK.F_MP3 + 1] = sc.drag.kernel_params()
+    cf[SK.F_KDRAG] = sc.drag.k
+    cf[SK.F_PGAP] = sc.platoon_gap
+    cf[SK.F_PVTOL] = sc.platoon_speed_tol
+    ci = np.zeros(SK.NCI, np.int64)
+    ci[SK.I_FORM] = FORMS.index(sc.form)
+    ci[SK.I_PRED] = PREDECESSOR_MODELS.index(sc.predecessor)
+    ci[SK.I_LEADER] = LEADER_POLICIES.index(sc.leader_policy)
+    ci[SK.I_CODE] = sc.drag.kernel_code
+    ci[SK.I_REC_EVERY] = record_every
+    ci[SK.I_NSTEPS] = sc.n_steps
+    return cf, ci
+
+
+class _Buffers:
+    """Growable event and trajectory buffers, flushed into Python lists."""
+
+    def __init__(self, n_ev: int, n_rec: int) -> None:
+        self.ev_f = np.zeros((2, n_ev))
+        self.ev_i = np.zeros((3, n_ev), np.int64)
+        self.rec_f = np.zeros((SK.NRF, n_rec))
+        self.rec_i = np.zeros((SK.NRI, n_rec), np.int32)
+        self.bufn = np.zeros(2, np.int64)
+        self.ev_parts: list[tuple[np.ndarray, np.ndarray]] = []
+        self.rec_parts: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def flush(self, need: int | None = None) -> None:
+        nr, ne = int(self.bufn[0]), int(self.bufn[1])
+        if nr:
+            self.rec_parts.append((self.rec_f[:, :nr].copy(), self.rec_i[:, :nr].copy()))
+        if ne:
+            self.ev_parts.append((self.ev_f[:, :ne].copy(), self.ev_i[:, :ne].copy()))
+        self.bufn[:] = 0
+        if need == SK.NEED_EVENTS and ne == 0:  # one step needs more than the buffer
+            m = 2 * self.ev_f.shape[1]
+            self.ev_f = np.zeros((2, m))
+            self.ev_i = np.zeros((3, m), np.int64)
+        if need == SK.NEED_RECORDS and nr == 0:
+            m = 2 * self.rec_f.shape[1]
+            self.rec_f = np.zeros((SK.NRF, m))
+            self.rec_i = np.zeros((SK.NRI, m), np.int32)
+
+    def events(self) -> tuple[np.ndarray, np.ndarray]:
+        self.flush()
+        if not self.ev_parts:
+            return np.zeros((2, 0)), np.zeros((3, 0), np.int64)
+        return (np.concatenate([a for a, _ in self.ev_parts], axis=1),
+                np.concatenate([b for _, b in self.ev_parts], axis=1))
+
+    def records(self) -> tuple[np.ndarray, np.ndarray]:
+        self.flush()
+        if not self.rec_parts:
+            return np.zeros((SK.NRF, 0)), np.zeros((SK.NRI, 0), np.int32)
+        return (np.concatenate([a for a, _ in self.rec_parts], axis=1),
+                np.concatenate([b for _, b in self.rec_parts], axis=1))
+
+
+def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
+             record_every: int = 1, progress: bool = False, chunk_steps: int = 100,
+             candidates: Candidates | None = None,
+             python_decisions: bool | None = None) -> SimResult:
+    """Simulate ``scenario`` (paper §IV) and return everything it produced.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    seed : int or numpy.random.Generator
+        Passed to :func:`~cdqp.sim.scenario.draw_candidates` (the only randomness).
+    record_every : int
+        Record trajectory rows every ``k`` control periods (1: every period; 0: off —
+        summaries are still complete, they are accumulated inside the kernel).
+    progress : bool
+        Show a tqdm progress bar.
+    chunk_steps : int
+        Control periods per compiled call (granularity of the progress bar).
+    candidates : Candidates, optional
+        Use these instead of drawing them (e.g. hand-made traffic in tests).
+    python_decisions : bool, optional
+        Force (True) or forbid (False) the Python decision path; default: used exactly
+        when ``scenario.backend != "closed_form"``.
+
+    Returns
+    -------
+    SimResult
+    """
+    wall0 = time.perf_counter()
+    if not isinstance(scenario, Scenario):
+        raise TypeError(f"scenario must be a Scenario, not {type(scenario).__name__}")
+    record_every = int(record_every)
+    if record_every < 0:
+        raise ValueError(f"record_every={record_every}: must be >= 0")
+    if candidates is None:
+        candidates = draw_candidates(scenario, seed)
+    use_python = (scenario.backend != "closed_form" if python_decisions is None
+                  else bool(python_decisions))
+    p = scenario.params
+    n_steps = scenario.n_steps
+    cand = candidates.as_matrix()
+    m = len(candidates)
+    n_init = int(np.count_nonzero(candidates.initial))
+    cap = max(16, min(m, math.ceil(scenario.road_length / (p.delta + p.vehicle_length))
+                      + 8))
+    vf = np.zeros((SK.NVF, cap))
+    vi = np.zeros((SK.NVI, cap), np.int64)
+    sf = np.zeros((SK.NSF, m))
+    sf[SK.EXIT_T] = np.nan
+    sf[SK.ENTRY_T] = np.nan
+    sf[SK.DEADLINE_T] = np.nan
+    sf[SK.MIN_GAP] = np.inf
+    si = np.zeros((SK.NSI, m), np.int64)
+    cnt = np.zeros(SK.N_CNT, np.int64)
+    gl = np.zeros(SK.NG)
+    gl[SK.G_MIN_GAP] = np.inf
+    gl[SK.G_MIN_GAP_BETWEEN] = np.inf
+    cf, ci = _config_arrays(scenario, record_every)
+    if record_every:
+        rows = (n_steps // record_every + 1) * max(1, min(cap, 4 * (m + 1)))
+        n_rec = int(min(max(rows, 1024), 1 << 20))
+    else:
+        n_rec = 1
+    buf = _Buffers(SK.EVENTS_PER_VEHICLE_STEP * (cap + n_init) + 2 * m + 1024, n_rec)
+    xf, xi = SK.empty_external()
+    ctl = None
+    if use_python:
+        from ..controller import Controller
+
+        ctl = Controller(p, scenario.drag, form=scenario.form,
+                         predecessor=scenario.predecessor,
+                         leader_policy=scenario.leader_policy, backend=scenario.backend)
+    # compile / load from cache outside the timed region
+    SK.run_chunk(0, 0, vf, vi, sf, si, cnt, gl, cf, ci, cand, buf.ev_f, buf.ev_i,
+                 buf.rec_f, buf.rec_i, buf.bufn, xf, xi)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n_steps, unit="step", desc=f"simulate {scenario.name}",
+                   leave=False, mininterval=0.5)
+    sim_time = 0.0
+    k = 0
+    while k < n_steps:
+        k1 = min(n_steps, k + chunk_steps)
+        t0 = time.perf_counter()
+        if use_python:
+            k_next, reason = _python_chunk(ctl, k, k1, vf, vi, sf, si, cnt, gl, cf, ci,
+                                           cand, buf, scenario)
+        else:
+            k_next, reason = SK.run_chunk(k, k1, vf, vi, sf, si, cnt, gl, cf, ci, cand,
+                                          buf.ev_f, buf.ev_i, buf.rec_f, buf.rec_i,
+                                          buf.bufn, xf, xi)
+        sim_time += time.perf_counter() - t0
+        if bar is not None:
+            bar.update(k_next - k)
+        k = int(k_next)
+        if reason == SK.NEED_VEHICLES:
+            new = 2 * vf.shape[1]
+            vf = np.concatenate([vf, np.zeros((SK.NVF, new - vf.shape[1]))], axis=1)
+            vi = np.concatenate([vi, np.zeros((SK.NVI, new - vi.shape[1]), np.int64)],
+                                axis=1)
+        elif reason in (SK.NEED_RECORDS, SK.NEED_EVENTS):
+            buf.flush(int(reason))
+    if bar is not None:
+        bar.close()
+    # exits during the last period
+    SK.remove_exited(n_steps * p.dt, vf, vi, sf, si, cnt, buf.ev_f, buf.ev_i, buf.bufn)
+    final_t = n_steps * p.dt
+    return _assemble(scenario, seed, candidates, buf, sf, si, cnt, gl, record_every,
+                     final_t, wall0, sim_time, vf, vi)
+
+
+def _python_chunk(ctl, k0, k1, vf, vi, sf, si, cnt, gl, cf, ci, cand, buf, scenario):
+    """The decision step in Python through ``ctl.solve`` (any backend)."""
+    from ..state import VehicleState
+
+    communicated = scenario.predecessor == "communicated"
+    row_bits = {name: 1 << j for j, name in enumerate(K.ROW_NAMES)}
+    cond_bits = {name: 1 << j for j, name in enumerate(K.COND_NAMES)}
+    L = scenario.params.vehicle_length
+    for k in range(k0, k1):
+        reason = SK.capacity_check(k, vf, cnt, cf, ci, cand, buf.ev_f, buf.rec_f, buf.bufn)
+        if reason != SK.OK:
+            return k, reason
+        SK.admit(k, vf, vi, sf, si, cnt, cf, ci, cand, buf.ev_f, buf.ev_i, buf.bufn)
+        n = int(cnt[SK.C_N])
+        t = k * scenario.params.dt
+        xf = np.zeros((SK.NXF, max(n, 1)))
+        xi = np.zeros((SK.NXI, max(n, 1)), np.int64)
+        for i in range(n):
+            kw: dict[str, Any] = {}
+            if i > 0:
+                kw = {"gap": float(vf[SK.P, i - 1] - L - vf[SK.P, i]),
+                      "v_ahead": float(vf[SK.V, i - 1])}
+                if communicated:
+                    kw["a_ahead"] = float(xf[SK.X_A, i - 1])
+            r = ctl.solve(VehicleState(
+                v=float(vf[SK.V, i]), position=float(vf[SK.P, i]),
+                exit_position=float(vf[SK.S, i]), deadline=float(vf[SK.TF, i]), t=t,
+                deadline_relaxed=bool(vi[SK.RELAXED, i]), **kw))
+            xf[SK.X_A, i] = r.accel
+            xf[SK.X_G, i] = r.safety_value
+            xi[SK.XI_STATUS, i] = K.STATUS_NAMES.index(r.status)
+            xi[SK.XI_ROLE, i] = K.ROLE_NAMES.index(r.role)
+            xi[SK.XI_ACT, i] = sum(row_bits[x] for x in r.active)
+            xi[SK.XI_DROP, i] = sum(row_bits[x] for x in r.dropped)
+            xi[SK.XI_COND, i] = sum(cond_bits[x] for x in r.conditions)
+            xi[SK.XI_REL, i] = int(r.deadline_relaxed)
+        SK.step_pass(k, vf, vi, sf, si, cnt, gl, cf, ci, buf.ev_f, buf.ev_i, buf.rec_f,
+                     buf.rec_i, buf.bufn, xf, xi, True)
+    return k1, SK.OK
+
+
+def _assemble(scenario, seed, candidates, buf, sf, si, cnt, gl, record_every, final_t,
+              wall0, sim_time, vf, vi) -> SimResult:
+    ev_f, ev_i = buf.events()
+    order = np.argsort(ev_f[0], kind="stable")
+    events = {"time": ev_f[0][order], "vehicle_id": ev_i[0][order],
+              "kind": ev_i[1][order], "value": ev_f[1][order], "detail": ev_i[2][order]}
+    records = None
+    if record_every:
+        rf, ri = buf.records()
+        records = {"t": rf[SK.R_T], "vehicle_id": ri[SK.RI_VID].astype(np.int64),
+                   "position": rf[SK.R_P], "speed": rf[SK.R_V], "accel": rf[SK.R_A],
+                   "accel_applied": rf[SK.R_AAPP], "gap": rf[SK.R_GAP],
+                   "safety_value": rf[SK.R_G], "role": ri[SK.RI_ROLE],
+                   "platoon_id": ri[SK.RI_PID], "status": ri[SK.RI_STATUS],
+                   "active": ri[SK.RI_ACT], "dropped": ri[SK.RI_DROP],
+                   "conditions": ri[SK.RI_COND], "in_platoon": ri[SK.RI_INPL] != 0}
+    vehicles = {name: sf[j].copy() for j, name in enumerate(SK.SF_NAMES)}
+    vehicles["state"] = si[SK.STATE].copy()
+    vehicles["deadline_missed"] = si[SK.MISSED] != 0
+    vehicles["discard_reason"] = si[SK.REASON].copy()
+    on_road = vehicles["state"] == SK.ON_ROAD
+    vehicles["late_on_road"] = on_road & (vehicles["deadline"] < final_t)
+    counters = {name: int(cnt[j]) for j, name in enumerate(SK.COUNTER_NAMES)}
+    activity = {
+        "active": {nm: int(cnt[SK.O_ACT + j]) for j, nm in enumerate(K.ROW_NAMES)},
+        "dropped": {nm: int(cnt[SK.O_DROP + j]) for j, nm in enumerate(K.ROW_NAMES)},
+        "conditions": {nm: int(cnt[SK.O_COND + j]) for j, nm in enumerate(K.COND_NAMES)},
+        "status": {nm: int(cnt[SK.O_STATUS + j]) for j, nm in enumerate(K.STATUS_NAMES)},
+    }
+    totals = {"min_gap_at_samples": float(gl[SK.G_MIN_GAP]),
+              "min_gap_between_samples": float(gl[SK.G_MIN_GAP_BETWEEN]),
+              "max_speed_above_v_max": float(gl[SK.G_V_OVER]),
+              "max_speed_below_v_min": float(gl[SK.G_V_UNDER]),
+              "max_accel_above_a_max": float(gl[SK.G_A_OVER]),
+              "max_accel_below_a_min": float(gl[SK.G_A_UNDER]),
+              "energy": float(gl[SK.G_ENERGY]), "energy_baseline": float(gl[SK.G_ENERGY_BASE]),
+              "vehicle_time": float(gl[SK.G_VTIME]), "platoon_time": float(gl[SK.G_PTIME])}
+    return SimResult(
+        scenario=scenario, seed=seed if isinstance(seed, (int, np.integer)) else None,
+        candidates=candidates, records=records, events=events, vehicles=vehicles,
+        counters=counters, activity=activity,
+        platoon_size_hist=cnt[SK.O_PHIST:SK.O_PHIST + SK.MAX_PLATOON + 1].copy(),
+        totals=totals, final_t=final_t, wall_time=time.perf_counter() - wall0,
+        sim_time=sim_time, vehicle_steps=int(cnt[SK.C_VSTEPS]))

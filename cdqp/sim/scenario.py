@@ -1,0 +1,565 @@
+r"""Scenario configuration, the traffic it generates, and the entry (discard) test.
+
+Three public pieces, shared with every engine that must inject the *same* traffic
+(the built-in simulator, the SUMO co-simulation):
+
+* :class:`Scenario` — the frozen, validated configuration of a run (road, ramps,
+  duration, arrival process, :class:`~cdqp.Params`, drag model, controller options).
+* :func:`draw_candidates` — every candidate vehicle of a run, drawn up front from the
+  seed and independent of the simulation: arrival time [s], entry position [m], exit
+  position [m], initial speed [m/s] and a uniform ``u`` in ``[0, 1)`` from which the
+  deadline is computed when (and if) the vehicle enters (:meth:`Candidates.deadline`).
+* :func:`entry_feasible` — the paper's discard rule (§IV), applied at run time.
+
+The contract is written out in ``docs/simulator.md``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from .. import kernel as K
+from ..drag import DragModel, ZabatDrag, check_assumption1
+from ..errors import ConfigError, ParameterError
+from ..params import FORMS, LEADER_POLICIES, PREDECESSOR_MODELS, Params
+from ._decide import ENTRY_REASONS, entry_code
+
+__all__ = [
+    "Candidates",
+    "EntryDecision",
+    "Scenario",
+    "draw_candidates",
+    "entry_feasible",
+]
+
+
+
+def _as_float(key: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating,
+                                                          np.integer)):
+        raise ConfigError(key, value, "must be a number")
+    x = float(value)
+    if not math.isfinite(x):
+        raise ConfigError(key, value, "must be finite")
+    return x
+
+
+def _as_int(key: str, value: Any) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ConfigError(key, value, "must be an integer")
+    return int(value)
+
+
+def _as_floats(key: str, value: Any) -> tuple[float, ...]:
+    if isinstance(value, (str, bytes)) or not hasattr(value, "__iter__"):
+        raise ConfigError(key, value, "must be a list of numbers")
+    return tuple(_as_float(f"{key}[{i}]", x) for i, x in enumerate(value))
+
+
+def _as_choice(key: str, value: Any, allowed: tuple[str, ...]) -> str:
+    if not isinstance(value, str) or value not in allowed:
+        raise ConfigError(key, value, f"must be one of {list(allowed)}")
+    return value
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One open-highway scenario (paper §IV), validated at construction.
+
+    Parameters
+    ----------
+    name : str
+        Label written into outputs.
+    road_length : float
+        Length of the single lane [m]; every vehicle not leaving at an off-ramp exits
+        here.
+    on_ramps, off_ramps : tuple of float
+        Positions of the on- and off-ramps [m], strictly inside ``(0, road_length)``.
+    include_start : bool
+        Whether position 0 is an entry point too (the paper: entries uniform over
+        ``{0} ∪ on_ramps``).
+    duration : float
+        Simulated time [s].
+    interarrival : tuple of 2 floats
+        ``(lo, hi)``: the delay between two candidate arrivals is ``T ~ U(lo, hi)`` [s].
+    initial_speed : tuple of 2 floats, optional
+        ``(lo, hi)``: a newcomer's speed is ``U(lo, hi)`` [m/s]. The paper does not say;
+        the default is ``(v_min, v_max)``. Must lie within ``[v_min, v_max]``.
+    initial_vehicles : int
+        Vehicles placed on the road at ``t = 0`` (0 in the paper; used by the scale
+        benchmark). They are spaced front to back from ``road_length`` down with the
+        smallest gap that satisfies the form's rear-end safety function plus
+        ``U(0, initial_gap_extra)``.
+    initial_gap_extra : float
+        See ``initial_vehicles`` [m].
+    params : Params
+        Vehicle parameters (defaults of DESIGN.md §5).
+    drag : DragModel
+        Drag model of the gradient-flow row and of the energy report (a shipped model:
+        the simulator's kernel needs its compiled ratio).
+    form, predecessor, leader_policy, backend : str
+        Controller options (see :class:`cdqp.Controller`).
+    platoon_gap : float
+        A follower is *in a platoon* when ``gap <= delta + platoon_gap`` [m] and
+        ``|v_hat| <= platoon_speed_tol`` [m/s].
+    platoon_speed_tol : float
+        See ``platoon_gap`` [m/s].
+
+    Raises
+    ------
+    ConfigError
+        Naming the key, the value and the rule, on any impossible value.
+    """
+
+    name: str = "paper"
+    road_length: float = 1750.0
+    on_ramps: tuple[float, ...] = (100.0, 600.0, 1100.0)
+    off_ramps: tuple[float, ...] = (500.0, 1000.0, 1500.0)
+    include_start: bool = True
+    duration: float = 140.0
+    interarrival: tuple[float, float] = (0.5, 1.5)
+    initial_speed: tuple[float, float] | None = None
+    initial_vehicles: int = 0
+    initial_gap_extra: float = 10.0
+    params: Params = field(default_factory=Params)
+    drag: DragModel = field(default_factory=ZabatDrag)
+    form: str = "sampled"
+    predecessor: str = "communicated"
+    leader_policy: str = "brake"
+    backend: str = "closed_form"
+    platoon_gap: float = 1.0
+    platoon_speed_tol: float = 0.5
+
+    def __post_init__(self) -> None:
+        def put(name: str, value: Any) -> None:
+            object.__setattr__(self, name, value)
+
+        if not isinstance(self.name, str) or not self.name:
+            raise ConfigError("name", self.name, "must be a non-empty string")
+        if not isinstance(self.params, Params):
+            raise ConfigError("params", self.params, "must be a cdqp.Params")
+        if not isinstance(self.drag, DragModel):
+            raise ConfigError("drag", self.drag, "must be a cdqp.drag.DragModel")
+        if self.drag.kernel_code == 0:
+            raise ConfigError("drag", type(self.drag).__name__,
+                              "the simulator needs a shipped drag model (zabat, "
+                              "hussein_rakha, quadratic) with a compiled flow ratio")
+        try:
+            check_assumption1(self.drag, self.params)
+        except ParameterError as exc:
+            raise ConfigError("drag", exc.value, exc.rule) from None
+        L = _as_float("road_length", self.road_length)
+        if L <= 0:
+            raise ConfigError("road_length", L, "must be > 0 [m]")
+        put("road_length", L)
+        for key in ("on_ramps", "off_ramps"):
+            ramps = _as_floats(key, getattr(self, key))
+            for i, x in enumerate(ramps):
+                if not 0.0 < x < L:
+                    raise ConfigError(f"{key}[{i}]", x,
+                                      f"must be inside (0, road_length={L:g}) [m]")
+            if list(ramps) != sorted(set(ramps)):
+                raise ConfigError(key, list(ramps), "must be strictly increasing")
+            put(key, ramps)
+        if not isinstance(self.include_start, bool):
+            raise ConfigError("include_start", self.include_start, "must be true or false")
+        if not self.include_start and not self.on_ramps:
+            raise ConfigError("on_ramps", [], "must not be empty when include_start is "
+                              "false (no entry point)")
+        d = _as_float("duration", self.duration)
+        if d <= 0:
+            raise ConfigError("duration", d, "must be > 0 [s]")
+        if d < self.params.dt:
+            raise ConfigError("duration", d, f"must be >= params.dt={self.params.dt} [s]")
+        put("duration", d)
+        ia = _as_floats("interarrival", self.interarrival)
+        if len(ia) != 2 or not 0.0 < ia[0] <= ia[1]:
+            raise ConfigError("interarrival", list(ia),
+                              "must be [lo, hi] with 0 < lo <= hi [s]")
+        put("interarrival", ia)
+        p = self.params
+        if self.initial_speed is None:
+            put("initial_speed", (p.v_min, p.v_max))
+        sp = _as_floats("initial_speed", self.initial_speed)
+        if len(sp) != 2 or not p.v_min <= sp[0] <= sp[1] <= p.v_max:
+            raise ConfigError("initial_speed", list(sp),
+                              f"must be [lo, hi] with v_min={p.v_min} <= lo <= hi <= "
+                              f"v_max={p.v_max} [m/s]")
+        put("initial_speed", sp)
+        n0 = _as_int("initial_vehicles", self.initial_vehicles)
+        if n0 < 0:
+            raise ConfigError("initial_vehicles", n0, "must be >= 0")
+        put("initial_vehicles", n0)
+        ge = _as_float("initial_gap_extra", self.initial_gap_extra)
+        if ge < 0:
+            raise ConfigError("initial_gap_extra", ge, "must be >= 0 [m]")
+        put("initial_gap_extra", ge)
+        put("form", _as_choice("form", self.form, FORMS))
+        put("predecessor", _as_choice("predecessor", self.predecessor, PREDECESSOR_MODELS))
+        put("leader_policy", _as_choice("leader_policy", self.leader_policy,
+                                        LEADER_POLICIES))
+        from ..solvers import available_backends
+
+        put("backend", _as_choice("backend", self.backend, tuple(available_backends())))
+        pg = _as_float("platoon_gap", self.platoon_gap)
+        if pg < 0:
+            raise ConfigError("platoon_gap", pg, "must be >= 0 [m]")
+        put("platoon_gap", pg)
+        pv = _as_float("platoon_speed_tol", self.platoon_speed_tol)
+        if pv < 0:
+            raise ConfigError("platoon_speed_tol", pv, "must be >= 0 [m/s]")
+        put("platoon_speed_tol", pv)
+
+    # ---- derived ----------------------------------------------------------------
+    @property
+    def entry_positions(self) -> tuple[float, ...]:
+        """Entry points [m]: ``0`` (if ``include_start``) and the on-ramps."""
+        return ((0.0,) if self.include_start else ()) + self.on_ramps
+
+    def exits_beyond(self, position: float) -> tuple[float, ...]:
+        """Exit points strictly beyond ``position`` [m]: off-ramps, then the road end."""
+        return (*tuple(x for x in self.off_ramps if x > position), self.road_length)
+
+    @property
+    def n_steps(self) -> int:
+        """Number of control periods simulated, ``round(duration / dt)``."""
+        return max(1, round(self.duration / self.params.dt))
+
+    def replace(self, **changes: Any) -> Scenario:
+        """A validated copy with ``changes`` applied.
+
+        Raises
+        ------
+        ConfigError
+            On an unknown field or an impossible value.
+        """
+        names = {f.name for f in fields(self)}
+        for key in changes:
+            if key not in names:
+                raise ConfigError(key, changes[key], f"unknown scenario key; known: "
+                                  f"{sorted(names)}")
+        values = {f.name: getattr(self, f.name) for f in fields(self)}
+        default_speed = (self.params.v_min, self.params.v_max)
+        if ("params" in changes and "initial_speed" not in changes
+                and self.initial_speed == default_speed):
+            values["initial_speed"] = None  # the default follows the new speed bounds
+        values.update(changes)
+        return Scenario(**values)
+
+
+# ---- candidates -----------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Candidates:
+    """Every candidate vehicle of a run, in arrival order (index = vehicle id).
+
+    Attributes
+    ----------
+    arrival_time : ndarray of float, shape (N,)
+        When the candidate shows up [s]; it enters (or is discarded) at the first control
+        instant ``k dt >= arrival_time``.
+    entry_position : ndarray of float, shape (N,)
+        Front-bumper position at entry [m].
+    exit_position : ndarray of float, shape (N,)
+        Exit position ``S`` [m] (an off-ramp beyond the entry or the road end).
+    initial_speed : ndarray of float, shape (N,)
+        Speed at entry [m/s].
+    deadline_u : ndarray of float, shape (N,)
+        Uniform in ``[0, 1)``; see :meth:`deadline`.
+    initial : ndarray of bool, shape (N,)
+        Whether the candidate belongs to the ``t = 0`` population (``initial_vehicles``).
+    """
+
+    arrival_time: np.ndarray
+    entry_position: np.ndarray
+    exit_position: np.ndarray
+    initial_speed: np.ndarray
+    deadline_u: np.ndarray
+    initial: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.arrival_time.shape[0])
+
+    def deadline(self, t0: Any, v_min: float) -> np.ndarray:
+        r"""Arrival deadlines ``t_f`` [s] for entry instants ``t0`` [s].
+
+        ``t_f = t0 + D/v0 + u (D/v_min - D/v0)`` with ``D = S - p0``: the paper's
+        ``t_f ~ U(D/v0, D/v_min)`` after entry, which makes eq. deadline hold at entry.
+        """
+        dist = self.exit_position - self.entry_position
+        fast = dist / self.initial_speed
+        return np.asarray(t0) + fast + self.deadline_u * (dist / v_min - fast)
+
+    def as_matrix(self) -> np.ndarray:
+        """The float columns as one contiguous array, shape (5, N) (kernel input)."""
+        return np.ascontiguousarray(np.vstack([
+            self.arrival_time, self.entry_position, self.exit_position,
+            self.initial_speed, self.deadline_u]))
+
+
+def draw_candidates(scenario: Scenario, seed: int | np.random.Generator) -> Candidates:
+    """Draw every candidate vehicle of ``scenario`` up front, independent of the run.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    seed : int or numpy.random.Generator
+        An int seeds ``numpy.random.SeedSequence(seed)``, spawned into two independent
+        streams (initial population, arrival stream); a Generator is used as is (initial
+        population first). No global random state is touched.
+
+    Returns
+    -------
+    Candidates
+        The ``t = 0`` population first (front to back), then the arrival stream. For the
+        stream, candidate ``i`` uses five uniforms ``U_i`` (row ``i`` of one
+        ``(n, 5)`` draw, so a longer ``duration`` only appends candidates):
+        delay ``T = lo + (hi - lo) U_i0``; entry ``entry_positions[floor(U_i1 n_e)]``;
+        exit ``exits_beyond(entry)[floor(U_i2 n_x)]``; speed
+        ``s_lo + (s_hi - s_lo) U_i3``; ``deadline_u = U_i4``. Arrival times are the
+        cumulative delays (the first one after ``T_0``), kept while ``< duration``.
+    """
+    if isinstance(seed, np.random.Generator):
+        rng_init = rng_stream = seed
+    else:
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ConfigError("seed", seed, "must be a non-negative integer or a "
+                              "numpy.random.Generator")
+        s_init, s_stream = np.random.SeedSequence(int(seed)).spawn(2)
+        rng_init = np.random.default_rng(s_init)
+        rng_stream = np.random.default_rng(s_stream)
+    init = _draw_initial(scenario, rng_init)
+    lo, hi = scenario.interarrival
+    n_max = math.ceil(scenario.duration / lo) + 1
+    U = rng_stream.random((n_max, 5))
+    t = np.cumsum(lo + (hi - lo) * U[:, 0])
+    keep = t < scenario.duration
+    U, t = U[keep], t[keep]
+    entries = np.asarray(scenario.entry_positions)
+    e_idx = np.minimum((U[:, 1] * entries.size).astype(np.int64), entries.size - 1)
+    entry = entries[e_idx]
+    exit_ = np.empty_like(entry)
+    for j, p0 in enumerate(entries):
+        exits = np.asarray(scenario.exits_beyond(p0))
+        sel = e_idx == j
+        x_idx = np.minimum((U[sel, 2] * exits.size).astype(np.int64), exits.size - 1)
+        exit_[sel] = exits[x_idx]
+    s_lo, s_hi = scenario.initial_speed
+    speed = s_lo + (s_hi - s_lo) * U[:, 3]
+    cat = np.concatenate
+    return Candidates(
+        arrival_time=cat([init[0], t]), entry_position=cat([init[1], entry]),
+        exit_position=cat([init[2], exit_]), initial_speed=cat([init[3], speed]),
+        deadline_u=cat([init[4], U[:, 4]]),
+        initial=cat([np.ones(init[0].size, bool), np.zeros(t.size, bool)]))
+
+
+def _draw_initial(scenario: Scenario, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
+    """The ``t = 0`` population: positions from the road end down, safe gaps."""
+    n = scenario.initial_vehicles
+    p = scenario.params
+    pos = np.empty(n)
+    speed = np.empty(n)
+    exit_ = np.empty(n)
+    u = rng.random((n, 4)) if n else np.empty((0, 4))
+    s_lo, s_hi = scenario.initial_speed
+    x = scenario.road_length - 1.0
+    placed = 0
+    for i in range(n):
+        v = s_lo + (s_hi - s_lo) * u[i, 0]
+        if placed:
+            need = _min_safe_gap(scenario, v, speed[placed - 1])
+            x = pos[placed - 1] - p.vehicle_length - need - scenario.initial_gap_extra * u[i, 1]
+        if x < 0.0:
+            break
+        exits = np.asarray(scenario.exits_beyond(x))
+        pos[placed] = x
+        speed[placed] = v
+        exit_[placed] = exits[min(int(u[i, 2] * exits.size), exits.size - 1)]
+        placed += 1
+    return (np.zeros(placed), pos[:placed].copy(), exit_[:placed].copy(),
+            speed[:placed].copy(), u[:placed, 3].copy())
+
+
+def _min_safe_gap(scenario: Scenario, v: float, v_ahead: float) -> float:
+    """Smallest gap [m] (plus 1 mm) at which the form's safety function is <= 0."""
+    p = scenario.params
+    g0 = _safety(scenario, v, 0.0, v_ahead)  # g is affine in gap with slope -1
+    return max(g0, 0.0) + p.safety_eps + 1e-3
+
+
+def _safety(scenario: Scenario, v: float, gap: float, v_ahead: float) -> float:
+    p = scenario.params
+    if scenario.form == "sampled":
+        return K.rear_safety_sampled(v, gap, v_ahead, p.v_min, p.a_min, p.delta, p.dt)
+    return K.rear_safety_paper(v, gap, v_ahead, p.v_min, p.a_min, p.delta)
+
+
+# ---- the entry (discard) test -----------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EntryDecision:
+    """The answer of :func:`entry_feasible`; truthy when the newcomer may enter.
+
+    Attributes
+    ----------
+    feasible : bool
+    reason : str
+        ``""`` when feasible, else one of ``speed_out_of_bounds``,
+        ``unsafe_to_vehicle_ahead``, ``unsafe_for_vehicle_behind``.
+    """
+
+    feasible: bool
+    reason: str
+
+    def __bool__(self) -> bool:
+        return self.feasible
+
+
+def entry_feasible(scenario: Scenario | Params, position: float, speed: float,
+                   ahead: tuple[float, float] | None = None,
+                   behind: tuple[float, float] | None = None, *,
+                   form: str | None = None) -> EntryDecision:
+    """The paper's discard rule (§IV) for a newcomer at ``(position, speed)``.
+
+    A newcomer is admitted when it satisfies the speed bounds (eq. vConst), and both it
+    (with respect to the vehicle ahead) and the vehicle behind it (with respect to the
+    newcomer) are inside the rear-end safe set of the form in use — the sampled-data
+    function :func:`cdqp.kernel.rear_safety_sampled` (default) or the paper's
+    :func:`cdqp.kernel.rear_safety_paper` (``form="continuous"``) — with a non-empty
+    interval of hard rows (eq. aConst, eq. vConst, safety) even if their vehicle ahead
+    brakes at ``a_min``.
+
+    Parameters
+    ----------
+    scenario : Scenario or Params
+        Supplies the parameters (and the form, for a Scenario).
+    position, speed : float
+        The newcomer's front-bumper position [m] and speed [m/s].
+    ahead, behind : (position [m], speed [m/s]) or None
+        The nearest vehicles ahead (position ``>= position``) and behind.
+    form : {"sampled", "continuous"}, optional
+        Overrides the scenario's form (default ``"sampled"`` for bare Params).
+
+    Returns
+    -------
+    EntryDecision
+    """
+    if isinstance(scenario, Scenario):
+        p = scenario.params
+        form = form or scenario.form
+    else:
+        p = scenario
+        form = form or "sampled"
+    code = entry_code(FORMS.index(form), p.v_min, p.v_max, p.a_min, p.a_max, p.delta,
+                      p.dt, p.safety_eps, p.vehicle_length, float(position), float(speed),
+                      ahead is not None, *(ahead or (0.0, 0.0)), behind is not None,
+                      *(behind or (0.0, 0.0)))
+    return EntryDecision(code == 0, ENTRY_REASONS[code])
+
+
+# ---- dict / TOML round trip ------------------------------------------------------------
+
+_FLOAT_KEYS = ("road_length", "duration", "initial_gap_extra", "platoon_gap",
+               "platoon_speed_tol")
+_LIST_KEYS = ("on_ramps", "off_ramps", "interarrival", "initial_speed")
+_STR_KEYS = ("name", "form", "predecessor", "leader_policy", "backend")
+
+
+def scenario_from_dict(data: Mapping[str, Any], base: Scenario | None = None) -> Scenario:
+    """Build a Scenario from a nested mapping (the TOML layout), validating every key.
+
+    Keys missing from ``data`` keep ``base``'s values (default: ``Scenario()``);
+    ``params`` and ``drag`` are tables (``drag.name`` picks the model, other keys are
+    its fields).
+
+    Raises
+    ------
+    ConfigError
+        On an unknown key, a wrong type or an impossible value, naming the key.
+    """
+    from ..drag import get_drag_model
+
+    base = base or Scenario()
+    if not isinstance(data, Mapping):
+        raise ConfigError("<root>", data, "must be a table")
+    known = {f.name for f in fields(Scenario)}
+    values: dict[str, Any] = {}
+    for key, value in data.items():
+        if key not in known:
+            raise ConfigError(key, value, f"unknown scenario key; known: {sorted(known)}")
+        if key in _STR_KEYS and not isinstance(value, str):
+            raise ConfigError(key, value, "must be a string")
+        if key == "include_start" and not isinstance(value, bool):
+            raise ConfigError(key, value, "must be true or false")
+        if key in _FLOAT_KEYS:
+            value = _as_float(key, value)
+        if key in _LIST_KEYS:
+            value = _as_floats(key, value)
+        if key == "initial_vehicles":
+            value = _as_int(key, value)
+        if key == "params":
+            value = _params_from(value, base.params)
+        if key == "drag":
+            if not isinstance(value, Mapping):
+                raise ConfigError("drag", value, "must be a table with a 'name' key")
+            name = value.get("name", base.drag.name)
+            kwargs = {k: v for k, v in value.items() if k != "name"}
+            if name == base.drag.name and "name" not in value:
+                kwargs = {**_drag_fields(base.drag), **kwargs}
+            for k, v in kwargs.items():
+                _as_float(f"drag.{k}", v)
+            try:
+                value = get_drag_model(name, **kwargs)
+            except TypeError as exc:
+                raise ConfigError(f"drag.{name}", kwargs, f"bad drag field: {exc}") from None
+            except ParameterError as exc:
+                raise ConfigError(f"drag.{exc.field}", exc.value, exc.rule) from None
+        values[key] = value
+    try:
+        return base.replace(**values)
+    except ConfigError:
+        raise
+    except ParameterError as exc:  # pragma: no cover - Params errors are caught above
+        raise ConfigError(exc.field, exc.value, exc.rule) from None
+
+
+def _params_from(value: Any, base: Params) -> Params:
+    if not isinstance(value, Mapping):
+        raise ConfigError("params", value, "must be a table")
+    names = set(base.as_dict())
+    changes = {}
+    for k, v in value.items():
+        if k not in names:
+            raise ConfigError(f"params.{k}", v, f"unknown parameter; known: {sorted(names)}")
+        changes[k] = _as_float(f"params.{k}", v)
+    try:
+        return base.replace(**changes)
+    except ParameterError as exc:
+        raise ConfigError(f"params.{exc.field}", exc.value, exc.rule) from None
+
+
+def _drag_fields(model: DragModel) -> dict[str, float]:
+    return {f.name: getattr(model, f.name) for f in fields(model)}  # type: ignore[arg-type]
+
+
+def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
+    """The fully resolved scenario as a nested dict (TOML layout, JSON-able)."""
+    out: dict[str, Any] = {}
+    for f in fields(scenario):
+        value = getattr(scenario, f.name)
+        if f.name == "params":
+            value = value.as_dict()
+        elif f.name == "drag":
+            value = {"name": value.name, **_drag_fields(value)}
+        elif isinstance(value, tuple):
+            value = list(value)
+        out[f.name] = value
+    return out
