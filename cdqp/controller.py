@@ -311,7 +311,11 @@ class Controller:
             message=message, solve_time=solve_time)
 
     def _final_problem(self, bounds, role: int, dropped: int, has_ahead: bool,
-                       cond: int, a_closed: float, lo: float, hi: float) -> Problem1:
+                       cond: int, a_closed: float, lo: float,
+                       hi: float) -> tuple[Problem1, float]:
+        """The policy's final problem and the target ``t`` of its objective
+        ``1/2 (a - t)^2`` [m/s^2] (0 for followers; the leader policy's choice otherwise).
+        The batch path's :func:`cdqp.solvers.batch.final_masks` follows the same rule."""
         mask = K.ALL_MASK & ~dropped
         mask &= ~(1 << (K.FLOW_LEADER if role == K.FOLLOWER else K.FLOW))
         if not has_ahead:
@@ -327,15 +331,13 @@ class Controller:
                 target = 0.0
         else:
             target = 0.0
-        problem.target = target  # type: ignore[attr-defined]
-        return problem
+        return problem, target
 
     def _solve_with_backend(self, bounds, a_closed, role, dropped, has_ahead, cond, lo, hi,
                             act, status):
-        problem = self._final_problem(bounds, role, dropped, has_ahead, cond, a_closed, lo,
-                                      hi)
+        problem, target = self._final_problem(bounds, role, dropped, has_ahead, cond,
+                                              a_closed, lo, hi)
         qp = problem.to_qp()
-        target = getattr(problem, "target", 0.0)
         if target != 0.0:
             qp = type(qp)(P=qp.P, q=np.array([-target]), G=qp.G, h=qp.h, lb=qp.lb,
                           ub=qp.ub, row_names=qp.row_names, var_names=qp.var_names)
@@ -346,12 +348,10 @@ class Controller:
         if sol.found and sol.x is not None:
             x = float(sol.x[0])
             if math.isfinite(x) and lo - tol * (1 + abs(lo)) <= x <= hi + tol * (1 + abs(hi)):
-                x = min(max(x, lo), hi)  # within the solver's tolerance of the interval
-                # ... and of a bound: put it on the bound, so ``active`` names that row
-                if abs(x - lo) <= tol * (1 + abs(lo)):
-                    x = lo
-                elif abs(x - hi) <= tol * (1 + abs(hi)):
-                    x = hi
+                from .solvers.batch import snap
+
+                # clipped to the interval, and put on the bound the solver found active
+                x = float(snap(x, lo, hi, target, tol, K.FEAS_TOL))
                 return x, K.active_rows(bounds, problem.mask, x), status, "", elapsed
             msg = (f"{self.backend_name} returned a={x!r} outside the feasible interval "
                    f"[{lo:.9g}, {hi:.9g}]")

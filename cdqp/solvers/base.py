@@ -73,10 +73,12 @@ TOLERANCE_OPTIONS: dict[str, Callable[[float], dict[str, Any]]] = {
     "osqp": _osqp,
     "clarabel": _clarabel,
     # proxqp's defaults stop on primal/dual residuals only and report success with
-    # answers off by up to 0.79 m/s^2 on Problem 1; the duality-gap check fixes that
-    "proxqp": lambda tol: {"eps_abs": tol, "eps_rel": 0.0, "check_duality_gap": True,
-                           "eps_duality_gap_abs": tol, "eps_duality_gap_rel": 0.0},
-    "piqp": lambda tol: {"eps_abs": tol, "eps_rel": 0.0, "eps_duality_gap_abs": tol,
+    # answers off by up to 0.95 m/s^2 on Problem 1; the duality-gap check fixes that
+    "proxqp": lambda tol: {"eps_abs": tol * 1e-2, "eps_rel": 0.0, "check_duality_gap": True,
+                           "eps_duality_gap_abs": tol * 1e-2, "eps_duality_gap_rel": 0.0},
+    # interior point, like clarabel: the gap far below tol near degenerate optima
+    "piqp": lambda tol: {"eps_abs": tol * 1e-2, "eps_rel": 0.0,
+                         "eps_duality_gap_abs": max(tol * 1e-6, 1e-16),
                          "eps_duality_gap_rel": 0.0},
     "daqp": lambda tol: {"primal_tol": tol, "dual_tol": tol},
     "highs": lambda tol: {"primal_feasibility_tolerance": tol,

@@ -17,7 +17,9 @@ stays the closed form's maximum braking.
 
 Sparse backends (OSQP, Clarabel, sparse qpsolvers solvers, cvxpy) get the one block QP;
 dense-only solvers (quadprog, DAQP, ...) get the blocks one by one, which is the same
-problem (the blocks are independent) without an ``N' x N'`` dense matrix. The previous
+problem (the blocks are independent) without an ``N' x N'`` dense matrix. When a
+solver fails on the block QP as a whole, the same backend solves each vehicle's block
+alone, so that the failure is pinned to the vehicles it belongs to. The previous
 step's answer is kept in the backend and used as the warm start when the solver
 supports it. Every vehicle's answer is checked against its closed-form interval and its
 own stationarity/complementarity residuals; a vehicle that fails gets status
@@ -37,7 +39,7 @@ import scipy.sparse as sp
 from .. import kernel as K
 from ..problem import QP
 
-__all__ = ["batch_bounds", "final_masks", "final_targets", "solve_batch_with_backend"]
+__all__ = ["batch_bounds", "final_masks", "final_targets", "snap", "solve_batch_with_backend"]
 
 #: rows that become lines of ``G`` (accel_min/accel_max are the variable bounds)
 G_ROWS = np.array([k for k in range(K.N_ROWS) if k not in (K.ACCEL_MIN, K.ACCEL_MAX)])
@@ -147,6 +149,25 @@ def block_qp(bounds: np.ndarray, masks: np.ndarray, targets: np.ndarray):
     return P, -targets, G, h, lb, ub, row_var, key
 
 
+def snap(x, lo, hi, target, tol_x: float, tol_t: float):
+    """Clip an accepted 1-D answer to ``[lo, hi]`` and put it on a bound it has found.
+
+    The answer goes on ``lo`` (``hi``) when it is within ``tol_x`` of it and the
+    objective's target lies on or beyond it (within ``tol_t``, the closed form's own
+    ``FEAS_TOL``): then the KKT conditions make that bound active, and ``active`` should
+    name it as the closed form does. (A bound closer to the answer than the solver's
+    accuracy but farther than ``FEAS_TOL`` may still be named active by one and not the
+    other: the active sets agree only up to the solvers' accuracy.)
+    Works on floats and on arrays.
+    """
+    xs = np.minimum(np.maximum(x, lo), hi)
+    at_lo = (np.abs(xs - lo) <= tol_x * (1 + np.abs(lo))) & \
+        (target <= lo + tol_t * (1 + np.abs(lo)))
+    at_hi = (np.abs(xs - hi) <= tol_x * (1 + np.abs(hi))) & \
+        (target >= hi - tol_t * (1 + np.abs(hi)))
+    return np.where(at_lo, lo, np.where(at_hi, hi, xs))
+
+
 def _vehicle_residuals(P, q, G, h, x, z, z_box, row_var, n) -> np.ndarray:
     """Per variable: scaled stationarity and complementarity residual (NaN: no duals)."""
     if z is None or z_box is None:
@@ -206,11 +227,7 @@ def solve_batch_with_backend(backend, controller, result, v, has_ahead, gap, v_a
         lo, hi = result.lo[solve_idx], result.hi[solve_idx]
         inside = (x >= lo - tol * (1 + np.abs(lo))) & (x <= hi + tol * (1 + np.abs(hi)))
         bad = ~ok | ~inside | ~np.isfinite(x)
-        # within the check tolerance of a bound, the answer is put on it (so that the
-        # active rows are named as the closed form names them)
-        xs = np.minimum(np.maximum(x, lo), hi)
-        xs = np.where(np.abs(xs - lo) <= tol * (1 + np.abs(lo)), lo, xs)
-        xs = np.where(np.abs(xs - hi) <= tol * (1 + np.abs(hi)), hi, xs)
+        xs = snap(x, lo, hi, sub_t, tol, K.FEAS_TOL)
         accel[solve_idx] = np.where(bad, np.nan, xs)
         for j in np.flatnonzero(bad):
             i = int(solve_idx[j])
@@ -236,8 +253,10 @@ def _solve_block(backend, b, m, tg, x0, tol):
     nv = b.shape[0]
     raw = backend._solve_data(P, q, G, h, lb, ub, x0, key)
     if not raw.solved or raw.x is None:
-        msg = f"{backend.name} failed on the block QP: {raw.status} {raw.message}".strip()
-        return np.full(nv, np.nan), np.zeros(nv, dtype=bool), [msg] * nv
+        # localise: the same backend on each vehicle's block (not another backend)
+        x, ok, msg = _solve_each(backend, b, m, tg, x0)
+        head = f"{backend.name} failed on the block QP ({raw.status} {raw.message}); "
+        return x, ok, [head + "alone: " + t if t else "" for t in msg]
     x = np.asarray(raw.x, dtype=float)
     res = _vehicle_residuals(P, q, G, h, x, raw.z, raw.z_box, row_var, nv)
     ok = ~(res > tol)  # NaN (no multipliers): feasibility is checked by the caller

@@ -77,9 +77,7 @@ class QpsolversBackend(Backend):
     def _problem(self, P, q, G, h, lb, ub):
         if sp.issparse(G) and not self.sparse:  # pragma: no cover - batch splits blocks
             raise BackendError(f"{self.name} is dense-only; it cannot take a sparse QP")
-        if self.sparse and not sp.issparse(P):
-            P, G = sp.csc_matrix(P), sp.csc_matrix(G)
-        elif sp.issparse(P):
+        if sp.issparse(P) or sp.issparse(G):  # the batch path; dense input stays dense
             P, G = sp.csc_matrix(P), sp.csc_matrix(G)
         has_rows = G.shape[0] > 0
         return qpsolvers.Problem(P, q, G if has_rows else None, h if has_rows else None,

@@ -1,0 +1,382 @@
+"""Every installed QP backend against the closed form (the oracle), and the registry.
+
+Parametrised over :func:`cdqp.solvers.available_backends`; the tolerances live in the
+one table :data:`TOL` below.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from cdqp import Controller, Params
+from cdqp import kernel as K
+from cdqp.errors import UnknownBackendError
+from cdqp.problem import QP, Problem1
+from cdqp.solvers import TOLERANCE_OPTIONS, available_backends, get_backend
+from cdqp.solvers.base import Backend, RawResult, check_kkt
+from cdqp.solvers.batch import batch_bounds, final_masks
+from cdqp.state import as_state
+
+BACKENDS = [b for b in available_backends() if b != "closed_form"]
+
+#: The one tolerance table. ``agree``: largest |a - a_closed_form| [m/s^2];
+#: ``fail_rate``: largest share of feasible problems a backend may answer with an
+#: explicit failure (never a wrong answer). proxqp (0.8.0) declares about 0.3% of
+#: clearly feasible Problem 1 instances primal infeasible once its duality-gap check is
+#: on (without it, it "solves" them with answers off by up to 0.95 m/s^2). HiGHS
+#: (1.16) ends 15-30% of them in "Solve error" (its QP solver's own primal check
+#: fails at ~1e-7) and a few with answers cdqp's KKT check rejects (residual ~1e-5).
+TOL: dict[str, dict[str, float]] = {
+    "default": {"agree": 1e-6, "fail_rate": 0.0},
+    "qpsolvers:proxqp": {"agree": 1e-6, "fail_rate": 0.01},
+    "qpsolvers:highs": {"agree": 1e-6, "fail_rate": 0.35},
+}
+
+
+def tol(name: str, key: str) -> float:
+    return TOL.get(name, TOL["default"])[key]
+
+
+PARAMS = Params()
+CTL = Controller(PARAMS)
+CF = get_backend("closed_form")
+
+
+def random_state(rng: np.random.Generator) -> dict:
+    p = PARAMS
+    s: dict = {"v": float(rng.uniform(p.v_min, p.v_max))}
+    if rng.random() < 0.8:
+        s["gap"] = float(rng.uniform(0.0, 120.0))
+        s["v_ahead"] = float(rng.uniform(p.v_min, p.v_max))
+        if rng.random() < 0.7:
+            lo = max(p.a_min, (p.v_min - s["v_ahead"]) / p.dt)
+            hi = min(p.a_max, (p.v_max - s["v_ahead"]) / p.dt)
+            s["a_ahead"] = float(rng.uniform(lo, hi))
+    if rng.random() < 0.5:
+        s.update(position=0.0, exit_position=float(rng.uniform(50.0, 2000.0)),
+                 deadline=float(rng.uniform(1.0, 80.0)), t=0.0)
+    return s
+
+
+def final_qp(ctl: Controller, state: dict) -> tuple[QP, float] | None:
+    """The QP the controller sends a backend for ``state``, and the closed form's answer
+    (None in an emergency, which no backend sees)."""
+    s = as_state(state)
+    bounds, g, h_d, passed = ctl._bounds(s)
+    a, status, role, _act, dropped, cond, _v, lo, hi, _r = K.decide(
+        bounds, g, h_d, passed, s.gap is not None, s.deadline is not None,
+        s.deadline_relaxed, ctl._leader)
+    if status == K.EMERGENCY:
+        return None
+    problem, target = ctl._final_problem(bounds, role, dropped, s.gap is not None, cond,
+                                         a, lo, hi)
+    qp = problem.to_qp()
+    if target != 0.0:
+        qp = QP(P=qp.P, q=np.array([-target]), G=qp.G, h=qp.h, lb=qp.lb, ub=qp.ub,
+                row_names=qp.row_names)
+    return qp, a
+
+
+def _cases(n: int, seed: int) -> list[tuple[QP, float]]:
+    rng = np.random.default_rng(seed)
+    out = []
+    while len(out) < n:
+        c = final_qp(CTL, random_state(rng))
+        if c is not None:
+            out.append(c)
+    return out
+
+
+CASES = _cases(1000, seed=20240601)
+
+
+@pytest.fixture(scope="module", params=BACKENDS)
+def backend(request) -> Backend:
+    return get_backend(request.param)
+
+
+def _agree(b: Backend, qp: QP, a_ref: float) -> bool:
+    """True when the backend agrees; False on an explicit failure; asserts otherwise."""
+    sol = b.solve(qp)
+    if not sol.found:
+        assert sol.message, "a failure must carry the solver's message"
+        assert sol.x is None or sol.status == "check_failed"
+        return False
+    assert sol.x is not None and sol.x.shape == (1,)
+    assert abs(float(sol.x[0]) - a_ref) <= tol(b.name, "agree"), (qp, sol, a_ref)
+    assert sol.primal_residual <= b.check_tolerance
+    return True
+
+
+def test_agrees_with_closed_form_on_1000_states(backend):
+    ok = [_agree(backend, qp, a) for qp, a in CASES]
+    assert 1 - np.mean(ok) <= tol(backend.name, "fail_rate")
+    # the oracle itself: the closed form backend solves the same QPs to the kernel's a
+    for qp, a in CASES[:200]:
+        assert CF.solve(qp).x[0] == pytest.approx(a, abs=1e-12)
+
+
+state_strategy = st.builds(
+    lambda u: random_state(np.random.default_rng(u)), st.integers(0, 2**32 - 1))
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(state=state_strategy)
+def test_agrees_with_closed_form_hypothesis(name, state):
+    b = _BACKEND_CACHE.setdefault(name, get_backend(name))
+    c = final_qp(CTL, state)
+    if c is None:
+        return
+    qp, a = c
+    found = _agree(b, qp, a)
+    if tol(name, "fail_rate") == 0.0:
+        assert found
+
+
+_BACKEND_CACHE: dict[str, Backend] = {}
+
+
+def _infeasible_qps(n: int, seed: int) -> list[QP]:
+    rng = np.random.default_rng(seed)
+    out = []
+    while len(out) < n:
+        lo_row = rng.integers(0, 3)
+        bounds = [PARAMS.a_min, -math.inf, -math.inf, PARAMS.a_max, math.inf, math.inf,
+                  math.inf, math.inf, math.inf]
+        lo_val = float(rng.uniform(-2.5, 1.5))
+        hi_k = int(rng.choice([K.SPEED_MAX, K.SAFETY, K.SAFETY_IN_STEP, K.FLOW]))
+        hi_val = lo_val - float(rng.uniform(0.1, 3.0))
+        bounds[[K.ACCEL_MIN, K.SPEED_MIN, K.DEADLINE][lo_row]] = lo_val
+        bounds[hi_k] = hi_val
+        if lo_row == 0:
+            bounds[K.ACCEL_MIN] = max(lo_val, PARAMS.a_min)
+        p = Problem1(bounds)
+        if not p.feasible():
+            out.append(p.to_qp())
+    return out
+
+
+def test_same_infeasibility_verdict(backend):
+    for qp in _infeasible_qps(40, seed=7):
+        assert not CF.solve(qp).found
+        sol = backend.solve(qp)
+        assert not sol.found, (qp, sol)
+        assert sol.message
+
+
+def _edge_states() -> list[dict]:
+    p = PARAMS
+    states = [{"v": p.v_min}, {"v": p.v_max}, {"v": p.v_min, "gap": 30.0, "v_ahead": 25.0},
+              {"v": p.v_max, "gap": 30.0, "v_ahead": 25.0, "a_ahead": 0.0},
+              {"v": 25.0, "gap": 10.0, "v_ahead": 25.0},  # v_hat = 0
+              {"v": 25.0, "gap": 10.0, "v_ahead": 25.0, "a_ahead": -1.0},
+              {"v": p.v_min, "gap": p.delta + 1.0, "v_ahead": p.v_min}]
+    for v, va in ((28.0, 24.0), (30.0, 21.0), (22.0, 22.0)):
+        # g_s = 0 exactly: the gap that puts the sampled safety function on its boundary
+        g0 = K.rear_safety_sampled(v, 0.0, va, p.v_min, p.a_min, p.delta, p.dt)
+        states.append({"v": v, "gap": g0, "v_ahead": va})
+    states.append({"v": 25.0, "position": 0.0, "exit_position": 500.0, "deadline": 20.0,
+                   "t": 0.0})  # h_d = 0: exactly on time
+    return states
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_edge_states_same_answer(name):
+    ref = Controller(PARAMS)
+    ctl = Controller(PARAMS, backend=name)
+    for s in _edge_states():
+        r0, r1 = ref.solve(s), ctl.solve(s)
+        assert r1.status == r0.status, (s, r0, r1)
+        assert r1.accel == pytest.approx(r0.accel, abs=tol(name, "agree")), (s, r0, r1)
+        assert r1.role == r0.role and r1.dropped == r0.dropped
+        assert r1.active == r0.active, (s, r0, r1)
+
+
+def test_gs_zero_edge_is_on_the_boundary():
+    p = PARAMS
+    g0 = K.rear_safety_sampled(28.0, 0.0, 24.0, p.v_min, p.a_min, p.delta, p.dt)
+    assert K.rear_safety_sampled(28.0, g0, 24.0, p.v_min, p.a_min, p.delta, p.dt) == \
+        pytest.approx(0.0, abs=1e-12)
+
+
+# ---- the batch path ------------------------------------------------------------------
+
+def _batch_arrays(n: int, seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    p = PARAMS
+    v = rng.uniform(p.v_min, p.v_max, n)
+    gap = rng.uniform(0.0, 100.0, n)
+    va = rng.uniform(p.v_min, p.v_max, n)
+    alone = rng.random(n) < 0.2
+    gap[alone] = np.nan
+    va[alone] = np.nan
+    dl = np.where(rng.random(n) < 0.5, rng.uniform(2.0, 80.0, n), np.nan)
+    return {"v": v, "gap": gap, "v_ahead": va, "position": np.zeros(n),
+            "exit_position": rng.uniform(50.0, 2000.0, n), "deadline": dl, "t": np.zeros(n)}
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_batch_agrees_with_closed_form(name):
+    arrays = _batch_arrays(300, seed=3)
+    ref = Controller(PARAMS).solve_batch(**arrays)
+    ctl = Controller(PARAMS, backend=name)
+    for step in range(2):  # the second step is warm-started from the first
+        res = ctl.solve_batch(**arrays)
+        assert res.backend == ctl.backend.name
+        failed = res.status == 3
+        assert failed.mean() <= tol(name, "fail_rate")
+        ok = ~failed
+        assert np.all(np.abs(res.accel[ok] - ref.accel[ok]) <= tol(name, "agree"))
+        assert np.array_equal(res.status[ok], ref.status[ok])
+        # active sets agree where no bound sits closer to the answer than the solvers'
+        # accuracy (a flow bound of 5e-9 at a large gap is "active" to a 1e-8 solver)
+        bounds = batch_bounds(ctl, arrays["v"], ~np.isnan(arrays["gap"]),
+                              arrays["gap"], arrays["v_ahead"], np.full(300, np.nan),
+                              ~np.isnan(arrays["deadline"]), arrays["position"],
+                              arrays["exit_position"], arrays["deadline"], arrays["t"])
+        dist = np.abs(bounds - ref.accel[:, None])
+        clear = ~np.any((dist > K.FEAS_TOL) & (dist <= 1e-6), axis=1)
+        sel = ok & clear
+        assert sel.mean() > 0.5
+        assert np.array_equal(res.active[sel], ref.active[sel])
+        for i in np.flatnonzero(failed):
+            assert res.messages[int(i)]
+        arrays["v"] = np.clip(arrays["v"] + 0.01 * (step + 1), PARAMS.v_min, PARAMS.v_max)
+        ref = Controller(PARAMS).solve_batch(**arrays)
+
+
+def test_batch_final_masks_match_final_problem():
+    rng = np.random.default_rng(11)
+    for _ in range(300):
+        s = as_state(random_state(rng))
+        bounds, g, h_d, passed = CTL._bounds(s)
+        out = K.decide(bounds, g, h_d, passed, s.gap is not None, s.deadline is not None,
+                       False, CTL._leader)
+        role, dropped, cond = out[2], out[4], out[5]
+        p, _ = CTL._final_problem(bounds, role, dropped, s.gap is not None, cond, out[0],
+                                  out[7], out[8])
+        m = final_masks(np.array([bounds]), np.array([role]), np.array([dropped]),
+                        np.array([s.gap is not None]))
+        assert int(m[0]) == p.mask
+
+
+class _Wrong(Backend):
+    """A backend whose solver 'succeeds' with an answer outside the interval."""
+
+    name = "wrong"
+    sparse = True
+
+    def _solve_data(self, P, q, G, h, lb, ub, x0, key):
+        return RawResult(np.asarray(ub, dtype=float) + 5.0, True, "solved")
+
+
+def test_wrong_answers_are_explicit_failures():
+    qp, _ = CASES[0]
+    sol = _Wrong().solve(qp)
+    assert not sol.found and sol.status == "check_failed" and "violates" in sol.message
+    ctl = Controller(PARAMS)
+    ctl.backend = _Wrong()
+    r = ctl.solve({"v": 25.0, "gap": 12.0, "v_ahead": 23.0, "a_ahead": -1.0})
+    assert r.status == "solver_failed" and "failed" in r.message
+    bounds, *_ = ctl._bounds(as_state({"v": 25.0, "gap": 12.0, "v_ahead": 23.0,
+                                       "a_ahead": -1.0}))
+    assert r.accel == max(bounds[K.ACCEL_MIN], bounds[K.SPEED_MIN])
+    res = ctl.solve_batch(**_batch_arrays(50, seed=5))
+    non_emergency = res.status != K.EMERGENCY
+    assert np.all(res.status[non_emergency] == 3)
+    assert len(res.messages) == int(non_emergency.sum())
+    assert np.all(np.isfinite(res.accel))
+
+
+def test_kkt_check_rejects_a_feasible_but_wrong_answer():
+    # min 1/2 a^2 s.t. a <= 1: a = -0.5 is feasible but not optimal (answer 0)
+    qp = QP(P=np.eye(1), q=np.zeros(1), G=np.ones((1, 1)), h=np.ones(1), lb=-np.ones(1) * 3,
+            ub=np.ones(1) * 2, row_names=("r",))
+    *_, failure = check_kkt(qp.P, qp.q, qp.G, qp.h, qp.lb, qp.ub, np.array([-0.5]),
+                            np.zeros(1), np.zeros(1), 1e-6)
+    assert "not optimal" in failure
+
+
+# ---- warm start, errors, settings ------------------------------------------------------
+
+@pytest.mark.skipif("osqp" not in BACKENDS, reason="osqp not installed")
+def test_osqp_warm_start_saves_iterations():
+    from cdqp.variants import comfort_qp
+
+    state = {"v": 25.0, "gap": 12.0, "v_ahead": 23.0, "a_ahead": -1.0}
+    qp1 = comfort_qp(state, a_prev=-2.5)
+    qp2 = comfort_qp(state, a_prev=-2.499)
+    warm = get_backend("osqp", check_termination=1, polishing=False, tolerance=1e-6)
+    cold = get_backend("osqp", check_termination=1, polishing=False, tolerance=1e-6,
+                       warm_start=False)
+    warm.solve(qp1)
+    cold.solve(qp1)
+    w, c = warm.solve(qp2), cold.solve(qp2)
+    assert w.found and c.found
+    assert w.iterations < c.iterations
+    assert abs(w.x[0] - c.x[0]) < 1e-4
+
+
+def test_unknown_backend_error_lists_installed_and_pip():
+    with pytest.raises(UnknownBackendError) as e:
+        get_backend("no_such_solver")
+    assert "installed" in str(e.value) and "closed_form" in str(e.value)
+    with pytest.raises(UnknownBackendError) as e:
+        get_backend("qpsolvers:gurobi")
+    assert 'pip install "cdqp[qpsolvers]"' in str(e.value)
+    with pytest.raises(UnknownBackendError):
+        Controller(backend="no_such_solver")
+
+
+def test_tolerance_table_maps_one_setting():
+    for solver in ("osqp", "clarabel", "proxqp", "piqp", "daqp", "highs", "scs"):
+        opts = TOLERANCE_OPTIONS[solver](1e-7)
+        assert opts, solver
+    assert TOLERANCE_OPTIONS["osqp"](1e-7)["eps_abs"] == 1e-7
+    assert TOLERANCE_OPTIONS["osqp"](1e-7)["polishing"] is True
+
+
+@pytest.mark.skipif("qpsolvers:proxqp" not in BACKENDS, reason="proxqp not installed")
+def test_proxqp_duality_gap_setting():
+    """proxqp with qpsolvers' defaults accepts wrong answers; cdqp's settings do not."""
+    import qpsolvers
+
+    opts = TOLERANCE_OPTIONS["proxqp"](1e-8)
+    assert opts["check_duality_gap"] is True
+    b = get_backend("qpsolvers:proxqp")
+    assert b.solve_options["check_duality_gap"] is True
+    # a Problem 1 instance (safety rows just above a_min) where the defaults go wrong
+    G = np.array([[-1.0], [-1.0], [1.0], [1.0], [1.0], [1.0]])
+    h = np.array([59.88524965, 2.28811306, 55.40924961, -1.73790796, -1.02770773,
+                  -1.72125105])
+    qp = QP(P=np.eye(1), q=np.zeros(1), G=G, h=h, lb=np.array([-3.0]), ub=np.array([2.0]),
+            row_names=tuple("abcdef"))
+    a = CF.solve(qp).x[0]
+    x = qpsolvers.solve_qp(qp.P, qp.q, qp.G, qp.h, lb=qp.lb, ub=qp.ub, solver="proxqp")
+    assert abs(float(x[0]) - a) > 0.1  # qpsolvers' defaults: "success", 0.21 off
+    sol = b.solve(qp)  # cdqp's settings: an explicit failure, never the wrong answer
+    assert (not sol.found and sol.message) or abs(sol.x[0] - a) <= 1e-6
+    for qp, a in CASES[:200]:
+        sol = b.solve(qp)
+        if sol.found:
+            assert abs(sol.x[0] - a) <= 1e-6
+
+
+@pytest.mark.skipif("cvxpy" not in BACKENDS, reason="cvxpy not installed")
+def test_cvxpy_solver_option_and_dpp():
+    import cvxpy as cp
+
+    ctl = Controller(PARAMS, backend="cvxpy", backend_options={"solver": "OSQP"})
+    assert ctl.backend.solver == "OSQP"
+    r = ctl.solve({"v": 25.0, "gap": 12.0, "v_ahead": 23.0, "a_ahead": -1.0})
+    assert r.accel == pytest.approx(Controller(PARAMS).solve(
+        {"v": 25.0, "gap": 12.0, "v_ahead": 23.0, "a_ahead": -1.0}).accel, abs=1e-6)
+    model = next(iter(ctl.backend._models.values()))
+    assert model.problem.is_dcp(dpp=True)
+    assert isinstance(model.q, cp.Parameter)
