@@ -207,6 +207,8 @@ def check_kkt(P, q, G, h, lb, ub, x, z, z_box, tol: float) -> tuple[float, float
     """
     if x is None or not np.all(np.isfinite(x)):
         return math.inf, math.nan, math.nan, f"non-finite answer x={x!r}"
+    if x.shape[0] == 1 and isinstance(G, np.ndarray) and G.shape[0] <= 16:
+        return _check_one(P, q, G, h, lb, ub, x, z, z_box, tol)
     Gx = _matvec(G, x) if G.shape[0] else np.zeros(0)
     lb_real = np.abs(lb) < BIG
     ub_real = np.abs(ub) < BIG
@@ -247,6 +249,52 @@ def check_kkt(P, q, G, h, lb, ub, x, z, z_box, tol: float) -> tuple[float, float
         return max(primal, 0.0), dual, comp, (
             f"complementarity residual {comp:.3g} > {tol:.3g}: the answer is not optimal")
     return max(primal, 0.0), dual, comp, ""
+
+
+def _check_one(P, q, G, h, lb, ub, x, z, z_box, tol):
+    """:func:`check_kkt` for one variable and a few rows, in plain floats (fast path)."""
+    a = float(x[0])
+    g_rows = G[:, 0].tolist()
+    h_rows = h.tolist()
+    lo_b, hi_b = float(lb[0]), float(ub[0])
+    primal = 0.0
+    for g, hk in zip(g_rows, h_rows, strict=True):
+        primal = max(primal, (g * a - hk) / (1.0 + abs(hk)))
+    if abs(lo_b) < BIG:
+        primal = max(primal, (lo_b - a) / (1.0 + abs(lo_b)))
+    if abs(hi_b) < BIG:
+        primal = max(primal, (a - hi_b) / (1.0 + abs(hi_b)))
+    if primal > tol:
+        return primal, math.nan, math.nan, (
+            f"answer violates its constraints by {primal:.3g} (scaled) > {tol:.3g}")
+    if z is None or z_box is None:
+        return primal, math.nan, math.nan, ""
+    zs = [float(v) for v in np.ravel(z)]
+    zb = float(np.ravel(z_box)[0])
+    if not all(map(math.isfinite, [*zs, zb])):
+        return primal, math.inf, math.inf, "non-finite multipliers"
+    grad = float(P[0, 0]) * a + float(q[0])
+    r = grad + zb + sum(g * zk for g, zk in zip(g_rows, zs, strict=True))
+    dual = abs(r) / (1.0 + abs(grad))
+    comp, zneg = 0.0, 0.0
+    for g, hk, zk in zip(g_rows, h_rows, zs, strict=True):
+        comp = max(comp, abs(zk * (hk - g * a)) / ((1.0 + abs(zk)) * (1.0 + abs(hk))))
+        zneg = max(zneg, -zk / (1.0 + abs(hk)))
+    if zb > 0:
+        comp = max(comp, zb * abs(hi_b - a) / ((1 + zb) * (1 + abs(hi_b)))
+                   if abs(hi_b) < BIG else math.inf)
+    elif zb < 0:
+        comp = max(comp, -zb * abs(a - lo_b) / ((1 - zb) * (1 + abs(lo_b)))
+                   if abs(lo_b) < BIG else math.inf)
+    if dual > tol:
+        return primal, dual, comp, (
+            f"stationarity residual {dual:.3g} > {tol:.3g}: the answer is not optimal")
+    if zneg > tol:
+        return primal, dual, comp, f"negative multiplier {-zneg:.3g}"
+    if comp > tol:
+        return primal, dual, comp, (
+            f"complementarity residual {comp:.3g} > {tol:.3g}: the answer is not optimal")
+    return primal, dual, comp, ""
 
 
 class Backend:

@@ -271,10 +271,15 @@ def _solve_each(backend, b, m, tg, x0):
     x = np.full(nv, np.nan)
     ok = np.zeros(nv, dtype=bool)
     msg = [""] * nv
+    eye = np.eye(1)
     for j in range(nv):
-        P, q, G, h, lb, ub, _, _ = block_qp(b[j:j + 1], m[j:j + 1], tg[j:j + 1])
-        names = tuple(K.ROW_NAMES[k] for k in G_ROWS if (int(m[j]) >> k) & 1)
-        qp = QP(P=P.toarray(), q=q, G=G.toarray(), h=h, lb=lb, ub=ub, row_names=names)
+        mj = int(m[j])
+        ks = [int(k) for k in G_ROWS if (mj >> k) & 1]
+        coef = _SIGN[ks]
+        qp = QP(P=eye, q=np.array([-tg[j]]), G=coef.reshape(-1, 1), h=coef * b[j, ks],
+                lb=np.array([b[j, K.ACCEL_MIN] if (mj >> K.ACCEL_MIN) & 1 else -1e20]),
+                ub=np.array([b[j, K.ACCEL_MAX] if (mj >> K.ACCEL_MAX) & 1 else 1e20]),
+                row_names=tuple(K.ROW_NAMES[k] for k in ks))
         raw = backend._solve_data(qp.P, qp.q, qp.G, qp.h, qp.lb, qp.ub,
                                   None if x0 is None else x0[j:j + 1], (qp.n, qp.m))
         sol = backend._judge(qp, raw)

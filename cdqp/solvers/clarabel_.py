@@ -65,26 +65,34 @@ class ClarabelBackend(Backend):
 
     def _prepare(self, P, q, G, h, lb, ub, key):
         t0 = time.perf_counter()
-        Pt, A, b, iu, il = _conic(P, q, G, h, lb, ub)
         dense = not sp.issparse(G)
+        iu = np.flatnonzero(np.abs(ub) < BIG)
+        il = np.flatnonzero(np.abs(lb) < BIG)
         k = (key, iu.tobytes(), il.tobytes(),
              (G != 0).tobytes() if dense else None, (P != 0).tobytes() if dense else None)
         c = self._cache.get(k)
+        if (dense and c is not None and c[0].is_data_update_allowed()
+                and np.array_equal(c[3], P) and np.array_equal(c[4], G)):
+            # same matrices as last time (the usual case): only q and b change
+            c[0].update(q=q.copy(), b=np.concatenate([h, ub[iu], -lb[il]]))
+            return c[0], iu, il, time.perf_counter() - t0
+        Pt, A, b, iu, il = _conic(P, q, G, h, lb, ub)
+        keep = (P.copy(), G.copy()) if dense else (None, None)
         if c is not None and c[0].is_data_update_allowed():
-            s, Px, Ax = c
+            s, Px, Ax = c[0], c[1], c[2]
             upd: dict[str, Any] = {"q": q.copy(), "b": b}
             if not np.array_equal(Px, Pt.data):
                 upd["P"] = Pt.data.copy()
             if not np.array_equal(Ax, A.data):
                 upd["A"] = A.data.copy()
             s.update(**upd)
-            self._cache[k] = (s, Pt.data.copy(), A.data.copy())
+            self._cache[k] = (s, Pt.data.copy(), A.data.copy(), *keep)
         else:
             cones = [clarabel.NonnegativeConeT(A.shape[0])] if A.shape[0] else []
             s = clarabel.DefaultSolver(Pt, q.copy(), A, b, cones, self.settings)
             if len(self._cache) >= 16:
                 self._cache.pop(next(iter(self._cache)))
-            self._cache[k] = (s, Pt.data.copy(), A.data.copy())
+            self._cache[k] = (s, Pt.data.copy(), A.data.copy(), *keep)
         return s, iu, il, time.perf_counter() - t0
 
     def _solve_data(self, P, q, G, h, lb, ub, x0, key) -> RawResult:

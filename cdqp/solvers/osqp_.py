@@ -34,12 +34,14 @@ _SOLVED = 1
 
 
 class _Cached:
-    __slots__ = ("Ax", "Px", "solver")
+    __slots__ = ("Ax", "G", "P", "Px", "solver")
 
-    def __init__(self, solver, Px, Ax) -> None:
+    def __init__(self, solver, Px, Ax, P=None, G=None) -> None:
         self.solver = solver
         self.Px = Px
         self.Ax = Ax
+        self.P = P  # dense input last seen (skips recomputing Px/Ax when unchanged)
+        self.G = G
 
 
 def _lu(G, h, lb, ub):
@@ -110,13 +112,17 @@ class OSQPBackend(Backend):
             Pt, A = _osqp_matrices(P, G)
             s = osqp.OSQP()
             s.setup(Pt, q.copy(), A, lo, up, **self.settings)
-            c = _Cached(s, Pt.data.copy(), A.data.copy())
+            c = _Cached(s, Pt.data.copy(), A.data.copy(), P.copy() if dense else None,
+                        G.copy() if dense else None)
             if len(self._cache) >= 16:
                 self._cache.pop(next(iter(self._cache)))
             self._cache[k] = c
         else:
-            if dense:
+            if dense and np.array_equal(c.P, P) and np.array_equal(c.G, G):
+                Px, Ax = c.Px, c.Ax
+            elif dense:
                 Px, Ax = _dense_values(P, G)
+                c.P, c.G = P.copy(), G.copy()
             else:
                 Pt, A = _osqp_matrices(P, G)
                 Px, Ax = Pt.data, A.data

@@ -1,0 +1,163 @@
+"""``cdqp bench solvers``: every installed backend on the same Problem 1 instances.
+
+Measured in one run: per-call time of ``Backend.solve`` (median, min-max), ratio to the
+closed form, largest disagreement with it [m/s^2], explicit failures; the solver's own
+call without cdqp's wrapper (``Backend.raw_call``: only the solver's update/solve, data
+prepared beforehand) and the wrapper's overhead; and the batch path's time per vehicle
+(``Controller.solve_batch`` with the backend, one block QP) at N = 100, 1000, 10000.
+Benchmarks print; tests do not time things.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .. import kernel as K
+from ..controller import Controller
+from ..params import Params
+from ..problem import QP
+from ..solvers import available_backends, get_backend
+from ..state import as_state
+
+__all__ = ["final_qps", "run_solver_benchmark"]
+
+
+def _state(rng: np.random.Generator, p: Params) -> dict:
+    s: dict = {"v": float(rng.uniform(p.v_min, p.v_max))}
+    if rng.random() < 0.8:
+        s["gap"] = float(rng.uniform(0.0, 120.0))
+        s["v_ahead"] = float(rng.uniform(p.v_min, p.v_max))
+    if rng.random() < 0.5:
+        s.update(position=0.0, exit_position=float(rng.uniform(50.0, 2000.0)),
+                 deadline=float(rng.uniform(1.0, 80.0)), t=0.0)
+    return s
+
+
+def final_qps(ctl: Controller, n: int, seed: int = 0) -> list[tuple[QP, float]]:
+    """``n`` final Problem 1 QPs (as the controller sends them to a backend) from random
+    states, each with the closed form's answer [m/s^2]; emergencies are skipped."""
+    rng = np.random.default_rng(seed)
+    out: list[tuple[QP, float]] = []
+    while len(out) < n:
+        s = as_state(_state(rng, ctl.params))
+        bounds, g, h_d, passed = ctl._bounds(s)
+        a, status, role, _, dropped, cond, _, lo, hi, _ = K.decide(
+            bounds, g, h_d, passed, s.gap is not None, s.deadline is not None, False,
+            ctl._leader)
+        if status == K.EMERGENCY:
+            continue
+        problem, target = ctl._final_problem(bounds, role, dropped, s.gap is not None,
+                                             cond, a, lo, hi)
+        qp = problem.to_qp()
+        if target != 0.0:
+            qp = QP(P=qp.P, q=np.array([-target]), G=qp.G, h=qp.h, lb=qp.lb, ub=qp.ub,
+                    row_names=qp.row_names)
+        out.append((qp, a))
+    return out
+
+
+def _batch_arrays(n: int, p: Params, seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    v = rng.uniform(p.v_min, p.v_max, n)
+    gap = rng.uniform(0.0, 100.0, n)
+    va = rng.uniform(p.v_min, p.v_max, n)
+    alone = rng.random(n) < 0.2
+    gap[alone] = np.nan
+    va[alone] = np.nan
+    return {"v": v, "gap": gap, "v_ahead": va}
+
+
+def _fmt(x: float, unit: float = 1e6) -> str:
+    return "-" if not math.isfinite(x) else f"{x * unit:.1f}"
+
+
+def run_solver_benchmark(quick: bool = False, out_dir=None) -> dict:
+    """Run the solver benchmark, print its tables and return the figures.
+
+    Parameters
+    ----------
+    quick : bool
+        Fewer problems (200 instead of 1000) and batch sizes N = 100, 1000 only.
+    out_dir : path-like, optional
+        Where to write ``bench_solvers.json``.
+
+    Returns
+    -------
+    dict
+        ``{"single": {backend: {...}}, "batch": {backend: {N: s_per_vehicle}}}``.
+    """
+    ctl = Controller()
+    n = 200 if quick else 1000
+    cases = final_qps(ctl, n, seed=1)
+    backends = available_backends()
+    single: dict[str, dict] = {}
+    for name in backends:
+        b = get_backend(name)
+        times, worst, fails = [], 0.0, 0
+        for qp, _a in cases[:20]:  # warm-up: set-up and caches
+            b.solve(qp)
+        for qp, a in cases:
+            t0 = time.perf_counter()
+            sol = b.solve(qp)
+            times.append(time.perf_counter() - t0)
+            if sol.found and sol.x is not None:
+                worst = max(worst, abs(float(sol.x[0]) - a))
+            else:
+                fails += 1
+        raw_times = []
+        if not b.is_closed_form:
+            for qp, _a in cases[: min(200, n)]:
+                call = b.raw_call(qp)
+                call()
+                t0 = time.perf_counter()
+                call()
+                raw_times.append(time.perf_counter() - t0)
+        t = np.array(times)
+        raw = float(np.median(raw_times)) if raw_times else math.nan
+        single[name] = {"median": float(np.median(t)), "min": float(t.min()),
+                        "max": float(t.max()), "max_disagreement": worst, "failures": fails,
+                        "raw_median": raw, "n": len(cases)}
+    cf = single["closed_form"]["median"]
+    print(f"Problem 1, {n} final QPs from random states (times in microseconds)")
+    head = (f"{'backend':<20} {'median':>8} {'min-max':>17} {'x closed':>9} "
+            f"{'max |da|':>9} {'fail':>5} {'raw':>8} {'overhead':>9}")
+    print(head)
+    print("-" * len(head))
+    for name, r in single.items():
+        over = (r["median"] - r["raw_median"]) / r["raw_median"] if math.isfinite(
+            r["raw_median"]) else math.nan
+        r["ratio_closed_form"] = r["median"] / cf
+        r["overhead"] = over
+        rng_s = f"{_fmt(r['min'])}-{_fmt(r['max'])}"
+        print(f"{name:<20} {_fmt(r['median']):>8} {rng_s:>17} {r['ratio_closed_form']:>9.1f} "
+              f"{r['max_disagreement']:>9.1e} {r['failures']:>5} {_fmt(r['raw_median']):>8} "
+              f"{'-' if not math.isfinite(over) else f'{over:+.0%}':>9}")
+    sizes = (100, 1000) if quick else (100, 1000, 10000)
+    batch_backends = [b for b in ("closed_form", "osqp", "clarabel", "cvxpy",
+                                  "qpsolvers:daqp", "qpsolvers:proxqp") if b in backends]
+    batch: dict[str, dict[int, float]] = {}
+    print("\nBatch path (Controller.solve_batch, one block-diagonal QP), "
+          "microseconds per vehicle")
+    print(f"{'backend':<20} " + " ".join(f"{'N=' + str(s):>10}" for s in sizes))
+    for name in batch_backends:
+        c = Controller(backend=name)
+        batch[name] = {}
+        for size in sizes:
+            arrays = _batch_arrays(size, ctl.params, seed=size)
+            c.solve_batch(**arrays)  # set-up, compile, warm start
+            arrays["v"] = np.clip(arrays["v"] + 0.01, ctl.params.v_min, ctl.params.v_max)
+            t0 = time.perf_counter()
+            c.solve_batch(**arrays)
+            batch[name][size] = (time.perf_counter() - t0) / size
+        print(f"{name:<20} " + " ".join(f"{_fmt(batch[name][s]):>10}" for s in sizes))
+    data = {"single": single, "batch": batch, "quick": quick}
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "bench_solvers.json").write_text(json.dumps(data, indent=2, default=str))
+    return data
