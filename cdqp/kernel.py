@@ -95,7 +95,7 @@ BOUNDARY_TOL = 1e-9
 # ---- the safety functions ------------------------------------------------------------
 
 
-@register_jitable(inline="always")
+@register_jitable
 def rear_safety_paper(v, gap, v_ahead, v_min, a_min, delta):
     r"""The paper's rear-end safety function ``g_s`` [m] (eq. rearSafety), safe iff ``<= 0``.
 
@@ -110,7 +110,7 @@ def rear_safety_paper(v, gap, v_ahead, v_min, a_min, delta):
     return g
 
 
-@register_jitable(inline="always")
+@register_jitable
 def sampled_margin(x, brake, dt):
     r"""Margin ``m(x)`` [m] of the sampled safe set, ``x = v - v_min >= 0``.
 
@@ -127,14 +127,14 @@ def sampled_margin(x, brake, dt):
     return brake * dt * dt * 0.125
 
 
-@register_jitable(inline="always")
+@register_jitable
 def rear_safety_sampled(v, gap, v_ahead, v_min, a_min, delta, dt):
     """Sampled-data safety function ``g_s + m(v - v_min)`` [m]; safe iff ``<= 0``."""
     return rear_safety_paper(v, gap, v_ahead, v_min, a_min, delta) + sampled_margin(
         v - v_min, -a_min, dt)
 
 
-@register_jitable(inline="always")
+@register_jitable
 def predecessor_step(v_p, a_p, dt, v_min, brake, worst):
     """Displacement [m] and end speed [m/s] of the vehicle ahead over one period.
 
@@ -151,7 +151,7 @@ def predecessor_step(v_p, a_p, dt, v_min, brake, worst):
     return v_p * dt + 0.5 * a_p * dt * dt, v_p + a_p * dt
 
 
-@register_jitable(inline="always")
+@register_jitable
 def sampled_safety_bound(v, gap, disp_p, v_p_end, v_min, brake, dt, delta):
     r"""Largest ``a`` [m/s^2] whose end-of-period state is in the sampled safe set.
 
@@ -195,7 +195,7 @@ def sampled_safety_bound(v, gap, disp_p, v_p_end, v_min, brake, dt, delta):
     return (w - x) / dt
 
 
-@register_jitable(inline="always")
+@register_jitable
 def in_step_bound(v_hat, gap, a_p, dt, delta):
     r"""Bound keeping ``gap >= delta`` *inside* the period when the vehicle ahead holds ``a_p``.
 
@@ -212,7 +212,7 @@ def in_step_bound(v_hat, gap, a_p, dt, delta):
     return a_p - v_hat * v_hat / (2.0 * G)
 
 
-@register_jitable(inline="always")
+@register_jitable
 def continuous_safety_bound(v, gap, v_p, a_p, v_min, a_min, delta, tol):
     r"""The paper's ``g_s = 0 => dg_s/dt <= 0`` as a row (Definition 1, eq. safetyDerivative).
 
@@ -235,7 +235,7 @@ def continuous_safety_bound(v, gap, v_p, a_p, v_min, a_min, delta, tol):
 # ---- building the rows -------------------------------------------------------------
 
 
-@register_jitable(inline="always")
+@register_jitable
 def build_bounds(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps,
                  v, has_ahead, gap, v_ahead, a_ahead, ratio,
                  has_deadline, position, exit_position, deadline, t):
@@ -290,7 +290,9 @@ def build_bounds(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety
             safety = sampled_safety_bound(v, gap, disp, v_end, v_min, brake, dt,
                                           delta + eps)
             if communicated:
-                in_step = in_step_bound(v - v_ahead, gap, a_p, dt, delta + eps)
+                # exact in-period condition on gap >= delta itself: no rounding margin
+                # needed, and none wanted (it would cut the backup at G ~ 0)
+                in_step = in_step_bound(v - v_ahead, gap, a_p, dt, delta)
         else:
             g = rear_safety_paper(v, gap, v_ahead, v_min, a_min, delta)
             safety = continuous_safety_bound(v, gap, v_ahead, a_p, v_min, a_min, delta,
@@ -435,7 +437,7 @@ def active_rows(bounds, mask, a):
             | _act(bounds[8], mask, 8, a, tol))
 
 
-@register_jitable(inline="always")
+@register_jitable
 def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_policy):
     """The paper's policy on top of Problem 1 (paper §III and §IV; DESIGN.md §3).
 
@@ -554,7 +556,7 @@ def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_poli
     return (a, status, LEADER, act, dropped & present, cond, 0, lo, hi, relaxed)
 
 
-@register_jitable(inline="always")
+@register_jitable
 def flow_ratio_builtin(code, p0, p1, p2, p3, v, gap):
     """Compiled flow ratio ``|F_phat|/F_v`` [1/s] of the shipped drag models (by code)."""
     if code == 1:  # Zabat: v |eta'| / (2 (1 - eta))
