@@ -1,0 +1,62 @@
+"""``cdqp simulate [paper | CONFIG.toml] --seed N --out DIR [--backend NAME] [--set k=v ...]``.
+
+Resolves the scenario (built-in or file, then overrides; any bad key or value is a
+:class:`~cdqp.errors.ConfigError` before anything runs), simulates it, writes the
+outputs atomically into ``--out`` and prints a summary table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+__all__ = ["add_arguments", "run"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the ``simulate`` options on ``parser``."""
+    parser.add_argument("scenario", nargs="?", default="paper",
+                        help="built-in scenario name ('paper') or a TOML config file")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--out", default=None,
+                        help="output directory (default runs/<scenario>-seed<N>)")
+    parser.add_argument("--backend", default=None,
+                        help="QP backend (default: the scenario's, closed_form)")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="KEY=VALUE",
+                        help="override a config value, e.g. params.v_min=22 or "
+                             "duration=60 (repeatable)")
+    parser.add_argument("--record-every", type=int, default=1, metavar="K",
+                        help="record trajectories every K periods (0: off; default 1)")
+    parser.add_argument("--no-figures", action="store_true", help="skip the figures")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``cdqp simulate``; returns the exit status (0 ok, 1 collisions found)."""
+    from pathlib import Path
+
+    from ..errors import ConfigError
+    from .config import load_scenario
+    from .engine import simulate
+    from .metrics import summary_table
+    from .output import write_run
+
+    overrides = list(args.overrides)
+    if args.backend:
+        overrides.append(f"backend={args.backend!s}")
+    if args.seed < 0:
+        raise ConfigError("--seed", args.seed, "must be >= 0")
+    if args.record_every < 0:
+        raise ConfigError("--record-every", args.record_every, "must be >= 0")
+    scenario = load_scenario(args.scenario, overrides)
+    out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-seed{args.seed}"
+    long_run = scenario.n_steps * 50 > 200_000 or scenario.backend != "closed_form"
+    result = simulate(scenario, args.seed, record_every=args.record_every,
+                      progress=long_run and not args.no_progress and sys.stderr.isatty())
+    summary = write_run(result, out, figures=not args.no_figures)
+    print(summary_table(summary))
+    print(f"outputs: {out}/ (trajectories.parquet, events.parquet, vehicles.parquet, "
+          "summary.json, config.toml" + (", figures/" if summary.get("figures") else "")
+          + ")")
+    return 1 if summary["safety"]["collisions"] else 0

@@ -1,0 +1,187 @@
+"""The run summary (``summary.json``): counts, safety, platoons, energy, activity, timing.
+
+Definitions (also in ``docs/simulator.md``):
+
+* **collision** — a vehicle-period in which the bumper-to-bumper gap to the vehicle
+  ahead falls below ``delta`` (by more than 1e-9 m of rounding), at the sample or at
+  any instant between samples; the between-sample minimum is exact under the
+  zero-order hold (the gap is a quadratic in time over the period).
+* **in a platoon** — a vehicle that is a *follower* (Problem 1 as a follower is
+  feasible) with ``gap <= delta + platoon_gap`` and ``|v_hat| <= platoon_speed_tol``.
+  A *platoon* (for sizes) is a maximal chain of consecutive vehicles each in a platoon
+  behind the one ahead, plus its head; sizes are counted per control period.
+* **energy** — drag work ``sum_k F(v_k, gap_k) * ds_k`` [J] with ``ds_k`` the exact ZOH
+  displacement of period ``k``; the **baseline** evaluates the *same* trajectories with
+  no drafting benefit, ``F(v_k, inf)`` (i.e. :class:`~cdqp.drag.QuadraticDrag` with the
+  same ``k``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from . import _kernel as SK
+from ._decide import ENTRY_REASONS
+from .engine import SimResult
+from .scenario import scenario_to_dict
+
+__all__ = ["PLATOON_DEFINITION", "summarize", "summary_table"]
+
+PLATOON_DEFINITION = ("follower with gap <= delta + platoon_gap and |v_hat| <= "
+                      "platoon_speed_tol")
+
+
+def _f(x: float) -> float | None:
+    """JSON-safe float (None for inf/nan)."""
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def summarize(result: SimResult) -> dict[str, Any]:
+    """Build the run summary of ``result`` (JSON-able; timing under ``"timing"``).
+
+    Everything except ``timing`` is a deterministic function of the scenario and seed.
+    """
+    sc = result.scenario
+    veh = result.vehicles
+    c = result.counters
+    tot = result.totals
+    state = veh["state"]
+    entered = state != SK.PENDING
+    entered &= state != SK.DISCARDED
+    exited = state == SK.EXITED
+    reasons = {name: int(np.count_nonzero((state == SK.DISCARDED)
+                                          & (veh["discard_reason"] == j)))
+               for j, name in enumerate(ENTRY_REASONS) if name}
+    hist = result.platoon_size_hist
+    sizes = np.arange(hist.size)
+    n_pl = int(hist.sum())
+    e, e0 = tot["energy"], tot["energy_baseline"]
+    e_veh = veh["energy"][entered]
+    e0_veh = veh["energy_baseline"][entered]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        saving_veh = np.where(e0_veh > 0, 1.0 - e_veh / e0_veh, np.nan)
+    km = veh["distance"][entered].sum() / 1000.0
+    kinds = result.events["kind"]
+    n_ev = {name: int(np.count_nonzero(kinds == j)) for j, name in enumerate(SK.EVENT_NAMES)}
+    delta = sc.params.delta
+    summary: dict[str, Any] = {
+        "scenario": sc.name,
+        "seed": result.seed,
+        "duration_s": sc.duration,
+        "candidates": len(result.candidates),
+        "entered": int(np.count_nonzero(entered)),
+        "discarded": int(np.count_nonzero(state == SK.DISCARDED)),
+        "discarded_by_reason": reasons,
+        "not_arrived": int(np.count_nonzero(state == SK.PENDING)),
+        "exited": int(np.count_nonzero(exited)),
+        "on_road_at_end": int(c["n_on_road"]),
+        "inflow_veh_per_h": int(np.count_nonzero(entered)) / sc.duration * 3600.0,
+        "safety": {
+            "delta_m": delta,
+            "min_gap_m": _f(min(tot["min_gap_at_samples"], tot["min_gap_between_samples"])),
+            "min_gap_at_samples_m": _f(tot["min_gap_at_samples"]),
+            "min_gap_between_samples_m": _f(tot["min_gap_between_samples"]),
+            "collisions": c["collisions_at_samples"] + c["collisions_between_samples"],
+            "collisions_at_samples": c["collisions_at_samples"],
+            "collisions_between_samples": c["collisions_between_samples"],
+            "max_speed_above_v_max": tot["max_speed_above_v_max"],
+            "max_speed_below_v_min": tot["max_speed_below_v_min"],
+            "max_accel_above_a_max": tot["max_accel_above_a_max"],
+            "max_accel_below_a_min": tot["max_accel_below_a_min"],
+            "accel_clipped": 0,
+        },
+        "deadlines": {
+            "misses": int(np.count_nonzero(veh["deadline_missed"])),
+            "late_on_road_at_end": int(np.count_nonzero(veh["late_on_road"])),
+            "relaxations": c["deadline_relaxations"],
+            "restorations": c["deadline_restorations"],
+            "late_leader_episodes": c["late_leader_episodes"],
+        },
+        "events": {
+            "entries": n_ev["entry"], "exits": n_ev["exit"], "discards": n_ev["discard"],
+            "splits": c["splits"], "merges": c["merges"],
+            "deadline_relaxations": c["deadline_relaxations"],
+            "late_leader_episodes": c["late_leader_episodes"],
+            "emergencies": c["emergency_episodes"],
+            "emergency_vehicle_steps": c["emergency_steps"],
+            "platoons_started": c["platoons_started"],
+        },
+        "platoons": {
+            "definition": PLATOON_DEFINITION,
+            "platoon_gap_m": sc.platoon_gap,
+            "platoon_speed_tol_mps": sc.platoon_speed_tol,
+            "share_of_vehicle_time": (tot["platoon_time"] / tot["vehicle_time"]
+                                      if tot["vehicle_time"] > 0 else 0.0),
+            "vehicle_time_s": tot["vehicle_time"],
+            "platoon_vehicle_time_s": tot["platoon_time"],
+            "size_histogram_platoon_steps": {str(int(s)): int(hist[s]) for s in sizes
+                                             if hist[s]},
+            "mean_size": float((sizes * hist).sum() / n_pl) if n_pl else 0.0,
+            "max_size": int(sizes[hist > 0].max()) if n_pl else 0,
+            "leader_share_of_vehicle_steps": (c["leader_vehicle_steps"]
+                                              / max(1, c["vehicle_steps"])),
+        },
+        "energy": {
+            "model": sc.drag.name,
+            "total_J": e,
+            "baseline_no_drafting_J": e0,
+            "saving_fraction": 1.0 - e / e0 if e0 > 0 else 0.0,
+            "per_vehicle_mean_J": float(e_veh.mean()) if e_veh.size else 0.0,
+            "per_vehicle_baseline_mean_J": float(e0_veh.mean()) if e0_veh.size else 0.0,
+            "per_vehicle_saving_mean": (float(np.nanmean(saving_veh))
+                                        if np.isfinite(saving_veh).any() else 0.0),
+            "per_vehicle_saving_max": (float(np.nanmax(saving_veh))
+                                       if np.isfinite(saving_veh).any() else 0.0),
+            "per_km_J": e / km if km > 0 else 0.0,
+            "distance_km": km,
+        },
+        "constraint_activity_vehicle_steps": result.activity,
+        "vehicle_steps": result.vehicle_steps,
+        "config": scenario_to_dict(sc),
+        "timing": {
+            "wall_time_s": result.wall_time,
+            "sim_time_s": result.sim_time,
+            "vehicle_steps_per_s": (result.vehicle_steps / result.sim_time
+                                    if result.sim_time > 0 else None),
+        },
+    }
+    return summary
+
+
+def summary_table(summary: dict[str, Any]) -> str:
+    """A short human-readable table of the headline numbers."""
+    s = summary
+    rows = [
+        ("scenario / seed", f"{s['scenario']} / {s['seed']}"),
+        ("candidates", s["candidates"]),
+        ("entered / discarded", f"{s['entered']} / {s['discarded']}"),
+        ("inflow", f"{s['inflow_veh_per_h']:.0f} veh/h"),
+        ("exited / on road at end", f"{s['exited']} / {s['on_road_at_end']}"),
+        ("min gap (samples, between)",
+         f"{s['safety']['min_gap_at_samples_m']:.6f} m, "
+         f"{s['safety']['min_gap_between_samples_m']:.6f} m (delta "
+         f"{s['safety']['delta_m']} m)" if s["safety"]["min_gap_at_samples_m"] is not None
+         else "n/a"),
+        ("collisions", s["safety"]["collisions"]),
+        ("platoon share of vehicle-time", f"{100 * s['platoons']['share_of_vehicle_time']:.1f} %"),
+        ("platoon size (mean, max)",
+         f"{s['platoons']['mean_size']:.2f}, {s['platoons']['max_size']}"),
+        ("splits / merges", f"{s['events']['splits']} / {s['events']['merges']}"),
+        ("deadline relax. / late leaders / misses",
+         f"{s['deadlines']['relaxations']} / {s['deadlines']['late_leader_episodes']} / "
+         f"{s['deadlines']['misses']}"),
+        ("emergencies", s["events"]["emergencies"]),
+        ("drag energy vs no-drafting",
+         f"{s['energy']['total_J'] / 1e6:.3f} MJ vs "
+         f"{s['energy']['baseline_no_drafting_J'] / 1e6:.3f} MJ "
+         f"(saving {100 * s['energy']['saving_fraction']:.2f} %)"),
+        ("vehicle-steps", s["vehicle_steps"]),
+        ("sim time / wall time",
+         f"{s['timing']['sim_time_s'] * 1e3:.1f} ms / {s['timing']['wall_time_s']:.2f} s"),
+    ]
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
