@@ -1,0 +1,208 @@
+"""controller.solve(state): the policy's outcomes, emergencies, errors, the public API."""
+
+from __future__ import annotations
+
+import inspect
+import math
+
+import numpy as np
+import pytest
+
+import cdqp
+from cdqp import Controller, ParameterError, Params, StateError, UnknownBackendError
+from cdqp import kernel as K
+
+P = Params()
+
+
+def test_free_road_leader_brakes_to_v_min_then_cruises():
+    ctl = Controller(P)
+    r = ctl.solve({"v": 30.0})
+    assert (r.role, r.status, r.accel) == ("leader", "optimal", P.a_min)
+    assert r.active == ("accel_min",)
+    r = ctl.solve({"v": 20.1})
+    assert r.accel == pytest.approx(-1.0) and "speed_min" in r.active
+    assert ctl.solve({"v": P.v_min}).accel == 0.0
+    cruise = Controller(P, leader_policy="cruise").solve({"v": 30.0})
+    assert cruise.accel == 0.0
+
+
+def test_follower_closing_in_coasts_and_flow_bounds_a_falling_behind_follower():
+    ctl = Controller(P)
+    r = ctl.solve({"v": 28.0, "gap": 35.0, "v_ahead": 24.0, "a_ahead": -1.0})
+    assert (r.role, r.status, r.accel) == ("follower", "optimal", 0.0)
+    r = ctl.solve({"v": 26.0, "gap": 20.0, "v_ahead": 28.0, "a_ahead": 0.0})
+    ratio = ctl.drag.flow_ratio(26.0, 20.0)
+    assert r.accel == pytest.approx(ratio * (26.0 - 28.0)) and r.active == ("flow",)
+
+
+def test_infeasible1_splits_and_keeps_safety_to_the_vehicle_ahead():
+    ctl = Controller(P)
+    r = ctl.solve({"v": P.v_min, "gap": 50.0, "v_ahead": 26.0, "a_ahead": 0.0})
+    assert r.role == "leader" and r.status == "relaxed"
+    assert "infeasible1" in r.conditions and r.dropped == ("flow",)
+    assert r.accel == 0.0  # the new leader holds v_min
+    # rear-end safety to the vehicle physically ahead stays in the split leader's rows
+    state = {"v": 21.0, "gap": 3.0, "v_ahead": 27.0, "a_ahead": -3.0}
+    split = ctl.solve(state)
+    safety = dict((row.name, row.value) for row in ctl.problem(state).rows)["safety"]
+    assert split.role == "leader" and split.hi <= safety
+
+
+def test_infeasible2_when_flow_asks_more_braking_than_possible():
+    ctl = Controller(P)
+    r = ctl.solve({"v": 21.0, "gap": 2.6, "v_ahead": 33.0, "a_ahead": 0.0})
+    assert "infeasible2" in r.conditions and r.role == "leader"
+
+
+def _deadline_state(**kw):
+    base = {"v": 25.0, "position": 0.0, "exit_position": 1000.0, "t": 0.0}
+    base.update(kw)
+    return base
+
+
+def test_deadline_row_binds_when_active():
+    ctl = Controller(P)
+    # cruising at 25 m/s arrives exactly at t_f = 40 s: h_d = 0, so a >= 0 (eq. deadline)
+    r = ctl.solve(_deadline_state(deadline=40.0))
+    assert r.accel == pytest.approx(0.0, abs=1e-12) and "deadline" in r.active
+    assert r.dropped == ("flow_leader",) or r.accel >= 0
+    # plenty of time: the leader brakes as in the paper
+    assert ctl.solve(_deadline_state(deadline=49.0)).accel == P.a_min
+
+
+def test_deadline_against_safety_is_relaxed_infeasible4():
+    ctl = Controller(P)
+    # close behind a slower vehicle, and late enough that the deadline asks a > 0.6
+    r = ctl.solve(_deadline_state(gap=4.3, v_ahead=24.0, a_ahead=-1.0, deadline=39.9))
+    assert "infeasible4" in r.conditions and r.status == "relaxed"
+    assert r.deadline_relaxed and "deadline" in r.dropped and r.role == "follower"
+    # further back only the flow row conflicts with the deadline (infeasible3)
+    r = ctl.solve(_deadline_state(gap=4.6, v_ahead=24.0, a_ahead=-1.0, deadline=39.9))
+    assert r.conditions == ("infeasible3",) and r.deadline_relaxed
+
+
+def test_late_leader_accelerates_until_the_deadline_holds():
+    ctl = Controller(P)
+    late = _deadline_state(v=25.0, deadline=39.0, deadline_relaxed=True)
+    r = ctl.solve(late)
+    assert "late_leader" in r.conditions and r.accel == P.a_max
+    assert "flow_leader" in r.dropped and r.deadline_relaxed
+    on_time = _deadline_state(v=25.0, deadline=41.0, deadline_relaxed=True)
+    r = ctl.solve(on_time)
+    assert not r.deadline_relaxed and "late_leader" not in r.conditions
+
+
+def test_deadline_passed_is_reported():
+    r = Controller(P).solve(_deadline_state(t=60.0, deadline=40.0))
+    assert "deadline_passed" in r.conditions
+
+
+@pytest.mark.parametrize("form", ["sampled", "continuous"])
+def test_unsafe_state_is_an_emergency_not_an_error(form):
+    ctl = Controller(P, form=form)
+    r = ctl.solve({"v": 30.0, "gap": 3.0, "v_ahead": 22.0})
+    assert r.status == "emergency" and "unsafe_state" in r.conditions
+    assert "safety" in r.violated
+    assert r.accel == P.a_min and math.isfinite(r.accel)
+    near_vmin = ctl.solve({"v": 20.05, "gap": 1.0, "v_ahead": 20.0})
+    assert near_vmin.status == "emergency"
+    if form == "sampled":  # max braking within eq. vConst over the period
+        assert near_vmin.accel == pytest.approx(-0.5)
+
+
+@pytest.mark.parametrize("state", [
+    {"v": math.nan, "gap": 10.0, "v_ahead": 25.0},
+    {"v": 25.0, "gap": -0.1, "v_ahead": 25.0},
+    {"v": 35.0},
+    {"v": 19.0},
+    {"v": 25.0, "gap": math.inf, "v_ahead": 25.0},
+    {"v": 25.0, "gap": 10.0, "v_ahead": 25.0, "a_ahead": -5.0},
+    {"v": 25.0, "gap": 10.0, "v_ahead": 20.05, "a_ahead": -3.0},
+    {"v": 25.0, "deadline": 10.0, "t": 0.0, "position": 0.0, "exit_position": math.nan},
+])
+def test_malformed_states_raise_named_errors(state):
+    ctl = Controller(P)
+    with pytest.raises(StateError) as info:
+        ctl.solve(state)
+    assert info.value.field in str(info.value)
+
+
+def test_batch_errors_name_field_and_index():
+    ctl = Controller(P)
+    v = np.full(4, 25.0)
+    gap = np.array([10.0, 20.0, -1.0, np.nan])
+    va = np.array([25.0, 25.0, 25.0, np.nan])
+    with pytest.raises(StateError, match=r"gap\[2\]=-1.0"):
+        ctl.solve_batch(v, gap, va)
+    with pytest.raises(StateError, match=r"v_ahead\[1\]"):
+        ctl.solve_batch(v, np.array([1.0, 2.0, 3.0, 4.0]), np.array([25, np.nan, 25, 25]))
+    with pytest.raises(StateError, match=r"v\[0\]"):
+        ctl.solve_batch(np.array([np.inf]))
+    with pytest.raises(StateError, match="shape"):
+        ctl.solve_batch(v, gap[:3], va[:3])
+    with pytest.raises(StateError, match="required with deadline"):
+        ctl.solve_batch(v, deadline=v)
+
+
+@pytest.mark.parametrize(("kwargs", "field"), [
+    ({"form": "discrete"}, "form"),
+    ({"predecessor": "psychic"}, "predecessor"),
+    ({"leader_policy": "race"}, "leader_policy"),
+    ({"params": {"v_min": 20}}, "params"),
+])
+def test_bad_controller_options(kwargs, field):
+    with pytest.raises(ParameterError) as info:
+        Controller(**kwargs)
+    assert info.value.field == field
+
+
+def test_unknown_backend_lists_installed():
+    with pytest.raises(UnknownBackendError) as info:
+        Controller(P, backend="gurobi_magic")
+    assert "closed_form" in str(info.value) and "installed" in str(info.value)
+
+
+def test_unknown_keyword_raises_type_error():
+    with pytest.raises(TypeError):
+        Controller(P, dt=0.1)  # type: ignore[call-arg]
+    with pytest.raises(TypeError):
+        Controller(P).solve_batch(np.ones(1) * 25, speed=np.ones(1))  # type: ignore[call-arg]
+
+
+def test_results_never_nan_over_random_states():
+    ctl = Controller(P)
+    rng = np.random.default_rng(0)
+    n = 200_000
+    v = rng.uniform(P.v_min, P.v_max, n)
+    va = rng.uniform(P.v_min, P.v_max, n)
+    gap = rng.uniform(0, 100, n)
+    r = ctl.solve_batch(v, gap, va)
+    assert np.all(np.isfinite(r.accel))
+    assert np.all((r.accel >= P.a_min - 1e-12) & (r.accel <= P.a_max + 1e-12))
+    assert np.all(v + r.accel * P.dt >= P.v_min - 1e-9)
+    emergency = r.status == K.EMERGENCY
+    assert np.array_equal(emergency, r.safety_value > K.SAFE_TOL)
+
+
+def _public_callables():
+    for name in cdqp.__all__:
+        obj = getattr(cdqp, name)
+        if inspect.isclass(obj) and not issubclass(obj, Exception):
+            yield name, obj
+            for meth_name, meth in vars(obj).items():
+                if inspect.isfunction(meth) and not meth_name.startswith("_"):
+                    yield f"{name}.{meth_name}", meth
+        elif inspect.isfunction(obj):
+            yield name, obj
+
+
+@pytest.mark.parametrize(("name", "obj"), list(_public_callables()))
+def test_public_api_is_documented(name, obj):
+    doc = inspect.getdoc(obj)
+    assert doc, f"{name} has no docstring"
+    if inspect.isclass(obj) and "Parameters" in doc:
+        sig = inspect.signature(obj)
+        for p in sig.parameters:
+            if p not in ("self", "args", "kwargs"):
+                assert p in doc, f"{name}: parameter {p!r} undocumented"
