@@ -320,6 +320,10 @@ class Controller:
         mask &= ~(1 << (K.FLOW_LEADER if role == K.FOLLOWER else K.FLOW))
         if not has_ahead:
             mask &= ~((1 << K.SAFETY) | (1 << K.SAFETY_IN_STEP))
+        if hi < lo <= hi + K.FEAS_TOL * (1 + abs(hi)):  # empty by < FEAS_TOL: the lower
+            # rows above hi go down to hi (a solver sees the point [hi, hi])
+            bounds = tuple(min(b, hi) if k in (K.ACCEL_MIN, K.SPEED_MIN, K.DEADLINE)
+                           else b for k, b in enumerate(bounds))
         problem = Problem1(bounds, mask)
         if role == K.LEADER:
             # the leader's choice as a QP objective 1/2 (a - target)^2

@@ -208,6 +208,12 @@ def solve_batch_with_backend(backend, controller, result, v, has_ahead, gap, v_a
     bounds = batch_bounds(controller, v, has_ahead, gap, v_ahead, a_ahead, has_dl,
                           position, exit_position, deadline, t)
     masks = final_masks(bounds, result.role, result.dropped, has_ahead)
+    # an interval empty by less than FEAS_TOL (accepted by the policy) is sent as the
+    # point [hi, hi], as in Controller._final_problem
+    thin = ((result.lo > result.hi)
+            & (result.lo <= result.hi + K.FEAS_TOL * (1 + np.abs(result.hi))))
+    thin = thin[:, None] & ~np.array(K.ROW_IS_UPPER)[None, :]
+    bounds = np.where(thin, np.minimum(bounds, result.hi[:, None]), bounds)
     targets = final_targets(bounds, result.role, result.conditions, controller._leader)
     solve_idx = np.flatnonzero(result.status != K.EMERGENCY)
     accel = result.accel.copy()
