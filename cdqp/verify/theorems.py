@@ -220,7 +220,7 @@ def check_theorem2(params, drag, v, gap, v_ahead, *, predecessor="communicated",
                     *drag.kernel_params(), np.ascontiguousarray(v, dtype=float),
                     np.ascontiguousarray(gap, dtype=float),
                     np.ascontiguousarray(v_ahead, dtype=float),
-                    int(math.ceil(horizon / p.dt)), float(tol_v), float(tol_gap),
+                    math.ceil(horizon / p.dt), float(tol_v), float(tol_gap),
                     out["flags"], out["formed"], out["min_margin"], out["min_vhat"],
                     out["vhat_end"], out["gap_end"])
     return out

@@ -329,7 +329,7 @@ def _roll_one(i, form, pred_model, scenario, leader_policy, v_min, v_max, a_min,
         backup = max(a_min, (v_min - v) / dt)
         if backup > hi_h + K.FEAS_TOL:
             step_flags |= FLAG_BACKUP
-        a, status, role, act, dropped, cond, violated, lo, hi, rel = K.decide_nb(
+        a, status, _role, _act, _dropped, _cond, _violated, _lo, _hi, _rel = K.decide_nb(
             bounds, g, h_d, passed, has_ahead, False, False, leader_policy)
         if status == K.EMERGENCY:
             step_flags |= FLAG_EMERGENCY
@@ -450,7 +450,7 @@ def rollout(params, drag, v, gap, v_ahead, *, form="sampled", predecessor="commu
     v_ahead = np.ascontiguousarray(v_ahead, dtype=float)
     n = v.shape[0]
     p = params
-    n_steps = int(math.ceil(horizon / p.dt - 1e-9))
+    n_steps = math.ceil(horizon / p.dt - 1e-9)
     if stop_when_settled is None:
         stop_when_settled = scenario == "worst_case"
     out = {
