@@ -1,0 +1,72 @@
+"""``cdqp solve``: Problem 1 for one state from the shell (for other stacks and scripts).
+
+Example::
+
+    cdqp solve --v 28 --gap 35 --v-ahead 24 --a-ahead -1
+    cdqp solve --v 25 --position 0 --exit-position 1000 --deadline 40 --t 0 --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+__all__ = ["add_arguments", "run"]
+
+_FIELDS = (("v", "own speed [m/s]"), ("gap", "bumper-to-bumper gap [m]"),
+           ("v_ahead", "speed of the vehicle ahead [m/s]"),
+           ("a_ahead", "communicated acceleration of the vehicle ahead [m/s^2]"),
+           ("position", "own front-bumper position [m]"),
+           ("exit_position", "exit position S [m]"), ("deadline", "deadline t_f [s]"),
+           ("t", "current time [s]"))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``cdqp solve``."""
+    for name, help_text in _FIELDS:
+        parser.add_argument(f"--{name.replace('_', '-')}", dest=name, type=float,
+                            required=name == "v", help=help_text)
+    parser.add_argument("--deadline-relaxed", action="store_true",
+                        help="the deadline was relaxed at the previous step")
+    parser.add_argument("--form", default="sampled", help="sampled | continuous")
+    parser.add_argument("--predecessor", default="communicated",
+                        help="communicated | worst_case")
+    parser.add_argument("--backend", default="closed_form", help="QP backend name")
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="NAME=VALUE", help="a Params field, e.g. --set dt=0.05")
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Solve and print; exit status 0, or 3 for an emergency answer."""
+    from .controller import Controller
+    from .errors import ConfigError
+    from .params import Params
+
+    changes = {}
+    for item in args.overrides:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ConfigError("--set", item, "must look like NAME=VALUE")
+        try:
+            changes[key.strip()] = float(value)
+        except ValueError:
+            raise ConfigError(key, value, "must be a number") from None
+    try:
+        params = Params().replace(**changes)
+    except TypeError as exc:
+        raise ConfigError("--set", sorted(changes), str(exc)) from None
+    ctl = Controller(params, form=args.form, predecessor=args.predecessor,
+                     backend=args.backend)
+    state = {name: getattr(args, name) for name, _ in _FIELDS
+             if getattr(args, name) is not None}
+    state["deadline_relaxed"] = args.deadline_relaxed
+    r = ctl.solve(state)
+    if args.json:
+        print(json.dumps(r._asdict() if hasattr(r, "_asdict") else
+                         {k: getattr(r, k) for k in r.__slots__}, default=list))
+    else:
+        print(f"accel    {r.accel:+.6f} m/s^2\nstatus   {r.status}\nrole     {r.role}\n"
+              f"active   {', '.join(r.active) or '-'}\ndropped  {', '.join(r.dropped) or '-'}\n"
+              f"found    {', '.join(r.conditions) or '-'}\ninterval [{r.lo:.6g}, {r.hi:.6g}]")
+    return 3 if r.status == "emergency" else 0
