@@ -457,7 +457,7 @@ class Controller:
                 v, use_gap, gap, v_ahead, use_a, a_ahead, ratio, use_dl, position,
                 exit_position, deadline, t, use_rel, relaxed, *arrays)
         _run_chunked(K.solve_batch_kernel, n, args)
-        res = BatchResult(*arrays, backend=self.backend_name)
+        res = BatchResult(*arrays, backend=self.backend_name)  # type: ignore[misc, arg-type]
         if not self.backend.is_closed_form:
             nan = np.full(n, np.nan)
             has_ahead = ~np.isnan(gap) if use_gap else np.zeros(n, np.bool_)

@@ -98,8 +98,8 @@ class VehicleState:
             raise StateError("a_ahead", self.a_ahead, "given but there is no vehicle ahead")
         given = [name for name in _DEADLINE_FIELDS if getattr(self, name) is not None]
         if given and len(given) != len(_DEADLINE_FIELDS):
-            missing = [n for n in _DEADLINE_FIELDS if n not in given]
-            raise StateError(missing[0], None,
+            absent = [n for n in _DEADLINE_FIELDS if n not in given]
+            raise StateError(absent[0], None,
                              f"deadline fields {list(_DEADLINE_FIELDS)} come together "
                              f"(given: {given})")
         if not isinstance(self.deadline_relaxed, bool):
