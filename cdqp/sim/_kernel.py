@@ -39,8 +39,8 @@ invalidate_stale_cache(__file__, K.__file__, _decide.__file__)
 
 # ---- layouts ---------------------------------------------------------------------------
 # vehicle floats
-P, V, A, S, TF = range(5)
-NVF = 5
+P, V, A, S, TF, E_ACC, E0_ACC, TON_ACC, DIST_ACC, PT_ACC, MING_ACC = range(11)
+NVF = 11
 # vehicle ints
 ID, ROLE, PID, RELAXED, LATE, EMERG, EXITING = range(7)
 NVI = 7
@@ -58,17 +58,19 @@ STATE_NAMES = ("pending", "on_road", "exited", "discarded")
 # counters
 (C_N, C_STEPS, C_VSTEPS, C_ENTERED, C_DISCARDED, C_EXITED, C_SPLITS, C_MERGES, C_RELAX,
  C_RESTORE, C_LATE, C_EMERG_EP, C_EMERG_STEPS, C_COLL_SAMPLE, C_COLL_BETWEEN, C_INPL_STEPS,
- C_LEADER_STEPS, C_NEXT_PID, C_NEXT_CAND, C_MISSED) = range(20)
+ C_LEADER_STEPS, C_NEXT_PID, C_NEXT_CAND, C_MISSED, C_EXITING) = range(21)
 COUNTER_NAMES = ("n_on_road", "steps", "vehicle_steps", "entered", "discarded", "exited",
                  "splits", "merges", "deadline_relaxations", "deadline_restorations",
                  "late_leader_episodes", "emergency_episodes", "emergency_steps",
                  "collisions_at_samples", "collisions_between_samples",
                  "platoon_vehicle_steps", "leader_vehicle_steps", "platoons_started",
-                 "candidates_processed", "deadline_misses")
-O_ACT = 20
-O_DROP = O_ACT + K.N_ROWS
-O_COND = O_DROP + K.N_ROWS
-O_STATUS = O_COND + len(K.COND_NAMES)
+                 "candidates_processed", "deadline_misses", "exiting")
+# histograms of the bit masks (expanded to per-row counts in Python: O(1) per vehicle)
+N_MASKS = 1 << 9
+O_ACTM = 24
+O_DROPM = O_ACTM + N_MASKS
+O_CONDM = O_DROPM + N_MASKS
+O_STATUS = O_CONDM + N_MASKS
 O_PHIST = O_STATUS + len(K.STATUS_NAMES)
 MAX_PLATOON = 64
 N_CNT = O_PHIST + MAX_PLATOON + 1
@@ -112,7 +114,10 @@ def drag_coefficient(code, mp0, mp1, mp2, mp3, gap):
     if not gap < math.inf:
         return 1.0
     if code == 1:
-        return 1.0 - mp1 * math.exp(-mp2 * gap / mp0)
+        x = mp2 * gap / mp0
+        if x > 40.0:  # mp1 exp(-x) < 2^-57: 1 - it rounds to exactly 1.0
+            return 1.0
+        return 1.0 - mp1 * math.exp(-x)
     if code == 2:
         d = gap if gap > mp3 else mp3
         c = mp0 * d ** mp1 + mp2
@@ -184,13 +189,36 @@ def capacity_check(k, vf, cnt, cf, ci, cand, ev_f, rec_f, bufn):
 
 
 @numba.njit(cache=True)
+def flush_vehicle(vf, vi, sf, i):
+    """Copy on-road accumulators of vehicle slot ``i`` into its candidate statistics."""
+    vid = vi[ID, i]
+    sf[ENERGY, vid] = vf[E_ACC, i]
+    sf[ENERGY_BASE, vid] = vf[E0_ACC, i]
+    sf[TIME_ON, vid] = vf[TON_ACC, i]
+    sf[DIST, vid] = vf[DIST_ACC, i]
+    sf[PLATOON_T, vid] = vf[PT_ACC, i]
+    sf[MIN_GAP, vid] = vf[MING_ACC, i]
+
+
+@numba.njit(cache=True)
+def flush_on_road(vf, vi, sf, cnt):
+    """Flush the accumulators of every vehicle still on the road (end of run)."""
+    for i in range(cnt[C_N]):
+        flush_vehicle(vf, vi, sf, i)
+
+
+@numba.njit(cache=True)
 def remove_exited(t_now, vf, vi, sf, si, cnt, ev_f, ev_i, bufn):
     """Remove the vehicles flagged ``EXITING``; record exits and deadline misses."""
+    if cnt[C_EXITING] == 0:
+        return
+    cnt[C_EXITING] = 0
     n = cnt[C_N]
     j = 0
     for i in range(n):
         vid = vi[ID, i]
         if vi[EXITING, i]:
+            flush_vehicle(vf, vi, sf, i)
             si[STATE, vid] = EXITED
             cnt[C_EXITED] += 1
             t_exit = sf[EXIT_T, vid]
@@ -263,6 +291,9 @@ def admit(k, vf, vi, sf, si, cnt, cf, ci, cand, ev_f, ev_i, bufn):
         vf[A, j] = 0.0
         vf[S, j] = s_exit
         vf[TF, j] = tf
+        for f in range(E_ACC, MING_ACC):
+            vf[f, j] = 0.0
+        vf[MING_ACC, j] = math.inf
         vi[ID, j] = vid
         vi[ROLE, j] = -1
         vi[PID, j] = -1
@@ -274,7 +305,6 @@ def admit(k, vf, vi, sf, si, cnt, cf, ci, cand, ev_f, ev_i, bufn):
         si[STATE, vid] = ON_ROAD
         sf[ENTRY_T, vid] = t
         sf[DEADLINE_T, vid] = tf
-        sf[MIN_GAP, vid] = math.inf
         cnt[C_ENTERED] += 1
         push_event(ev_f, ev_i, bufn, t, p0, vid, EV_ENTRY, vi[ID, j - 1] if has_a else -1)
 
@@ -389,22 +419,17 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, cf, ci, ev_f, ev_i, rec_f, rec_i, bufn
         # ---- counters -------------------------------------------------------------------
         cnt[C_VSTEPS] += 1
         cnt[O_STATUS + status] += 1
-        for r in range(K.N_ROWS):
-            if (act >> r) & 1:
-                cnt[O_ACT + r] += 1
-            if (dropped >> r) & 1:
-                cnt[O_DROP + r] += 1
-        for c in range(len(K.COND_NAMES)):
-            if (cond >> c) & 1:
-                cnt[O_COND + c] += 1
+        cnt[O_ACTM + act] += 1
+        cnt[O_DROPM + dropped] += 1
+        cnt[O_CONDM + cond] += 1
         in_pl = False
         if has_ahead:
             dv = v - v_a
             in_pl = role == K.FOLLOWER and gap <= pgap and abs(dv) <= pvtol
             if gap < gl[G_MIN_GAP]:
                 gl[G_MIN_GAP] = gap
-            if gap < sf[MIN_GAP, vid]:
-                sf[MIN_GAP, vid] = gap
+            if gap < vf[MING_ACC, i]:
+                vf[MING_ACC, i] = gap
             mg = min_gap_in_step(gap, v, v_a, a, a_a, dt)
             if mg < gl[G_MIN_GAP_BETWEEN]:
                 gl[G_MIN_GAP_BETWEEN] = mg
@@ -416,7 +441,7 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, cf, ci, ev_f, ev_i, rec_f, rec_i, bufn
         if in_pl:
             chain += 1
             cnt[C_INPL_STEPS] += 1
-            sf[PLATOON_T, vid] += dt
+            vf[PT_ACC, i] += dt
             gl[G_PTIME] += dt
         else:
             _flush_platoon(cnt, chain)
@@ -449,10 +474,10 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, cf, ci, ev_f, ev_i, rec_f, rec_i, bufn
         f_free = kdrag * v * v
         e_base = f_free * ds
         e = e_base * drag_coefficient(code, mp0, mp1, mp2, mp3, gap) if has_ahead else e_base
-        sf[ENERGY, vid] += e
-        sf[ENERGY_BASE, vid] += e_base
-        sf[TIME_ON, vid] += dt
-        sf[DIST, vid] += ds
+        vf[E_ACC, i] += e
+        vf[E0_ACC, i] += e_base
+        vf[TON_ACC, i] += dt
+        vf[DIST_ACC, i] += ds
         gl[G_ENERGY] += e
         gl[G_ENERGY_BASE] += e_base
         gl[G_VTIME] += dt
@@ -466,6 +491,7 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, cf, ci, ev_f, ev_i, rec_f, rec_i, bufn
             gl[G_V_UNDER] = v_min - v_new
         if p_new >= vf[S, i]:
             vi[EXITING, i] = 1
+            cnt[C_EXITING] += 1
             sf[EXIT_T, vid] = t + crossing_time(vf[S, i] - p, v, a)
         prev_p = p
         prev_v = v

@@ -250,6 +250,7 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
         bar.close()
     # exits during the last period
     SK.remove_exited(n_steps * p.dt, vf, vi, sf, si, cnt, buf.ev_f, buf.ev_i, buf.bufn)
+    SK.flush_on_road(vf, vi, sf, cnt)
     final_t = n_steps * p.dt
     return _assemble(scenario, seed, candidates, buf, sf, si, cnt, gl, record_every,
                      final_t, wall0, sim_time, vf, vi)
@@ -319,10 +320,16 @@ def _assemble(scenario, seed, candidates, buf, sf, si, cnt, gl, record_every, fi
     on_road = vehicles["state"] == SK.ON_ROAD
     vehicles["late_on_road"] = on_road & (vehicles["deadline"] < final_t)
     counters = {name: int(cnt[j]) for j, name in enumerate(SK.COUNTER_NAMES)}
+    masks = np.arange(SK.N_MASKS)
+
+    def per_bit(offset: int, names: tuple[str, ...]) -> dict[str, int]:
+        h = cnt[offset:offset + SK.N_MASKS]
+        return {nm: int(h[(masks >> j) & 1 == 1].sum()) for j, nm in enumerate(names)}
+
     activity = {
-        "active": {nm: int(cnt[SK.O_ACT + j]) for j, nm in enumerate(K.ROW_NAMES)},
-        "dropped": {nm: int(cnt[SK.O_DROP + j]) for j, nm in enumerate(K.ROW_NAMES)},
-        "conditions": {nm: int(cnt[SK.O_COND + j]) for j, nm in enumerate(K.COND_NAMES)},
+        "active": per_bit(SK.O_ACTM, K.ROW_NAMES),
+        "dropped": per_bit(SK.O_DROPM, K.ROW_NAMES),
+        "conditions": per_bit(SK.O_CONDM, K.COND_NAMES),
         "status": {nm: int(cnt[SK.O_STATUS + j]) for j, nm in enumerate(K.STATUS_NAMES)},
     }
     totals = {"min_gap_at_samples": float(gl[SK.G_MIN_GAP]),
