@@ -202,7 +202,7 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
     cf, ci = _config_arrays(scenario, record_every)
     if record_every:
         rows = (n_steps // record_every + 1) * max(1, min(cap, 4 * (m + 1)))
-        n_rec = int(min(max(rows, 1024), 1 << 20))
+        n_rec = int(min(max(rows, 1024), 1 << 16))  # grows by flushing when full
     else:
         n_rec = 1
     buf = _Buffers(SK.EVENTS_PER_VEHICLE_STEP * (cap + n_init) + 2 * m + 1024, n_rec)
