@@ -39,13 +39,14 @@ def scale_scenario(road_km: float = 100.0, duration: float = 20.0,
 
 
 def _time_runs(scenario: Scenario, repeats: int, record_every: int) -> dict[str, Any]:
-    sims, walls, steps = [], [], 0
+    sims, cpus, walls, steps = [], [], [], 0
     on_road = 0
     for _ in range(repeats):
         t0 = time.perf_counter()
         r = simulate(scenario, 0, record_every=record_every)
         walls.append(time.perf_counter() - t0)
         sims.append(r.sim_time)
+        cpus.append(r.info["sim_cpu_time"])
         steps = r.vehicle_steps
         on_road = max(on_road, int(r.counters["entered"] - r.counters["exited"]))
     s = np.asarray(sims)
@@ -55,6 +56,8 @@ def _time_runs(scenario: Scenario, repeats: int, record_every: int) -> dict[str,
             "sim_time_median_s": float(np.median(s)), "sim_time_min_s": float(s.min()),
             "sim_time_max_s": float(s.max()),
             "vehicle_steps_per_s_median": steps / float(np.median(s)),
+            "sim_cpu_time_median_s": float(np.median(cpus)),
+            "vehicle_steps_per_cpu_s_median": steps / float(np.median(cpus)),
             "wall_time_median_s": float(np.median(walls))}
 
 
@@ -100,7 +103,7 @@ def format_table(result: dict[str, Any]) -> str:
     """The benchmark result as a fixed-width text table."""
     head = (f"{'scenario':<14} {'pred':<12} {'rec':>4} {'veh on road':>11} "
             f"{'veh-steps':>11} {'sim median [s]':>15} {'spread [s]':>19} "
-            f"{'veh-steps/s':>13}")
+            f"{'veh-steps/s':>13} {'per CPU-s':>11}")
     lines = [head, "-" * len(head)]
     for c in result["cases"]:
         lines.append(
@@ -108,5 +111,6 @@ def format_table(result: dict[str, Any]) -> str:
             f"{c['vehicles_on_road_max']:>11} {c['vehicle_steps']:>11} "
             f"{c['sim_time_median_s']:>15.4f} "
             f"{c['sim_time_min_s']:>8.4f}-{c['sim_time_max_s']:<10.4f} "
-            f"{c['vehicle_steps_per_s_median']:>13.3e}")
+            f"{c['vehicle_steps_per_s_median']:>13.3e} "
+            f"{c['vehicle_steps_per_cpu_s_median']:>11.3e}")
     return "\n".join(lines)

@@ -59,6 +59,9 @@ class SimResult:
     wall_time, sim_time : float
         Total wall time of :func:`simulate` and the part spent stepping [s]
         (excludes compilation/cache loading, drawing and result assembly).
+    info : dict
+        ``sim_cpu_time``: CPU time of the stepping [s] (less sensitive to a loaded
+        machine than ``sim_time``).
     """
 
     scenario: Scenario
@@ -224,10 +227,12 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
         bar = tqdm(total=n_steps, unit="step", desc=f"simulate {scenario.name}",
                    leave=False, mininterval=0.5)
     sim_time = 0.0
+    sim_cpu = 0.0
     k = 0
     while k < n_steps:
         k1 = min(n_steps, k + chunk_steps)
         t0 = time.perf_counter()
+        c0 = time.process_time()
         if use_python:
             k_next, reason = _python_chunk(ctl, k, k1, vf, vi, sf, si, cnt, gl, cf, ci,
                                            cand, buf, scenario)
@@ -236,6 +241,7 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
                                           buf.ev_f, buf.ev_i, buf.rec_f, buf.rec_i,
                                           buf.bufn, xf, xi)
         sim_time += time.perf_counter() - t0
+        sim_cpu += time.process_time() - c0
         if bar is not None:
             bar.update(k_next - k)
         k = int(k_next)
@@ -253,7 +259,7 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
     SK.flush_on_road(vf, vi, sf, cnt)
     final_t = n_steps * p.dt
     return _assemble(scenario, seed, candidates, buf, sf, si, cnt, gl, record_every,
-                     final_t, wall0, sim_time, vf, vi)
+                     final_t, wall0, sim_time, vf, vi, sim_cpu)
 
 
 def _python_chunk(ctl, k0, k1, vf, vi, sf, si, cnt, gl, cf, ci, cand, buf, scenario):
@@ -298,7 +304,7 @@ def _python_chunk(ctl, k0, k1, vf, vi, sf, si, cnt, gl, cf, ci, cand, buf, scena
 
 
 def _assemble(scenario, seed, candidates, buf, sf, si, cnt, gl, record_every, final_t,
-              wall0, sim_time, vf, vi) -> SimResult:
+              wall0, sim_time, vf, vi, sim_cpu) -> SimResult:
     ev_f, ev_i = buf.events()
     order = np.argsort(ev_f[0], kind="stable")
     events = {"time": ev_f[0][order], "vehicle_id": ev_i[0][order],
@@ -346,4 +352,5 @@ def _assemble(scenario, seed, candidates, buf, sf, si, cnt, gl, record_every, fi
         counters=counters, activity=activity,
         platoon_size_hist=cnt[SK.O_PHIST:SK.O_PHIST + SK.MAX_PLATOON + 1].copy(),
         totals=totals, final_t=final_t, wall_time=time.perf_counter() - wall0,
-        sim_time=sim_time, vehicle_steps=int(cnt[SK.C_VSTEPS]))
+        sim_time=sim_time, vehicle_steps=int(cnt[SK.C_VSTEPS]),
+        info={"sim_cpu_time": sim_cpu})

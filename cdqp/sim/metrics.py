@@ -145,6 +145,7 @@ def summarize(result: SimResult) -> dict[str, Any]:
         "timing": {
             "wall_time_s": result.wall_time,
             "sim_time_s": result.sim_time,
+            "sim_cpu_time_s": result.info.get("sim_cpu_time"),
             "vehicle_steps_per_s": (result.vehicle_steps / result.sim_time
                                     if result.sim_time > 0 else None),
         },
