@@ -70,7 +70,8 @@ def position_time(result: SimResult, t0: float, t1: float, path: Path, *,
     sel = (t >= t0 - 1e-9) & (t <= t1 + 1e-9)
     if vehicles is not None:
         sel &= np.isin(r["vehicle_id"], vehicles)
-    palette = plt.get_cmap("tab10").colors
+    # tab10 without its grey (grey means "alone")
+    palette = [c for j, c in enumerate(plt.get_cmap("tab10").colors) if j != 7]
     fig, ax = plt.subplots(figsize=(width, height))
     lo, hi = y_range if y_range else (0.0, sc.road_length)
     for x in sc.on_ramps:
@@ -108,9 +109,9 @@ def position_time(result: SimResult, t0: float, t1: float, path: Path, *,
     m_in = (et >= t0) & (et <= t1)
     m_out = np.isfinite(xt) & (xt >= t0) & (xt <= t1)
     ax.plot(et[m_in], ep[m_in], "s", ms=3.2, mfc="white", mec="k", mew=0.7, zorder=3,
-            ls="none", label="entry / exit")
+            ls="none", clip_on=False)
     ax.plot(xt[m_out], xp[m_out], "s", ms=3.2, mfc="k", mec="k", mew=0.7, zorder=3,
-            ls="none")
+            ls="none", clip_on=False)
     ax.set_xlim(t0, t1)
     ax.set_ylim(lo, hi)
     ax.set_xlabel("time $t$ [s]")
