@@ -106,8 +106,10 @@ def position_time(result: SimResult, t0: float, t1: float, path: Path, *,
     ep = result.candidates.entry_position[ids]
     xt = veh["exit_time"][ids]
     xp = result.candidates.exit_position[ids]
-    m_in = (et >= t0) & (et <= t1)
-    m_out = np.isfinite(xt) & (xt >= t0) & (xt <= t1)
+    # inside the window in time *and* position (markers are drawn unclipped so that
+    # squares on the frame, e.g. entries at 0 m, stay whole)
+    m_in = (et >= t0) & (et <= t1) & (ep >= lo) & (ep <= hi)
+    m_out = np.isfinite(xt) & (xt >= t0) & (xt <= t1) & (xp >= lo) & (xp <= hi)
     ax.plot(et[m_in], ep[m_in], "s", ms=3.2, mfc="white", mec="k", mew=0.7, zorder=3,
             ls="none", clip_on=False)
     ax.plot(xt[m_out], xp[m_out], "s", ms=3.2, mfc="k", mec="k", mew=0.7, zorder=3,
