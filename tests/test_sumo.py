@@ -157,3 +157,13 @@ def test_trajectory_metrics_on_hand_made_rows():
     assert m["energy"] == pytest.approx(base * (1 + float(sc.drag.coefficient(5.0))))
     assert m["platoon_share"] == 0.5 and m["min_gap"] == 5.0
     assert math.isfinite(m["energy_saving"]) and m["energy_saving"] > 0
+
+
+def test_traci_backend_gives_the_libsumo_run(tmp_path):
+    pytest.importorskip("traci")
+    sc = load_scenario("paper", ["duration=8"])
+    a = S.cosimulate(sc, 0, out_dir=tmp_path / "lib")
+    b = S.cosimulate(sc, 0, out_dir=tmp_path / "traci", backend="traci")
+    assert b.backend == "traci" and b.n_collisions == 0
+    assert a.counters["entered"] == b.counters["entered"] > 0
+    np.testing.assert_allclose(a.records["position"], b.records["position"], atol=1e-9)

@@ -50,11 +50,18 @@ projected onto it before the controller is called (further out is a
 :class:`cdqp.StateError`); (2) a communicated ``a_ahead`` is an instantaneous rate in
 continuous time, but the state check requires ``v_ahead + a_ahead dt`` to stay within
 the speed bounds; the continuous controller clips ``a_ahead`` to the interval that
-passes that check. The clip only bites within ``|a| dt`` of a speed bound, where the
-continuous safety row weighs ``a_ahead`` by ``(v_ahead - v_min)`` (eq. rearSafety's
-derivative), so its effect on the bound is at most ``|a_min|^2 dt / |a_min|``-small
-times ``(v_ahead - v_min)/(v - v_min)``; the test suite checks the response against a
-fine zero-order-hold integration.
+passes that check. The clip only bites when the vehicle ahead is within
+``|a_ahead| dt`` of a speed bound, and the continuous safety row weighs ``a_ahead`` by
+``(v_ahead - v_min)`` (eq. rearSafety's derivative), so the bound moves by less than
+``|a_min| dt (v_ahead - v_min) / (v - v_min)``, which is small exactly where the clip
+applies; the test suite checks the response against a fine zero-order-hold
+integration of the same law.
+
+python-control resolves a chain of static systems by repeated passes that start from
+zero inputs; :func:`controller_system` therefore answers 0 to a pass whose inputs are
+not (yet) a valid state, and :func:`simulate_platoon` re-decides every returned sample
+with :meth:`cdqp.Controller.solve` and raises the controller's :class:`cdqp.StateError`
+if a sample is rejected (or if the outputs differ from the controller's answers).
 
 Deadlines are not part of these systems (a platoon on an open road); use the
 simulator for the full experiment.
@@ -388,8 +395,9 @@ def _check_actions(controller: Controller, resp: ct.TimeResponseData) -> None:
     for k in range(resp.time.size):
         x = resp.states[:, k]
         pos, vel = x[0::2], x[1::2]
-        if continuous:
-            vel = np.clip(vel, p.v_min, p.v_max)  # the projection of controller_system
+        if continuous:  # the projection of controller_system (within SPEED_TOL only)
+            clipped = np.clip(vel, p.v_min, p.v_max)
+            vel = np.where(np.abs(vel - clipped) <= SPEED_TOL, clipped, vel)
         a_prev = 0.0
         for i in range(n):
             state: dict[str, Any] = {"v": float(vel[i])}
