@@ -1199,10 +1199,10 @@ def comparison_markdown(c: dict[str, Any]) -> str:
         "",
         "- **Gaps come from SUMO's lane geometry.** cdqp's simulator computes "
         "`gap = p_ahead - L - p` on one straight coordinate; SUMO measures the leader "
-        "distance along lanes, and across the ramp junctions netconvert's internal lanes "
-        "are not exactly the straight-line distance (sub-millimetre to millimetre). The "
-        "controller sees SUMO's gap, so tight platoons (safety row active at "
-        "`gap ≈ delta`) settle at slightly different spacings.",
+        "distance along lanes; across a ramp junction netconvert's internal lanes (geometry "
+        "written with 6 decimals) differ from the straight-line distance by up to about "
+        "1e-6 m (see max |gap difference| before the first divergence). The controller "
+        "sees SUMO's gap, so a row that binds at `gap ≈ delta` can come out differently.",
         "- **Rounding of SUMO's state.** SUMO stores lane positions per edge and the "
         "odometer in doubles and restarts lane positions at each edge; these rounding "
         "differences are ~1e-12 m per step.",
