@@ -114,20 +114,34 @@ class QP:
 
     def __post_init__(self) -> None:
         n = len(self.var_names)
-        checks = {"P": (n, n), "q": (n,), "G": (len(self.row_names), n),
-                  "h": (len(self.row_names),), "lb": (n,), "ub": (n,)}
-        for name, shape in checks.items():
-            arr = np.asarray(getattr(self, name), dtype=float)
+        m = len(self.row_names)
+        checks = (("P", (n, n)), ("q", (n,)), ("G", (m, n)), ("h", (m,)), ("lb", (n,)),
+                  ("ub", (n,)))
+        for name, shape in checks:
+            arr = getattr(self, name)
+            if type(arr) is not np.ndarray or arr.dtype != np.float64:
+                arr = np.asarray(arr, dtype=float)
+                object.__setattr__(self, name, arr)
             if arr.shape != shape:
                 raise ParameterError(name, arr.shape, f"must have shape {shape}")
-            if not np.all(np.isfinite(arr)):
-                raise ParameterError(name, arr, "must be finite (drop a row instead of "
-                                     "passing an infinite bound)")
-            object.__setattr__(self, name, arr)
-        if np.any(self.lb > self.ub):
-            raise ParameterError("lb", self.lb, f"must be <= ub={self.ub}")
-        if not np.allclose(self.P, self.P.T):
-            raise ParameterError("P", self.P, "must be symmetric")
+        # one finiteness test over all entries; the offending field named on failure
+        P, lb, ub = self.P, self.lb, self.ub
+        if not np.isfinite(np.concatenate((P.ravel(), self.q, self.G.ravel(), self.h, lb,
+                                           ub))).all():
+            for name, _ in checks:
+                arr = getattr(self, name)
+                if not np.all(np.isfinite(arr)):
+                    raise ParameterError(name, arr, "must be finite (drop a row instead "
+                                         "of passing an infinite bound)")
+        if n == 1:
+            if lb.item(0) > ub.item(0):
+                raise ParameterError("lb", lb, f"must be <= ub={ub}")
+        else:
+            if np.any(lb > ub):
+                raise ParameterError("lb", lb, f"must be <= ub={ub}")
+            # np.allclose(P, P.T) (rtol 1e-5, atol 1e-8) without its overhead
+            if not np.all(np.abs(P - P.T) <= 1e-8 + 1e-5 * np.abs(P.T)):
+                raise ParameterError("P", P, "must be symmetric")
 
     @property
     def n(self) -> int:

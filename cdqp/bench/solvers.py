@@ -24,7 +24,12 @@ from ..problem import QP
 from ..solvers import available_backends, get_backend
 from ..state import as_state
 
-__all__ = ["final_qps", "run_solver_benchmark"]
+__all__ = ["CLOSED_FORM_TARGET", "OVERHEAD_TARGET", "final_qps", "run_solver_benchmark"]
+
+#: issue 3: cdqp's wrapper adds at most this over the raw solver call it makes
+OVERHEAD_TARGET = 0.30
+#: issue 3: the closed form at least this many times faster than the fastest QP backend
+CLOSED_FORM_TARGET = 100.0
 
 
 def _state(rng: np.random.Generator, p: Params) -> dict:
@@ -97,35 +102,41 @@ def run_solver_benchmark(quick: bool = False, out_dir=None) -> dict:
     backends = available_backends()
     single: dict[str, dict] = {}
     for name in backends:
+        # two instances seeing the same sequence of problems: one through cdqp's wrapper
+        # (Backend.solve), one through the raw solver call it makes (Backend.raw_call,
+        # data prepared beforehand), interleaved case by case so that load and warm
+        # starts affect both alike
         b = get_backend(name)
-        times, worst, fails = [], 0.0, 0
+        r_b = None if b.is_closed_form else get_backend(name)
+        times, raw_times, worst, fails = [], [], 0.0, 0
         for qp, _a in cases[:20]:  # warm-up: set-up and caches
             b.solve(qp)
+            if r_b is not None:
+                r_b.raw_call(qp)()
         for qp, a in cases:
             t0 = time.perf_counter()
             sol = b.solve(qp)
             times.append(time.perf_counter() - t0)
+            if r_b is not None:
+                call = r_b.raw_call(qp)
+                t0 = time.perf_counter()
+                call()
+                raw_times.append(time.perf_counter() - t0)
             if sol.found and sol.x is not None:
                 worst = max(worst, abs(float(sol.x[0]) - a))
             else:
                 fails += 1
-        raw_times = []
-        if not b.is_closed_form:
-            for qp, _a in cases[: min(200, n)]:
-                call = b.raw_call(qp)
-                call()
-                t0 = time.perf_counter()
-                call()
-                raw_times.append(time.perf_counter() - t0)
         t = np.array(times)
         raw = float(np.median(raw_times)) if raw_times else math.nan
         single[name] = {"median": float(np.median(t)), "min": float(t.min()),
                         "max": float(t.max()), "max_disagreement": worst, "failures": fails,
                         "raw_median": raw, "n": len(cases)}
     cf = single["closed_form"]["median"]
-    print(f"Problem 1, {n} final QPs from random states (times in microseconds)")
+    print(f"Problem 1, {n} final QPs from random states (times in microseconds); "
+          f"overhead = wrapper median / raw median - 1, target <= "
+          f"{OVERHEAD_TARGET:.0%}")
     head = (f"{'backend':<20} {'median':>8} {'min-max':>17} {'x closed':>9} "
-            f"{'max |da|':>9} {'fail':>5} {'raw':>8} {'overhead':>9}")
+            f"{'max |da|':>9} {'fail':>5} {'raw':>8} {'overhead':>9} {'target':>7}")
     print(head)
     print("-" * len(head))
     for name, r in single.items():
@@ -133,10 +144,22 @@ def run_solver_benchmark(quick: bool = False, out_dir=None) -> dict:
             r["raw_median"]) else math.nan
         r["ratio_closed_form"] = r["median"] / cf
         r["overhead"] = over
+        r["overhead_met"] = bool(over <= OVERHEAD_TARGET) if math.isfinite(over) else None
         rng_s = f"{_fmt(r['min'])}-{_fmt(r['max'])}"
+        met = "-" if r["overhead_met"] is None else ("met" if r["overhead_met"] else "MISSED")
         print(f"{name:<20} {_fmt(r['median']):>8} {rng_s:>17} {r['ratio_closed_form']:>9.1f} "
               f"{r['max_disagreement']:>9.1e} {r['failures']:>5} {_fmt(r['raw_median']):>8} "
-              f"{'-' if not math.isfinite(over) else f'{over:+.0%}':>9}")
+              f"{'-' if not math.isfinite(over) else f'{over:+.0%}':>9} {met:>7}")
+    qp_names = [k for k in single if k != "closed_form"]
+    if qp_names:
+        fastest = min(qp_names, key=lambda k: single[k]["median"])
+        ratio = single[fastest]["median"] / cf
+        print(f"closed form vs the fastest QP backend ({fastest}): {ratio:.1f}x per call "
+              f"(target >= {CLOSED_FORM_TARGET:.0f}x: "
+              f"{'met' if ratio >= CLOSED_FORM_TARGET else 'MISSED'})")
+        missed = [k for k in qp_names if single[k]["overhead_met"] is False]
+        print(f"wrapper overhead <= {OVERHEAD_TARGET:.0%}: "
+              + ("met by every backend" if not missed else f"MISSED by {', '.join(missed)}"))
     sizes = (100, 1000) if quick else (100, 1000, 10000)
     batch_backends = [b for b in ("closed_form", "osqp", "clarabel", "cvxpy",
                                   "qpsolvers:daqp", "qpsolvers:proxqp") if b in backends]

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from ..kernel import FEAS_TOL
 from ..problem import QP
 
 __all__ = [
@@ -109,7 +110,7 @@ def solver_options(solver: str, tolerance: float) -> dict[str, Any]:
     return make(tolerance) if make is not None else {}
 
 
-@dataclass
+@dataclass(slots=True)
 class Solution:
     """A backend's answer to a :class:`~cdqp.problem.QP`, judged the same way for all.
 
@@ -160,7 +161,7 @@ class Solution:
         return {name: float(v) for name, v in zip(qp.var_names, self.x, strict=True)}
 
 
-@dataclass
+@dataclass(slots=True)
 class RawResult:
     """What a backend's solver call gives back, before cdqp's checks.
 
@@ -251,49 +252,95 @@ def check_kkt(P, q, G, h, lb, ub, x, z, z_box, tol: float) -> tuple[float, float
     return max(primal, 0.0), dual, comp, ""
 
 
-def _check_one(P, q, G, h, lb, ub, x, z, z_box, tol):
-    """:func:`check_kkt` for one variable and a few rows, in plain floats (fast path)."""
-    a = float(x[0])
-    g_rows = G[:, 0].tolist()
-    h_rows = h.tolist()
-    lo_b, hi_b = float(lb[0]), float(ub[0])
+def _check_one(P, q, G, h, lb, ub, x, z, z_box, tol, interval: bool = False):
+    """:func:`check_kkt` for one variable and a few rows, in plain floats (fast path).
+
+    With ``interval=True`` the answer must also lie in the closed form's interval
+    ``[lo, hi]`` (:func:`cdqp.solvers.closed_form.interval_of`), to ``tol``.
+    """
+    if z is not None and z_box is not None:
+        zs = z.tolist() if type(z) is np.ndarray else [float(v) for v in np.ravel(z)]
+        zb = z_box.item() if type(z_box) is np.ndarray and z_box.size == 1 \
+            else float(np.ravel(z_box)[0])
+    else:
+        zs, zb = None, 0.0
+    return _check_scalar(P.item(0), q.item(0), G.ravel().tolist(), h.tolist(),
+                         lb.item(0), ub.item(0), float(x[0]), zs, zb, tol, interval)
+
+
+def _check_scalar(p, qv, g_rows, h_rows, lo_b, hi_b, a, zs, zb, tol, interval):
+    """The scalar KKT (and interval) check of one variable ``a`` (see :func:`_check_one`);
+    ``zs`` (list) and ``zb`` are the multipliers, ``zs=None`` when there are none."""
+    if not math.isfinite(a):
+        return math.inf, math.nan, math.nan, f"non-finite answer x=[{a!r}]"
     primal = 0.0
+    lo, hi = lo_b, hi_b
+    empty = False
+    if len(h_rows) != len(g_rows):
+        raise ValueError("G and h disagree in length")
     for g, hk in zip(g_rows, h_rows, strict=True):
-        primal = max(primal, (g * a - hk) / (1.0 + abs(hk)))
-    if abs(lo_b) < BIG:
-        primal = max(primal, (lo_b - a) / (1.0 + abs(lo_b)))
-    if abs(hi_b) < BIG:
-        primal = max(primal, (a - hi_b) / (1.0 + abs(hi_b)))
+        if g * a - hk > primal * (1.0 + abs(hk)):
+            primal = (g * a - hk) / (1.0 + abs(hk))
+        if g > 0.0:
+            if hk < hi * g:
+                hi = hk / g
+        elif g < 0.0:
+            if hk < lo * g:
+                lo = hk / g
+        elif hk < -FEAS_TOL:
+            empty = True
+    if abs(lo_b) < BIG and lo_b - a > primal * (1.0 + abs(lo_b)):
+        primal = (lo_b - a) / (1.0 + abs(lo_b))
+    if abs(hi_b) < BIG and a - hi_b > primal * (1.0 + abs(hi_b)):
+        primal = (a - hi_b) / (1.0 + abs(hi_b))
     if primal > tol:
         return primal, math.nan, math.nan, (
             f"answer violates its constraints by {primal:.3g} (scaled) > {tol:.3g}")
-    if z is None or z_box is None:
-        return primal, math.nan, math.nan, ""
-    zs = [float(v) for v in np.ravel(z)]
-    zb = float(np.ravel(z_box)[0])
-    if not all(map(math.isfinite, [*zs, zb])):
-        return primal, math.inf, math.inf, "non-finite multipliers"
-    grad = float(P[0, 0]) * a + float(q[0])
-    r = grad + zb + sum(g * zk for g, zk in zip(g_rows, zs, strict=True))
-    dual = abs(r) / (1.0 + abs(grad))
-    comp, zneg = 0.0, 0.0
-    for g, hk, zk in zip(g_rows, h_rows, zs, strict=True):
-        comp = max(comp, abs(zk * (hk - g * a)) / ((1.0 + abs(zk)) * (1.0 + abs(hk))))
-        zneg = max(zneg, -zk / (1.0 + abs(hk)))
-    if zb > 0:
-        comp = max(comp, zb * abs(hi_b - a) / ((1 + zb) * (1 + abs(hi_b)))
-                   if abs(hi_b) < BIG else math.inf)
-    elif zb < 0:
-        comp = max(comp, -zb * abs(a - lo_b) / ((1 - zb) * (1 + abs(lo_b)))
-                   if abs(lo_b) < BIG else math.inf)
-    if dual > tol:
-        return primal, dual, comp, (
-            f"stationarity residual {dual:.3g} > {tol:.3g}: the answer is not optimal")
-    if zneg > tol:
-        return primal, dual, comp, f"negative multiplier {-zneg:.3g}"
-    if comp > tol:
-        return primal, dual, comp, (
-            f"complementarity residual {comp:.3g} > {tol:.3g}: the answer is not optimal")
+    if zs is None:
+        dual = comp = math.nan
+    else:
+        if len(zs) != len(g_rows):
+            return primal, math.inf, math.inf, (
+                f"{len(zs)} row multipliers for {len(g_rows)} rows")
+        grad = p * a + qv
+        r = grad + zb
+        comp = zneg = 0.0
+        for g, hk, zk in zip(g_rows, h_rows, zs, strict=True):
+            if zk != 0.0:
+                r += g * zk
+                c = abs(zk * (hk - g * a)) / ((1.0 + abs(zk)) * (1.0 + abs(hk)))
+                if c > comp:
+                    comp = c
+                if zk < 0.0 and -zk / (1.0 + abs(hk)) > zneg:
+                    zneg = -zk / (1.0 + abs(hk))
+        if not (math.isfinite(r) and math.isfinite(comp)):
+            return primal, math.inf, math.inf, "non-finite multipliers"
+        dual = abs(r) / (1.0 + abs(grad))
+        if zb > 0.0:
+            c = zb * abs(hi_b - a) / ((1 + zb) * (1 + abs(hi_b))) if abs(hi_b) < BIG \
+                else math.inf
+            if c > comp:
+                comp = c
+        elif zb < 0.0:
+            c = -zb * abs(a - lo_b) / ((1 - zb) * (1 + abs(lo_b))) if abs(lo_b) < BIG \
+                else math.inf
+            if c > comp:
+                comp = c
+        if dual > tol:
+            return primal, dual, comp, (
+                f"stationarity residual {dual:.3g} > {tol:.3g}: the answer is not optimal")
+        if zneg > tol:
+            return primal, dual, comp, f"negative multiplier {-zneg:.3g}"
+        if comp > tol:
+            return primal, dual, comp, (
+                f"complementarity residual {comp:.3g} > {tol:.3g}: the answer is not "
+                f"optimal")
+    if interval:
+        if empty:
+            lo, hi = math.inf, -math.inf
+        if not (lo - tol * (1 + abs(lo)) <= a <= hi + tol * (1 + abs(hi))):
+            return primal, dual, comp, (
+                f"a={a!r} outside the feasible interval [{lo:.9g}, {hi:.9g}]")
     return primal, dual, comp, ""
 
 
@@ -366,36 +413,45 @@ class Backend:
             Never from a QP backend (they serve every variant); only the closed form.
         """
         t0 = time.perf_counter()
-        key = (qp.n, qp.m)
-        raw = self._solve_data(qp.P, qp.q, qp.G, qp.h, qp.lb, qp.ub, None, key)
+        G = qp.G
+        raw = self._solve_data(qp.P, qp.q, G, qp.h, qp.lb, qp.ub, None,
+                               (G.shape[1], G.shape[0]))
         sol = self._judge(qp, raw)
         if sol.build_time == 0.0 and sol.solve_time == 0.0:
             sol.solve_time = time.perf_counter() - t0
         return sol
 
     def _judge(self, qp: QP, raw: RawResult) -> Solution:
-        common = {"iterations": raw.iterations, "build_time": raw.build_time,
-                  "solve_time": raw.solve_time, "raw": raw.raw}
         if not raw.solved or raw.x is None:
-            return Solution(None, False, raw.status, raw.message or raw.status, **common)
-        x = np.asarray(raw.x, dtype=float).ravel()
-        tol = self.check_tolerance
-        primal, dual, comp, failure = check_kkt(qp.P, qp.q, qp.G, qp.h, qp.lb, qp.ub, x,
-                                                raw.z, raw.z_box, tol)
-        if not failure and qp.n == 1:
-            from .closed_form import interval_of
+            return Solution(None, False, raw.status, raw.message or raw.status,
+                            raw.iterations, build_time=raw.build_time,
+                            solve_time=raw.solve_time, raw=raw.raw)
+        x = raw.x
+        if type(x) is not np.ndarray or x.dtype != np.float64 or x.ndim != 1:
+            x = np.asarray(x, dtype=float).ravel()
+        tol = CHECK_FACTOR * self.tolerance
+        G = qp.G
+        if x.shape[0] == 1 and G.shape[0] <= 16 and G.shape[1] == 1:
+            # one variable: KKT and the closed form's interval in plain floats
+            primal, dual, comp, failure = _check_one(qp.P, qp.q, G, qp.h, qp.lb, qp.ub,
+                                                     x, raw.z, raw.z_box, tol, True)
+        else:
+            primal, dual, comp, failure = check_kkt(qp.P, qp.q, G, qp.h, qp.lb, qp.ub, x,
+                                                    raw.z, raw.z_box, tol)
+            if not failure and qp.n == 1:
+                from .closed_form import interval_of
 
-            lo, hi = interval_of(qp)
-            a = float(x[0])
-            if not (lo - tol * (1 + abs(lo)) <= a <= hi + tol * (1 + abs(hi))):
-                failure = f"a={a!r} outside the feasible interval [{lo:.9g}, {hi:.9g}]"
+                lo, hi = interval_of(qp)
+                a = float(x[0])
+                if not (lo - tol * (1 + abs(lo)) <= a <= hi + tol * (1 + abs(hi))):
+                    failure = f"a={a!r} outside the feasible interval [{lo:.9g}, {hi:.9g}]"
         if failure:
             return Solution(x, False, "check_failed",
                             f"{self.name} reported {raw.status!r} but {failure}",
-                            primal_residual=primal, dual_residual=dual,
-                            complementarity=comp, z=raw.z, z_box=raw.z_box, **common)
-        return Solution(x, True, "optimal", primal_residual=primal, dual_residual=dual,
-                        complementarity=comp, z=raw.z, z_box=raw.z_box, **common)
+                            raw.iterations, primal, dual, comp, raw.build_time,
+                            raw.solve_time, raw.z, raw.z_box, raw.raw)
+        return Solution(x, True, "optimal", "", raw.iterations, primal, dual, comp,
+                        raw.build_time, raw.solve_time, raw.z, raw.z_box, raw.raw)
 
     def solve_batch_problems(self, controller, result, v, has_ahead, gap, v_ahead,
                              a_ahead, has_dl, position, exit_position, deadline, t,

@@ -62,10 +62,22 @@ class ClarabelBackend(Backend):
         for k, v in {**solver_options("clarabel", self.tolerance), **options}.items():
             setattr(self.settings, k, v)
         self._cache: dict[Any, Any] = {}
+        #: dense (shape, P, G, bound rows) -> (solver, its cache key, iu, il)
+        self._by_vals: dict[Any, Any] = {}
 
     def _prepare(self, P, q, G, h, lb, ub, key):
         t0 = time.perf_counter()
         dense = not sp.issparse(G)
+        if dense:
+            # the usual case: the same matrices and bound rows as last time, so only q
+            # and b change (keyed by the values; Problem 1's matrices never change)
+            fast = (G.shape, P.tobytes(), G.tobytes(), (np.abs(ub) < BIG).tobytes(),
+                    (np.abs(lb) < BIG).tobytes())
+            hit = self._by_vals.get(fast)
+            if hit is not None and hit[0] is self._cache.get(hit[1], (None,))[0]:
+                s, _, iu, il = hit
+                s.update(q=q.copy(), b=np.concatenate([h, ub[iu], -lb[il]]))
+                return s, iu, il, time.perf_counter() - t0
         iu = np.flatnonzero(np.abs(ub) < BIG)
         il = np.flatnonzero(np.abs(lb) < BIG)
         k = (key, iu.tobytes(), il.tobytes(),
@@ -73,8 +85,8 @@ class ClarabelBackend(Backend):
         c = self._cache.get(k)
         if (dense and c is not None and c[0].is_data_update_allowed()
                 and np.array_equal(c[3], P) and np.array_equal(c[4], G)):
-            # same matrices as last time (the usual case): only q and b change
             c[0].update(q=q.copy(), b=np.concatenate([h, ub[iu], -lb[il]]))
+            self._remember(fast, c[0], k, iu, il)
             return c[0], iu, il, time.perf_counter() - t0
         Pt, A, b, iu, il = _conic(P, q, G, h, lb, ub)
         keep = (P.copy(), G.copy()) if dense else (None, None)
@@ -86,6 +98,8 @@ class ClarabelBackend(Backend):
             if not np.array_equal(Ax, A.data):
                 upd["A"] = A.data.copy()
             s.update(**upd)
+            # its matrices changed: forget the value keys that named its old ones
+            self._by_vals = {f: e for f, e in self._by_vals.items() if e[0] is not s}
             self._cache[k] = (s, Pt.data.copy(), A.data.copy(), *keep)
         else:
             cones = [clarabel.NonnegativeConeT(A.shape[0])] if A.shape[0] else []
@@ -93,7 +107,14 @@ class ClarabelBackend(Backend):
             if len(self._cache) >= 16:
                 self._cache.pop(next(iter(self._cache)))
             self._cache[k] = (s, Pt.data.copy(), A.data.copy(), *keep)
+        if dense and s.is_data_update_allowed():
+            self._remember(fast, s, k, iu, il)
         return s, iu, il, time.perf_counter() - t0
+
+    def _remember(self, fast, s, k, iu, il) -> None:
+        if len(self._by_vals) >= 64:
+            self._by_vals.pop(next(iter(self._by_vals)))
+        self._by_vals[fast] = (s, k, iu, il)
 
     def _solve_data(self, P, q, G, h, lb, ub, x0, key) -> RawResult:
         s, iu, il, build = self._prepare(P, q, G, h, lb, ub, key)

@@ -36,12 +36,14 @@ def interval_of(qp: QP) -> tuple[float, float]:
         raise VariantNotSupportedError(
             f"the closed form solves one-variable problems; this one has {qp.n} "
             f"variables {list(qp.var_names)}: choose a QP backend")
-    lo, hi = float(qp.lb[0]), float(qp.ub[0])
-    for g, h in zip(qp.G[:, 0], qp.h, strict=True):
+    lo, hi = qp.lb.item(0), qp.ub.item(0)
+    for g, h in zip(qp.G.ravel().tolist(), qp.h.tolist(), strict=True):
         if g > 0:
-            hi = min(hi, h / g)
+            if h < hi * g:
+                hi = h / g
         elif g < 0:
-            lo = max(lo, h / g)
+            if h < lo * g:
+                lo = h / g
         elif h < -FEAS_TOL:
             return math.inf, -math.inf
     return lo, hi
@@ -70,13 +72,17 @@ class ClosedFormBackend(Backend):
                 f"Problem 1 only; solve this variant with a QP backend "
                 f"(see cdqp.solvers.available_backends())")
         lo, hi = interval_of(qp)
-        p = float(qp.P[0, 0])
+        p = qp.P.item(0)
         if p <= 0:
             raise VariantNotSupportedError(f"closed form needs P > 0, got P={p}")
         if lo > hi + FEAS_TOL * (1 + abs(hi)):
             return Solution(None, False, "infeasible", f"empty interval [{lo}, {hi}]",
                             solve_time=time.perf_counter() - t0)
-        a = min(max(-float(qp.q[0]) / p, lo), hi)
-        x = np.array([a])
-        return Solution(x, True, "optimal", primal_residual=qp.violation(x),
+        a = min(max(-qp.q.item(0) / p, lo), hi)
+        # the largest violation of the rows and bounds, in plain floats
+        viol = max(qp.lb.item(0) - a, a - qp.ub.item(0), 0.0)
+        for g, h in zip(qp.G.ravel().tolist(), qp.h.tolist(), strict=True):
+            if g * a - h > viol:
+                viol = g * a - h
+        return Solution(np.array([a]), True, "optimal", primal_residual=viol,
                         solve_time=time.perf_counter() - t0)

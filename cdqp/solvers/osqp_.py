@@ -34,14 +34,42 @@ _SOLVED = 1
 
 
 class _Cached:
-    __slots__ = ("Ax", "G", "P", "Px", "solver")
+    """A set-up OSQP solver and the buffers its per-call ``l``, ``u`` are written into."""
 
-    def __init__(self, solver, Px, Ax, P=None, G=None) -> None:
+    __slots__ = ("Ax", "Px", "box", "implied", "lbuf", "solver", "ubuf", "vals",
+                 "views")
+
+    def __init__(self, solver, Px, Ax, vals=None) -> None:
         self.solver = solver
         self.Px = Px
         self.Ax = Ax
-        self.P = P  # dense input last seen (skips recomputing Px/Ax when unchanged)
-        self.G = G
+        self.vals = vals  # dense input's (P, G) bytes last seen: unchanged = no Px/Ax work
+        self.box = None  # (lb, ub) bytes the cached implied row bounds are for
+        self.implied = None
+        self.lbuf = self.ubuf = None
+        self.views = ()
+
+    def lower(self, G, h, lb, ub):
+        """OSQP's ``l`` (as :func:`_lu`), in a reused buffer."""
+        box = (lb.tobytes(), ub.tobytes())
+        if self.box != box:
+            m, n = G.shape
+            self.implied = np.minimum(G * lb, G * ub).sum(axis=1) if m else np.zeros(0)
+            self.box = box
+            self.lbuf, self.ubuf = np.empty(m + n), np.empty(m + n)
+            self.views = (self.lbuf[:m], self.lbuf[m:], self.ubuf[:m], self.ubuf[m:])
+        lhead, ltail, _, _ = self.views
+        np.minimum(self.implied, h, out=lhead)
+        np.subtract(lhead, 1.0, out=lhead)
+        ltail[:] = lb
+        return self.lbuf
+
+    def upper(self, h, ub):
+        """OSQP's ``u`` (``[h; ub]``), in a reused buffer (after :meth:`lower`)."""
+        _, _, uhead, utail = self.views
+        uhead[:] = h
+        utail[:] = ub
+        return self.ubuf
 
 
 def _lu(G, h, lb, ub):
@@ -95,34 +123,42 @@ class OSQPBackend(Backend):
         self.settings = {**solver_options("osqp", self.tolerance), "verbose": False,
                          "warm_starting": self.warm_start, **options}
         self._cache: dict[Any, _Cached] = {}
-
-    def _pattern_key(self, P, G, key):
-        if sp.issparse(G):
-            return key
-        return (key, (G != 0).tobytes(), np.sign(G).tobytes(), (P != 0).tobytes())
+        #: dense (shape, P bytes, G bytes) -> its solver, when that is its current data
+        self._by_vals: dict[Any, _Cached] = {}
 
     def _prepare(self, P, q, G, h, lb, ub, key):
         """The cached solver for this pattern, updated to this problem's data."""
         t0 = time.perf_counter()
+        if not sp.issparse(G):
+            vals = (G.shape, P.tobytes(), G.tobytes())
+            c = self._by_vals.get(vals)
+            if c is not None and c.vals == vals:
+                # the usual case (Problem 1's matrices never change): only q, l, u do
+                c.solver.update(q=q.copy(), l=c.lower(G, h, lb, ub), u=c.upper(h, ub))
+                return c, time.perf_counter() - t0
+        return self._prepare_general(P, q, G, h, lb, ub, key, t0)
+
+    def _prepare_general(self, P, q, G, h, lb, ub, key, t0):
         dense = not sp.issparse(G)
-        k = (key, (G != 0).tobytes(), (P != 0).tobytes()) if dense else key
+        if dense:
+            k = (G.shape, (G != 0).tobytes(), (P != 0).tobytes())
+            vals = (G.shape, P.tobytes(), G.tobytes())
+        else:
+            k, vals = key, None
         lo, up = _lu(G, h, lb, ub)
         c = self._cache.get(k)
         if c is None:
             Pt, A = _osqp_matrices(P, G)
             s = osqp.OSQP()
             s.setup(Pt, q.copy(), A, lo, up, **self.settings)
-            c = _Cached(s, Pt.data.copy(), A.data.copy(), P.copy() if dense else None,
-                        G.copy() if dense else None)
+            c = _Cached(s, Pt.data.copy(), A.data.copy(), vals)
             if len(self._cache) >= 16:
                 self._cache.pop(next(iter(self._cache)))
             self._cache[k] = c
         else:
-            if dense and np.array_equal(c.P, P) and np.array_equal(c.G, G):
-                Px, Ax = c.Px, c.Ax
-            elif dense:
+            if dense:
                 Px, Ax = _dense_values(P, G)
-                c.P, c.G = P.copy(), G.copy()
+                c.vals = vals
             else:
                 Pt, A = _osqp_matrices(P, G)
                 Px, Ax = Pt.data, A.data
@@ -134,6 +170,10 @@ class OSQPBackend(Backend):
                 upd["Ax"] = Ax.copy()
                 c.Ax = Ax.copy()
             c.solver.update(**upd)
+        if dense:
+            if len(self._by_vals) >= 64:
+                self._by_vals.pop(next(iter(self._by_vals)))
+            self._by_vals[vals] = c
         return c, time.perf_counter() - t0
 
     def _solve_data(self, P, q, G, h, lb, ub, x0, key) -> RawResult:
@@ -144,16 +184,15 @@ class OSQPBackend(Backend):
         r = c.solver.solve(raise_error=False)
         elapsed = time.perf_counter() - t0
         info = r.info
-        m = G.shape[0]
         if info.status_val != _SOLVED:
             status = "infeasible" if "primal infeasible" in info.status else info.status
             return RawResult(None, False, status, f"OSQP status: {info.status}",
-                             iterations=int(info.iter), build_time=build,
+                             iterations=info.iter, build_time=build,
                              solve_time=elapsed, raw=r)
-        y = np.asarray(r.y, dtype=float)
-        return RawResult(np.asarray(r.x, dtype=float).copy(), True, info.status,
-                         z=y[:m].copy(), z_box=y[m:].copy(), iterations=int(info.iter),
-                         build_time=build, solve_time=elapsed, raw=r)
+        m = G.shape[0]
+        y = np.array(r.y, dtype=float)
+        return RawResult(np.array(r.x, dtype=float), True, info.status, "", y[:m], y[m:],
+                         info.iter, build, elapsed, r)
 
     def raw_call(self, qp):
         """``update(q, l, u)`` + ``solve()`` on a solver already set up for ``qp``."""

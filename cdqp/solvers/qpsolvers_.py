@@ -35,6 +35,10 @@ __all__ = ["QpsolversBackend", "installed_solvers"]
 #: solvers whose qpsolvers interface uses ``initvals``
 #: settings that keep a solver from printing (not tolerances: see TOLERANCE_OPTIONS)
 _QUIET: dict[str, dict[str, Any]] = {"highs": {"output_flag": False}}
+#: solvers whose qpsolvers interface warns even on data in the right format (notes,
+#: failure statuses); their calls take hundreds of us, the filter ~5 us
+_NOISY = {"osqp", "clarabel", "scs", "highs"}
+_EMPTY = np.zeros(0)
 _WARM = {"osqp", "proxqp", "highs", "scs", "qpalm", "gurobi", "mosek", "cvxopt"}
 
 
@@ -73,56 +77,105 @@ class QpsolversBackend(Backend):
         self.supports_warm_start = solver in _WARM
         self.solve_options = {**solver_options(solver, self.tolerance),
                               **_QUIET.get(solver, {}), **options}
+        #: qpsolvers converts dense matrices to sparse for these (and warns): do it once
+        self._to_sparse = solver not in qpsolvers.dense_solvers
+        self._noisy = solver in _NOISY
+        self._problems: dict[Any, Any] = {}
 
     def _problem(self, P, q, G, h, lb, ub):
-        if sp.issparse(G) and not self.sparse:  # pragma: no cover - batch splits blocks
-            raise BackendError(f"{self.name} is dense-only; it cannot take a sparse QP")
-        if sp.issparse(P) or sp.issparse(G):  # the batch path; dense input stays dense
+        """A ``qpsolvers.Problem`` for the data: for dense input one ``Problem`` per shape
+        is kept and its vectors (and, when they change, matrices) replaced, so the
+        per-call cost is a few attribute writes; a solver qpsolvers would convert to
+        sparse gets cached CSC matrices (no conversion, no warning per call)."""
+        if sp.issparse(G) or sp.issparse(P):  # the batch path; dense input stays dense
+            if sp.issparse(G) and not self.sparse:  # pragma: no cover - batch splits blocks
+                raise BackendError(f"{self.name} is dense-only; it cannot take a sparse QP")
             P, G = sp.csc_matrix(P), sp.csc_matrix(G)
-        has_rows = G.shape[0] > 0
-        return qpsolvers.Problem(P, q, G if has_rows else None, h if has_rows else None,
-                                 lb=lb, ub=ub)
+            has_rows = G.shape[0] > 0
+            return qpsolvers.Problem(P, q, G if has_rows else None,
+                                     h if has_rows else None, lb=lb, ub=ub)
+        m = G.shape[0]
+        mats = (P.tobytes(), G.tobytes())
+        pr = self._problems.get(G.shape)
+        if pr is None:
+            pr = qpsolvers.Problem(P, q, G if m else None, h if m else None, lb=lb, ub=ub)
+            pr._cdqp_mats = None
+            if len(self._problems) >= 32:
+                self._problems.pop(next(iter(self._problems)))
+            self._problems[G.shape] = pr
+        if pr._cdqp_mats != mats:  # new matrix values (rare: Problem 1's are constant)
+            if self._to_sparse:
+                pr.P = sp.csc_matrix(P)
+                pr.G = sp.csc_matrix(G) if m else None
+            else:
+                pr.P = P.copy()
+                pr.G = G.copy() if m else None
+            pr._cdqp_mats = mats
+        pr.q = q
+        pr.h = h if m else None
+        pr.lb = lb
+        pr.ub = ub
+        return pr
 
     def _solve_data(self, P, q, G, h, lb, ub, x0, key) -> RawResult:
         t0 = time.perf_counter()
         problem = self._problem(P, q, G, h, lb, ub)
         init = x0 if (self.warm_start and self.supports_warm_start) else None
-        build = time.perf_counter() - t0
-        t0 = time.perf_counter()
+        t1 = time.perf_counter()
         try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")  # qpsolvers' dense/sparse conversion notes
-                sol = qpsolvers.solve_problem(problem, self.solver, initvals=init,
+            if self._noisy or sp.issparse(G):
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")  # qpsolvers' conversion notes
+                    sol = qpsolvers.solve_problem(problem, self.solver, init,
+                                                  **self.solve_options)
+            else:
+                sol = qpsolvers.solve_problem(problem, self.solver, init,
                                               **self.solve_options)
         except (qpsolvers.SolverError, ValueError) as exc:
             return RawResult(None, False, "failed", f"{self.name}: {exc}",
-                             build_time=build, solve_time=time.perf_counter() - t0)
-        elapsed = time.perf_counter() - t0
+                             build_time=t1 - t0, solve_time=time.perf_counter() - t1)
+        t2 = time.perf_counter()
         iters = _iterations(sol.extras)
-        if not sol.found or sol.x is None:
+        x = sol.x
+        if not sol.found or x is None:
             return RawResult(None, False, "not_found",
                              f"{self.name} found no solution: {_message(sol.extras)}",
-                             iterations=iters, build_time=build, solve_time=elapsed, raw=sol)
-        m = G.shape[0]
-        z = np.zeros(0) if m == 0 else (None if sol.z is None else np.asarray(sol.z, float))
-        z_box = None if sol.z_box is None else np.asarray(sol.z_box, dtype=float)
-        return RawResult(np.asarray(sol.x, dtype=float), True, "solved", z=z, z_box=z_box,
-                         iterations=iters, build_time=build, solve_time=elapsed, raw=sol)
+                             iterations=iters, build_time=t1 - t0, solve_time=t2 - t1,
+                             raw=sol)
+        z, z_box = sol.z, sol.z_box
+        if G.shape[0] == 0:
+            z = _EMPTY
+        elif z is not None and not (type(z) is np.ndarray and z.dtype == np.float64):
+            z = np.asarray(z, dtype=float)
+        if z_box is not None and not (type(z_box) is np.ndarray
+                                      and z_box.dtype == np.float64):
+            z_box = np.asarray(z_box, dtype=float)
+        if not (type(x) is np.ndarray and x.dtype == np.float64):
+            x = np.asarray(x, dtype=float)
+        return RawResult(x, True, "solved", "", z, z_box, iters, t1 - t0, t2 - t1, sol)
 
     def raw_call(self, qp):
-        """``qpsolvers.solve_problem`` on the prebuilt ``Problem`` (qpsolvers' own path)."""
+        """``qpsolvers.solve_problem`` on the prepared ``Problem`` (qpsolvers' own path),
+        with the data of ``qp`` already in it."""
+        solver, opts, noisy = self.solver, self.solve_options, self._noisy
         problem = self._problem(qp.P, qp.q, qp.G, qp.h, qp.lb, qp.ub)
-        solver, opts = self.solver, self.solve_options
+        # a private copy: later solves must not change the data this call solves
+        problem = qpsolvers.Problem(problem.P, problem.q, problem.G, problem.h,
+                                    lb=problem.lb, ub=problem.ub)
 
         def call():
-            return qpsolvers.solve_problem(problem, solver, **opts)
+            if noisy:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    return qpsolvers.solve_problem(problem, solver, None, **opts)
+            return qpsolvers.solve_problem(problem, solver, None, **opts)
 
         return call
 
 
 def _iterations(extras: dict) -> int:
     """The iteration count qpsolvers' extras give, 0 when none is reported."""
-    if not isinstance(extras, dict):
+    if not extras or not isinstance(extras, dict):
         return 0
     info = extras.get("info")
     for source in (info, extras):
