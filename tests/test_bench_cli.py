@@ -1,0 +1,107 @@
+"""``cdqp bench <name> --quick`` runs and leaves well-formed JSON and a figure.
+
+Benchmarks print; these tests check structure and physical sense, not speed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from cdqp.bench.cli import BENCHMARKS
+from cdqp.cli import main
+
+
+def _run(name, tmp_path, capsys):
+    out = tmp_path / name
+    assert main(["bench", name, "--quick", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    json_name, png_name = BENCHMARKS[name]
+    data = json.loads((out / json_name).read_text("utf-8"))
+    assert (out / png_name).stat().st_size > 1000
+    assert f"wrote {out / json_name}" in text
+    return data, text
+
+
+def _positive(x):
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+def test_bench_controller_quick(tmp_path, capsys):
+    data, text = _run("controller", tmp_path, capsys)
+    assert data["quick"] is True
+    assert _positive(data["solve_state_s"]["median"])
+    assert [r["n"] for r in data["batch"]] == [10**3, 10**4]
+    assert all(_positive(r["ns_per_vehicle_reuse"]) for r in data["batch"])
+    assert "batch ns/veh" in text
+
+
+def test_bench_simulator_quick(tmp_path, capsys):
+    data, text = _run("simulator", tmp_path, capsys)
+    assert len(data["cases"]) >= 2
+    for c in data["cases"]:
+        assert c["vehicle_steps"] > 0
+        assert c["sim_time_min_s"] <= c["sim_time_median_s"] <= c["sim_time_max_s"]
+        assert _positive(c["vehicle_steps_per_s_median"])
+    assert "veh-steps/s" in text and "paper" in text
+
+
+def test_bench_solvers_quick(tmp_path, capsys):
+    data, text = _run("solvers", tmp_path, capsys)
+    assert data["quick"] is True
+    cf = data["single"]["closed_form"]
+    assert cf["failures"] == 0 and cf["max_disagreement"] == 0.0
+    for r in data["single"].values():
+        assert r["min"] <= r["median"] <= r["max"]
+        assert r["max_disagreement"] < 1e-3
+    assert "closed_form" in text
+
+
+def test_bench_sumo_quick(tmp_path, capsys):
+    pytest.importorskip("libsumo")
+    data, text = _run("sumo", tmp_path, capsys)
+    assert [c["n"] for c in data["cases"]] == [100, 1000]
+    for c in data["cases"]:
+        for key in ("cdqp", "sumo"):
+            r = c[key]["veh_steps_per_s"]
+            assert _positive(r["median"]) and r["min"] <= r["median"] <= r["max"]
+            ns = c[key]["ns_per_veh_step"]["median"]
+            assert ns == pytest.approx(1e9 / r["median"])
+        assert c["ratio"]["median"] == pytest.approx(
+            c["cdqp"]["veh_steps_per_s"]["median"] / c["sumo"]["veh_steps_per_s"]["median"])
+        assert c["ratio"]["min"] <= c["ratio"]["max"]
+        assert c["road_m"] > 9.0 * c["n"]
+    assert "cdqp/SUMO" in text and data["setup"]["sumo_step_method"] == "ballistic"
+
+
+def test_sumo_bench_population_is_the_same_road_for_both(tmp_path):
+    """SUMO loads the cdqp population exactly (positions, count, speed), nobody exits."""
+    pytest.importorskip("libsumo")
+    from cdqp.bench.sumo import V0, _population, _SumoRoad
+
+    sc, cand = _population(300, 20)
+    assert len(cand) == 300
+    assert sc.on_ramps == () and sc.off_ramps == ()
+    assert set(cand.exit_position) == {sc.road_length}
+    road = _SumoRoad(sc, cand, tmp_path)
+    T = road.libsumo
+    T.start(road._args("--load-state", str(road.state)))
+    try:
+        assert T.vehicle.getIDCount() == 300
+        x = [T.vehicle.getPosition(f"v{i}")[0] for i in range(300)]
+        assert x == pytest.approx(list(cand.entry_position), abs=1e-5)
+        assert T.vehicle.getSpeed("v7") == pytest.approx(V0)
+        T.simulationStep()
+        assert T.vehicle.getPosition("v7")[0] > x[7]
+    finally:
+        T.close()
+    elapsed, vsteps, _ = road.time_steps(20)
+    assert vsteps == 20 * 300 and elapsed > 0
+
+
+def test_bench_unknown_name_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["bench", "nope"])
+    assert info.value.code == 2
