@@ -1,13 +1,12 @@
-"""Keep numba's on-disk cache of the simulator's kernels honest.
+"""Keep numba's on-disk cache of compiled kernels honest.
 
 numba keys a cached function on the source file that defines it, not on the functions
-it calls from other modules (nor on the code it links in). The simulator's kernels
-compile :mod:`cdqp.kernel`'s rows and policy into themselves, so a cache built before
-``kernel.py`` changed would silently simulate the *old* controller.
+it calls from other modules (nor on the code it links in). The simulator's and the
+verifier's kernels compile :mod:`cdqp.kernel`'s rows and policy into themselves, so a
+cache built before ``kernel.py`` changed would silently run the *old* controller.
 :func:`invalidate_stale_cache` keeps a hash of a module's source and of the sources it
 depends on next to numba's cache files, and deletes the module's cache entries when the
 hash changes — before numba loads them (it loads lazily, at the first call).
-(The verification package has the same guard for its kernels.)
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ import math
 import numba
 
 from .. import kernel as K
-from ._cache import invalidate_stale_cache
+from .._numba_cache import invalidate_stale_cache
 
 invalidate_stale_cache(__file__, K.__file__)
 

@@ -31,8 +31,8 @@ import numba
 import numpy as np
 
 from .. import kernel as K
+from .._numba_cache import invalidate_stale_cache
 from . import _decide
-from ._cache import invalidate_stale_cache
 from ._decide import decide_vehicle, entry_code
 
 invalidate_stale_cache(__file__, K.__file__, _decide.__file__)

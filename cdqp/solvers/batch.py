@@ -37,7 +37,11 @@ import numpy as np
 import scipy.sparse as sp
 
 from .. import kernel as K
+from .._numba_cache import invalidate_stale_cache
 from ..problem import QP
+
+# the compiled bounds kernel below compiles cdqp.kernel in: keep its cache honest
+invalidate_stale_cache(__file__, K.__file__)
 
 __all__ = ["batch_bounds", "final_masks", "final_targets", "snap", "solve_batch_with_backend"]
 

@@ -32,7 +32,7 @@ import numpy as np
 from numba.extending import register_jitable
 
 from .. import kernel as K
-from ._cache import invalidate_stale_cache
+from .._numba_cache import invalidate_stale_cache
 
 # numba's cache does not see changes in the functions a kernel calls from other modules;
 # drop this module's cache when cdqp/kernel.py (or this file) changed since it was built
