@@ -178,6 +178,15 @@ def run_solver_benchmark(quick: bool = False, out_dir=None) -> dict:
             c.solve_batch(**arrays)
             batch[name][size] = (time.perf_counter() - t0) / size
         print(f"{name:<20} " + " ".join(f"{_fmt(batch[name][s]):>10}" for s in sizes))
+    if qp_names and "closed_form" in batch:
+        # the closed form's fast path is the compiled one: per problem inside a batch
+        per_problem = batch["closed_form"][sizes[-1]]
+        ratio_c = single[fastest]["median"] / per_problem
+        print(f"compiled closed form ({per_problem * 1e9:.0f} ns per problem at N={sizes[-1]}) "
+              f"vs the fastest QP backend per call ({fastest}): {ratio_c:.0f}x "
+              f"(target >= {CLOSED_FORM_TARGET:.0f}x: "
+              f"{'met' if ratio_c >= CLOSED_FORM_TARGET else 'MISSED'})")
+        single["closed_form"]["compiled_ratio_to_fastest"] = ratio_c
     data = {"single": single, "batch": batch, "quick": quick}
     if out_dir is not None:
         out = Path(out_dir)
