@@ -437,6 +437,24 @@ def active_rows(bounds, mask, a):
             | _act(bounds[8], mask, 8, a, tol))
 
 
+@register_jitable  # not IR-inlined: its conditional updates trip numba's inliner
+def active_rows_at(bounds, mask, a, lo, hi):
+    """:func:`active_rows` when ``[lo, hi]`` is the interval of ``mask`` and ``a`` its
+    chosen point: only lower rows can be active at ``lo`` and upper rows at ``hi``
+    (a lower row ``b <= lo`` with ``|b - a| <= tol`` forces ``|a - lo| <= tol``, and
+    likewise above), so an interior ``a`` needs no row test at all."""
+    tol = FEAS_TOL * (1.0 + abs(a))
+    act = 0
+    if abs(a - lo) <= tol:
+        act |= (_act(bounds[0], mask, 0, a, tol) | _act(bounds[1], mask, 1, a, tol)
+                | _act(bounds[2], mask, 2, a, tol))
+    if abs(a - hi) <= tol:
+        act |= (_act(bounds[3], mask, 3, a, tol) | _act(bounds[4], mask, 4, a, tol)
+                | _act(bounds[5], mask, 5, a, tol) | _act(bounds[6], mask, 6, a, tol)
+                | _act(bounds[7], mask, 7, a, tol) | _act(bounds[8], mask, 8, a, tol))
+    return act
+
+
 @register_jitable
 def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_policy):
     """The paper's policy on top of Problem 1 (paper §III and §IV; DESIGN.md §3).
@@ -488,7 +506,8 @@ def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_poli
                     violated |= 1 << k
         if (cond >> UNSAFE_STATE) & 1:
             violated |= 1 << SAFETY
-        act = active_rows(bounds, present & ((1 << ACCEL_MIN) | (1 << SPEED_MIN)), a)
+        act = active_rows_at(bounds, present & ((1 << ACCEL_MIN) | (1 << SPEED_MIN)), a,
+                             a, INF)
         return (a, EMERGENCY, FOLLOWER if has_ahead else LEADER, act,
                 violated & present & ~(1 << SAFETY), cond, violated, lo_h, hi_h, relaxed)
 
@@ -513,7 +532,7 @@ def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_poli
         if lo <= hi + FEAS_TOL:
             role = FOLLOWER
             a = closest_to_zero(lo, hi)
-            act = active_rows(bounds, mask, a)
+            act = active_rows_at(bounds, mask, a, lo, hi)
             status = RELAXED if dropped else OPTIMAL
             return (a, status, role, act, dropped & present, cond, 0, lo, hi, relaxed)
         dropped |= 1 << FLOW  # split: leader of a new platoon
@@ -551,7 +570,7 @@ def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_poli
         a = closest_to_zero(lo, hi)
     if a > hi:
         a = hi
-    act = active_rows(bounds, mask, a)
+    act = active_rows_at(bounds, mask, a, lo, hi)
     status = RELAXED if dropped & present else OPTIMAL
     return (a, status, LEADER, act, dropped & present, cond, 0, lo, hi, relaxed)
 
