@@ -22,19 +22,14 @@ __all__ = ["add_arguments", "run"]
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the ``sumo`` options on ``parser``."""
-    parser.add_argument("scenario", nargs="?", default="paper",
-                        help="built-in scenario name ('paper') or a TOML config file")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument("--out", default=None,
-                        help="output directory (default runs/sumo-<scenario>-seed<N>)")
+    from ..sim.cli import add_scenario_arguments
+
+    add_scenario_arguments(parser, "runs/sumo-<scenario>-seed<N>")
     parser.add_argument("--gui", action="store_true",
                         help="watch the run in sumo-gui (needs a display; implies --traci)")
     parser.add_argument("--traci", action="store_true",
                         help="talk to SUMO over TraCI instead of in-process libsumo "
                              "(slower)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[],
-                        metavar="KEY=VALUE",
-                        help="override a config value, e.g. duration=30 (repeatable)")
     parser.add_argument("--no-compare", action="store_true",
                         help="skip cdqp's own simulator and the comparison")
     parser.add_argument("--no-figures", action="store_true", help="skip the figures")

@@ -10,22 +10,27 @@ from __future__ import annotations
 import argparse
 import sys
 
-__all__ = ["add_arguments", "run"]
+__all__ = ["add_arguments", "add_scenario_arguments", "run"]
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Register the ``simulate`` options on ``parser``."""
+def add_scenario_arguments(parser: argparse.ArgumentParser, default_out: str) -> None:
+    """The options every scenario-running command shares: scenario, seed, out, set."""
     parser.add_argument("scenario", nargs="?", default="paper",
                         help="built-in scenario name ('paper') or a TOML config file")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--out", default=None,
-                        help="output directory (default runs/<scenario>-seed<N>)")
-    parser.add_argument("--backend", default=None,
-                        help="QP backend (default: the scenario's, closed_form)")
+                        help=f"output directory (default {default_out})")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="KEY=VALUE",
                         help="override a config value, e.g. params.v_min=22 or "
                              "duration=60 (repeatable)")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the ``simulate`` options on ``parser``."""
+    add_scenario_arguments(parser, "runs/<scenario>-seed<N>")
+    parser.add_argument("--backend", default=None,
+                        help="QP backend (default: the scenario's, closed_form)")
     parser.add_argument("--record-every", type=int, default=1, metavar="K",
                         help="record trajectories every K periods (0: off; default 1)")
     parser.add_argument("--no-figures", action="store_true", help="skip the figures")
