@@ -95,7 +95,7 @@ BOUNDARY_TOL = 1e-9
 # ---- the safety functions ------------------------------------------------------------
 
 
-@register_jitable
+@register_jitable(inline="always")
 def rear_safety_paper(v, gap, v_ahead, v_min, a_min, delta):
     r"""The paper's rear-end safety function ``g_s`` [m] (eq. rearSafety), safe iff ``<= 0``.
 
@@ -110,7 +110,7 @@ def rear_safety_paper(v, gap, v_ahead, v_min, a_min, delta):
     return g
 
 
-@register_jitable
+@register_jitable(inline="always")
 def sampled_margin(x, brake, dt):
     r"""Margin ``m(x)`` [m] of the sampled safe set, ``x = v - v_min >= 0``.
 
@@ -127,14 +127,14 @@ def sampled_margin(x, brake, dt):
     return brake * dt * dt * 0.125
 
 
-@register_jitable
+@register_jitable(inline="always")
 def rear_safety_sampled(v, gap, v_ahead, v_min, a_min, delta, dt):
     """Sampled-data safety function ``g_s + m(v - v_min)`` [m]; safe iff ``<= 0``."""
     return rear_safety_paper(v, gap, v_ahead, v_min, a_min, delta) + sampled_margin(
         v - v_min, -a_min, dt)
 
 
-@register_jitable
+@register_jitable(inline="always")
 def predecessor_step(v_p, a_p, dt, v_min, brake, worst):
     """Displacement [m] and end speed [m/s] of the vehicle ahead over one period.
 
@@ -195,7 +195,7 @@ def sampled_safety_bound(v, gap, disp_p, v_p_end, v_min, brake, dt, delta):
     return (w - x) / dt
 
 
-@register_jitable
+@register_jitable(inline="always")
 def in_step_bound(v_hat, gap, a_p, dt, delta):
     r"""Bound keeping ``gap >= delta`` *inside* the period when the vehicle ahead holds ``a_p``.
 
@@ -212,7 +212,7 @@ def in_step_bound(v_hat, gap, a_p, dt, delta):
     return a_p - v_hat * v_hat / (2.0 * G)
 
 
-@register_jitable
+@register_jitable(inline="always")
 def continuous_safety_bound(v, gap, v_p, a_p, v_min, a_min, delta, tol):
     r"""The paper's ``g_s = 0 => dg_s/dt <= 0`` as a row (Definition 1, eq. safetyDerivative).
 
@@ -575,7 +575,7 @@ def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_poli
     return (a, status, LEADER, act, dropped & present, cond, 0, lo, hi, relaxed)
 
 
-@register_jitable
+@register_jitable(inline="always")
 def flow_ratio_builtin(code, p0, p1, p2, p3, v, gap):
     """Compiled flow ratio ``|F_phat|/F_v`` [1/s] of the shipped drag models (by code)."""
     if code == 1:  # Zabat: v |eta'| / (2 (1 - eta))
