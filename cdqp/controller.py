@@ -367,7 +367,8 @@ class Controller:
     # ---- vectorised path -----------------------------------------------------------
     def solve_batch(self, v, gap=None, v_ahead=None, a_ahead=None, *, position=None,
                     exit_position=None, deadline=None, t=None,
-                    deadline_relaxed=None, out: BatchResult | None = None) -> BatchResult:
+                    deadline_relaxed=None, out: BatchResult | None = None,
+                    _chain: bool = False) -> BatchResult:
         """Decide N vehicles' accelerations at once (compiled; both cores).
 
         The rows are built from the raw states inside the compiled kernel; nothing is
@@ -408,6 +409,7 @@ class Controller:
             np.full(n, np.nan) if use_gap else dummy)
         use_a = a_ahead is not None
         a_ahead = _as_1d("a_ahead", a_ahead, n) if use_a else dummy
+        chain = _chain and not use_a and self._pred == K.PRED_COMMUNICATED
         use_dl = deadline is not None
         if use_dl:
             deadline = _as_1d("deadline", deadline, n)
@@ -454,9 +456,12 @@ class Controller:
         else:
             arrays = _alloc(n)
         args = (self._form, self._pred, self._leader, *self._pargs, kcode, *self._kparams,
-                v, use_gap, gap, v_ahead, use_a, a_ahead, ratio, use_dl, position,
+                v, use_gap, gap, v_ahead, use_a, a_ahead, chain, ratio, use_dl, position,
                 exit_position, deadline, t, use_rel, relaxed, *arrays)
-        _run_chunked(K.solve_batch_kernel, n, args)
+        if chain:
+            K.solve_batch_kernel(0, n, *args)  # sequential: each decides after the one ahead
+        else:
+            _run_chunked(K.solve_batch_kernel, n, args)
         res = BatchResult(*arrays, backend=self.backend_name)  # type: ignore[misc, arg-type]
         if not self.backend.is_closed_form:
             nan = np.full(n, np.nan)
@@ -470,6 +475,78 @@ class Controller:
                 np.where(has_dl, full(deadline, use_dl), 0.0), full(t, use_dl),
                 relaxed if use_rel else np.zeros(n, np.bool_))
         return res
+
+    def solve_lane(self, position, v, *, exit_position=None, deadline=None, t=None,
+                   deadline_relaxed=None) -> BatchResult:
+        """Decide every vehicle of one lane, front to back (Assumption 3).
+
+        Gaps and speeds ahead follow from the positions (``gap = position[i-1] -
+        vehicle_length - position[i]``); vehicle 0 has nobody ahead. With the
+        communicated predecessor model each vehicle receives the action just decided
+        for the vehicle ahead as its ``a_ahead``, as in the paper's simulation.
+
+        Parameters
+        ----------
+        position : array_like, shape (N,)
+            Front-bumper positions [m], front to back (strictly decreasing).
+        v : array_like, shape (N,)
+            Speeds [m/s].
+        exit_position, deadline, t, deadline_relaxed : array_like, optional
+            As in :meth:`solve_batch` (``NaN`` deadline = none).
+
+        Returns
+        -------
+        BatchResult
+            In the order given (front to back).
+
+        Raises
+        ------
+        StateError
+            If the positions are not strictly decreasing (naming the first offending
+            index), a gap is negative, or any value is malformed.
+        """
+        position = _as_1d("position", position)
+        v = _as_1d("v", v, position.shape[0])
+        n = position.shape[0]
+        if not np.all(np.isfinite(position)):
+            i = int(np.argmax(~np.isfinite(position)))
+            raise StateError(f"position[{i}]", float(position[i]), "must be finite")
+        if n > 1:
+            step = np.diff(position)
+            if np.any(step >= 0):
+                i = int(np.argmax(step >= 0)) + 1
+                raise StateError(f"position[{i}]", float(position[i]),
+                                 f"vehicles must be ordered front to back (strictly "
+                                 f"decreasing positions); position[{i - 1}]="
+                                 f"{float(position[i - 1])}")
+        gap = np.full(n, np.nan)
+        v_ahead = np.full(n, np.nan)
+        gap[1:] = position[:-1] - self.params.vehicle_length - position[1:]
+        v_ahead[1:] = v[:-1]
+        if self.backend.is_closed_form or n == 0:
+            return self.solve_batch(v, gap, v_ahead, position=position,
+                                    exit_position=exit_position, deadline=deadline, t=t,
+                                    deadline_relaxed=deadline_relaxed, _chain=True)
+        # a QP backend: one solve per vehicle, front to back, each given the backend's
+        # own answer for the vehicle ahead
+        first = self.solve_batch(v, gap, v_ahead, position=position,
+                                 exit_position=exit_position, deadline=deadline, t=t,
+                                 deadline_relaxed=deadline_relaxed)  # validates all
+        results = []
+        for i in range(n):
+            state: dict[str, Any] = {"v": float(v[i])}
+            if i > 0:
+                state.update(gap=float(gap[i]), v_ahead=float(v_ahead[i]))
+                if self._pred == K.PRED_COMMUNICATED:
+                    state["a_ahead"] = results[-1].accel
+            if deadline is not None and not math.isnan(float(np.asarray(deadline)[i])):
+                state.update(position=float(position[i]),
+                             exit_position=float(np.asarray(exit_position)[i]),
+                             deadline=float(np.asarray(deadline)[i]), t=float(np.asarray(t)[i]))
+            if deadline_relaxed is not None:
+                state["deadline_relaxed"] = bool(np.asarray(deadline_relaxed)[i])
+            results.append(self.solve(state))
+        return _pack(results, first)
 
 
 #: below this many vehicles one thread is faster than two
@@ -491,6 +568,25 @@ def _run_chunked(kernel, n: int, args: tuple) -> None:
                for a, b in itertools.pairwise(edges)]
     for f in futures:
         f.result()
+
+
+def _pack(results: list[Result], like: BatchResult) -> BatchResult:
+    """Scalar results as a :class:`BatchResult` (arrays of ``like``'s shapes and dtypes)."""
+    def mask(names: tuple[str, ...], table: tuple[str, ...]) -> int:
+        return sum(1 << table.index(x) for x in names)
+
+    arrays = [np.empty_like(x) for x in like.arrays()]
+    messages = {}
+    for i, r in enumerate(results):
+        values = (r.accel, K.STATUS_NAMES.index(r.status), K.ROLE_NAMES.index(r.role),
+                  mask(r.active, K.ROW_NAMES), mask(r.dropped, K.ROW_NAMES),
+                  mask(r.conditions, K.COND_NAMES), mask(r.violated, K.ROW_NAMES),
+                  r.lo, r.hi, r.deadline_relaxed, r.safety_value)
+        for arr, value in zip(arrays, values, strict=True):
+            arr[i] = value
+        if r.message:
+            messages[i] = r.message
+    return BatchResult(*arrays, backend=like.backend, messages=messages)  # type: ignore[misc, arg-type]
 
 
 def _as_1d(name: str, value: Any, n: int | None = None) -> np.ndarray:

@@ -676,7 +676,7 @@ def validate_batch(v_lo, v_hi, a_lo, a_hi, dt, v, use_gap, gap, v_ahead, use_a, 
 @numba.njit(cache=True, nogil=True)
 def solve_batch_kernel(start, stop, form, pred_model, leader_policy, v_min, v_max, a_min,
                        a_max, delta, dt, safety_eps, model_code, mp0, mp1, mp2, mp3,
-                       v, use_gap, gap, v_ahead, use_a, a_ahead, ratio_in,
+                       v, use_gap, gap, v_ahead, use_a, a_ahead, chain, ratio_in,
                        use_dl, position, exit_position, deadline, t, use_relaxed,
                        relaxed_in,
                        out_a, out_status, out_role, out_active, out_dropped, out_cond,
@@ -687,6 +687,10 @@ def solve_batch_kernel(start, stop, form, pred_model, leader_policy, v_min, v_ma
     communicated, NaN in ``deadline`` no deadline; ``use_*`` flags say whether the
     optional arrays are given at all (unused ones may have length 1). Works on the index
     range ``[start, stop)`` without the GIL, so callers split N over threads.
+
+    ``chain``: the vehicles are one lane, front to back, and vehicle ``i``'s
+    ``a_ahead`` is the action just decided for vehicle ``i - 1`` (Assumption 3: decide
+    front to back); the range must then be run in one piece.
     """
     for i in range(start, stop):
         has_ahead = False
@@ -702,6 +706,8 @@ def solve_batch_kernel(start, stop, form, pred_model, leader_policy, v_min, v_ma
         aa_i = math.nan
         if use_a:
             aa_i = a_ahead[i]
+        elif chain and has_ahead and i > start:
+            aa_i = out_a[i - 1]
         r = 0.0
         if has_ahead:
             if model_code == 0:

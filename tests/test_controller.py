@@ -206,3 +206,47 @@ def test_public_api_is_documented(name, obj):
         for p in sig.parameters:
             if p not in ("self", "args", "kwargs"):
                 assert p in doc, f"{name}: parameter {p!r} undocumented"
+
+
+def _lane(rng, n):
+    gaps = rng.uniform(3.0, 60.0, n - 1)
+    pos = 2000.0 - np.concatenate([[0.0], np.cumsum(gaps)])
+    v = rng.uniform(P.v_min, P.v_max, n)
+    return pos, v
+
+
+@pytest.mark.parametrize("pred", ["communicated", "worst_case"])
+def test_solve_lane_decides_front_to_back(pred):
+    ctl = Controller(P, predecessor=pred)
+    rng = np.random.default_rng(4)
+    pos, v = _lane(rng, 300)
+    lane = ctl.solve_lane(pos, v)
+    previous = None
+    for i in range(len(v)):
+        state = {"v": v[i]}
+        if i:
+            state.update(gap=pos[i - 1] - pos[i], v_ahead=v[i - 1])
+            if pred == "communicated":
+                state["a_ahead"] = previous
+        r = ctl.solve(state)
+        assert lane[i].accel == r.accel and lane[i].status == r.status
+        previous = r.accel
+    assert lane[0].role == "leader"
+
+
+def test_solve_lane_with_a_qp_backend_matches_the_closed_form():
+    rng = np.random.default_rng(5)
+    pos, v = _lane(rng, 40)
+    closed = Controller(P).solve_lane(pos, v)
+    qp = Controller(P, backend="osqp").solve_lane(pos, v)
+    np.testing.assert_allclose(qp.accel, closed.accel, atol=1e-6)
+    assert qp.backend == "osqp"
+
+
+def test_solve_lane_rejects_unordered_vehicles():
+    ctl = Controller(P)
+    with pytest.raises(StateError, match=r"position\[2\].*front to back"):
+        ctl.solve_lane(np.array([100.0, 50.0, 60.0]), np.full(3, 25.0))
+    with pytest.raises(StateError, match="gap"):  # overlapping vehicles
+        Controller(P.replace(vehicle_length=5.0)).solve_lane(np.array([100.0, 97.0]),
+                                                             np.full(2, 25.0))
