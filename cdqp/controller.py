@@ -262,7 +262,7 @@ class Controller:
         ``flow`` and ``deadline``); alone, the leader problem (``flow_leader``).
         """
         s = as_state(state)
-        s.check(self.params)
+        s.check(self.params, self._form == K.FORM_SAMPLED)
         bounds, _, _, _ = self._bounds(s)
         excl = K.FLOW_LEADER if s.has_ahead else K.FLOW
         mask = K.ALL_MASK & ~(1 << excl)
@@ -290,7 +290,7 @@ class Controller:
             error: it gets ``status="emergency"``.
         """
         s = as_state(state)
-        s.check(self.params)
+        s.check(self.params, self._form == K.FORM_SAMPLED)
         bounds, g, h_d, passed = self._bounds(s)
         has_ahead = s.gap is not None
         a, status, role, act, dropped, cond, violated, lo, hi, relaxed = K.decide(
@@ -430,7 +430,8 @@ class Controller:
         p = self.params
         code, i = K.validate_batch(p.v_min - SPEED_TOL, p.v_max + SPEED_TOL, p.a_min,
                                    p.a_max, p.dt, v, use_gap, gap, v_ahead, use_a, a_ahead,
-                                   use_dl, position, exit_position, deadline, t)
+                                   use_dl, position, exit_position, deadline, t,
+                                   self._form == K.FORM_SAMPLED)
         if code:
             field_name, rule = K.BATCH_ERRORS[code]
             value = {"v": v, "gap": gap, "v_ahead": v_ahead, "a_ahead": a_ahead,

@@ -619,7 +619,7 @@ BATCH_ERRORS = (
 
 @numba.njit(cache=True)
 def validate_batch(v_lo, v_hi, a_lo, a_hi, dt, v, use_gap, gap, v_ahead, use_a, a_ahead,
-                   use_dl, position, exit_position, deadline, t):
+                   use_dl, position, exit_position, deadline, t, sampled=True):
     """First malformed entry of a batch: ``(code, index)`` (``(0, -1)`` if none).
 
     ``code`` indexes :data:`BATCH_ERRORS`. One pass over the arrays.
@@ -657,7 +657,7 @@ def validate_batch(v_lo, v_hi, a_lo, a_hi, dt, v, use_gap, gap, v_ahead, use_a, 
                 if aa < a_lo - 1e-9 or aa > a_hi + 1e-9:
                     return 10, i
                 vn = v_ahead[i] + aa * dt
-                if vn < v_lo - 1e-9 or vn > v_hi + 1e-9:
+                if sampled and (vn < v_lo - 1e-9 or vn > v_hi + 1e-9):
                     return 11, i
         if use_dl:
             d = deadline[i]

@@ -129,15 +129,23 @@ class VehicleState:
             raise StateError("v_ahead", None, "v_hat needs a vehicle ahead")
         return self.v - self.v_ahead
 
-    def check(self, params: Params) -> None:
+    def check(self, params: Params, sampled: bool = True) -> None:
         """Check the state against ``params`` (speed bounds, communicated action).
+
+        Parameters
+        ----------
+        params : Params
+        sampled : bool
+            Whether the action is held for a period ``dt`` (sampled form). Only then
+            must ``a_ahead`` keep the vehicle ahead within its speed bounds over the
+            period; in continuous time it is an instantaneous rate.
 
         Raises
         ------
         StateError
             If ``v`` or ``v_ahead`` is outside ``[v_min, v_max]``, or ``a_ahead`` is
-            outside ``[a_min, a_max]`` or would take the vehicle ahead out of its speed
-            bounds within one period.
+            outside ``[a_min, a_max]`` or (sampled) would take the vehicle ahead out of
+            its speed bounds within one period.
         """
         lo, hi = params.v_min - SPEED_TOL, params.v_max + SPEED_TOL
         if not lo <= self.v <= hi:
@@ -156,7 +164,7 @@ class VehicleState:
                                  f"must be within [a_min, a_max] = [{params.a_min}, "
                                  f"{params.a_max}] m/s^2 (eq. aConst)")
             v_next = self.v_ahead + self.a_ahead * params.dt
-            if not lo - tol <= v_next <= hi + tol:
+            if sampled and not lo - tol <= v_next <= hi + tol:
                 raise StateError("a_ahead", self.a_ahead,
                                  f"would take the vehicle ahead to {v_next:.9g} m/s within "
                                  f"dt={params.dt} s, outside [v_min, v_max]")

@@ -250,3 +250,13 @@ def test_solve_lane_rejects_unordered_vehicles():
     with pytest.raises(StateError, match="gap"):  # overlapping vehicles
         Controller(P.replace(vehicle_length=5.0)).solve_lane(np.array([100.0, 97.0]),
                                                              np.full(2, 25.0))
+
+
+def test_a_ahead_period_rule_applies_to_the_sampled_form_only():
+    state = {"v": 25.0, "gap": 40.0, "v_ahead": 20.1, "a_ahead": -3.0}
+    with pytest.raises(StateError, match="within dt"):
+        Controller(P).solve(state)  # the vehicle ahead cannot hold -3 for 0.1 s
+    assert Controller(P, form="continuous").solve(state).status == "optimal"
+    cont = Controller(P, form="continuous").solve_batch(
+        np.array([25.0]), np.array([40.0]), np.array([20.1]), np.array([-3.0]))
+    assert cont.status[0] == K.OPTIMAL

@@ -43,19 +43,12 @@ platoon has one:
   ``dt`` and expect differences of the order of the solver tolerance from a fine
   zero-order-hold integration of the same law.
 
-Two details of the continuous case, both because :class:`cdqp.VehicleState` checks
-states against *sampled-time* rules: (1) the ODE solver's trial states may leave
+One detail of the continuous case: the ODE solver's trial states may leave
 ``[v_min, v_max]`` by its tolerance; speeds within ``speed_tol`` of a bound are
 projected onto it before the controller is called (further out is a
-:class:`cdqp.StateError`); (2) a communicated ``a_ahead`` is an instantaneous rate in
-continuous time, but the state check requires ``v_ahead + a_ahead dt`` to stay within
-the speed bounds; the continuous controller clips ``a_ahead`` to the interval that
-passes that check. The clip only bites when the vehicle ahead is within
-``|a_ahead| dt`` of a speed bound, and the continuous safety row weighs ``a_ahead`` by
-``(v_ahead - v_min)`` (eq. rearSafety's derivative), so the bound moves by less than
-``|a_min| dt (v_ahead - v_min) / (v - v_min)``, which is small exactly where the clip
-applies; the test suite checks the response against a fine zero-order-hold
-integration of the same law.
+:class:`cdqp.StateError`). A communicated ``a_ahead`` is passed unchanged: in the
+continuous form it is an instantaneous rate, and the controller does not apply the
+sampled-time rule that ``v_ahead + a_ahead dt`` stay within the speed bounds.
 
 python-control resolves a chain of static systems by repeated passes that start from
 zero inputs; :func:`controller_system` therefore answers 0 to a pass whose inputs are
@@ -246,11 +239,7 @@ def controller_system(controller: Controller, *, leader: bool = False,
             v_ahead = project("v_ahead", u[2])
             state.update(gap=float(u[1]), v_ahead=v_ahead)
             if communicated:
-                a_ahead = float(u[3])
-                if not dt:  # a rate in continuous time; see the module notes
-                    a_ahead = min(max(a_ahead, (p.v_min - v_ahead) / p.dt),
-                                  (p.v_max - v_ahead) / p.dt)
-                state["a_ahead"] = a_ahead
+                state["a_ahead"] = float(u[3])
         return state
 
     return ct.nlsys(None, output, inputs=inputs, outputs=["a"], dt=dt,
@@ -405,11 +394,7 @@ def _check_actions(controller: Controller, resp: ct.TimeResponseData) -> None:
                 state.update(gap=float(pos[i - 1] - p.vehicle_length - pos[i]),
                              v_ahead=float(vel[i - 1]))
                 if communicated:
-                    a_ahead = a_prev
-                    if continuous:
-                        a_ahead = min(max(a_ahead, (p.v_min - vel[i - 1]) / p.dt),
-                                      (p.v_max - vel[i - 1]) / p.dt)
-                    state["a_ahead"] = float(a_ahead)
+                    state["a_ahead"] = float(a_prev)
             try:
                 a_prev = controller.solve(state).accel
             except StateError as exc:
