@@ -35,12 +35,9 @@ def _build_parser() -> tuple[argparse.ArgumentParser, dict]:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     modules = {}
     for name, (module_name, help_text) in COMMANDS.items():
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            if exc.name and exc.name.startswith("cdqp"):
-                continue  # sub-command not part of this build
-            raise
+        # every sub-command ships with cdqp; optional dependencies are imported inside
+        # run(), so an import error here is a packaging bug and must not be hidden
+        module = importlib.import_module(module_name)
         p = sub.add_parser(name, help=help_text, description=help_text)
         module.add_arguments(p)
         modules[name] = module

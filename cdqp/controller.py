@@ -368,7 +368,7 @@ class Controller:
     def solve_batch(self, v, gap=None, v_ahead=None, a_ahead=None, *, position=None,
                     exit_position=None, deadline=None, t=None,
                     deadline_relaxed=None, out: BatchResult | None = None,
-                    _chain: bool = False) -> BatchResult:
+                    _chain: bool = False, _closed: bool = False) -> BatchResult:
         """Decide N vehicles' accelerations at once (compiled; both cores).
 
         The rows are built from the raw states inside the compiled kernel; nothing is
@@ -421,12 +421,21 @@ class Controller:
             exit_position = _as_1d("exit_position", exit_position, n)
             t = _as_1d("t", t, n)
         else:
+            given = [k for k, x in (("exit_position", exit_position), ("t", t)) if x is not None]
+            if given:
+                raise StateError(given[0], "given", "is only used with deadline (give "
+                                 "deadline too, NaN where a vehicle has none)")
             position = exit_position = deadline = t = dummy
         use_rel = deadline_relaxed is not None
-        relaxed = (np.ascontiguousarray(deadline_relaxed, dtype=np.bool_) if use_rel
-                   else np.zeros(1, np.bool_))
-        if use_rel and relaxed.shape != (n,):
-            raise StateError("deadline_relaxed", relaxed.shape, f"must have shape ({n},)")
+        relaxed = np.zeros(1, np.bool_)
+        if use_rel:
+            raw = np.asarray(deadline_relaxed)
+            if raw.shape != (n,):
+                raise StateError("deadline_relaxed", raw.shape, f"must have shape ({n},)")
+            if raw.dtype != np.bool_:
+                raise StateError("deadline_relaxed", raw.dtype.name,
+                                 "must be an array of bool (no coercion of numbers)")
+            relaxed = np.ascontiguousarray(raw)
         p = self.params
         code, i = K.validate_batch(p.v_min - SPEED_TOL, p.v_max + SPEED_TOL, p.a_min,
                                    p.a_max, p.dt, v, use_gap, gap, v_ahead, use_a, a_ahead,
@@ -464,7 +473,7 @@ class Controller:
         else:
             _run_chunked(K.solve_batch_kernel, n, args)
         res = BatchResult(*arrays, backend=self.backend_name)  # type: ignore[misc, arg-type]
-        if not self.backend.is_closed_form:
+        if not self.backend.is_closed_form and not _closed:
             nan = np.full(n, np.nan)
             has_ahead = ~np.isnan(gap) if use_gap else np.zeros(n, np.bool_)
             has_dl = ~np.isnan(deadline) if use_dl else np.zeros(n, np.bool_)
@@ -493,7 +502,8 @@ class Controller:
         v : array_like, shape (N,)
             Speeds [m/s].
         exit_position, deadline, t, deadline_relaxed : array_like, optional
-            As in :meth:`solve_batch` (``NaN`` deadline = none).
+            As in :meth:`solve_batch` (``NaN`` deadline = none); ``t`` [s] may be one
+            number for the whole lane.
 
         Returns
         -------
@@ -520,6 +530,8 @@ class Controller:
                                  f"vehicles must be ordered front to back (strictly "
                                  f"decreasing positions); position[{i - 1}]="
                                  f"{float(position[i - 1])}")
+        if t is not None and np.ndim(t) == 0:
+            t = np.full(n, t, dtype=float)  # one clock for the whole lane
         gap = np.full(n, np.nan)
         v_ahead = np.full(n, np.nan)
         gap[1:] = position[:-1] - self.params.vehicle_length - position[1:]
@@ -532,7 +544,8 @@ class Controller:
         # own answer for the vehicle ahead
         first = self.solve_batch(v, gap, v_ahead, position=position,
                                  exit_position=exit_position, deadline=deadline, t=t,
-                                 deadline_relaxed=deadline_relaxed)  # validates all
+                                 deadline_relaxed=deadline_relaxed,
+                                 _closed=True)  # validates all, no backend solve
         results = []
         for i in range(n):
             state: dict[str, Any] = {"v": float(v[i])}

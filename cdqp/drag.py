@@ -117,6 +117,13 @@ class DragModel(ABC):
 
     kernel_code: int = 0
     name: str = "custom"
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        # a subclass of a shipped model may override its math: unless it declares its
+        # own compiled code, the vectorised paths must call its numpy methods
+        if "kernel_code" not in cls.__dict__:
+            cls.kernel_code = 0
     mass: float
     area: float
     cd0: float

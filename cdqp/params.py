@@ -11,6 +11,8 @@ import math
 from dataclasses import dataclass, fields, replace
 from typing import Any
 
+import numpy as np
+
 from .errors import ParameterError
 
 __all__ = ["FORMS", "LEADER_POLICIES", "PREDECESSOR_MODELS", "Params", "check_finite"]
@@ -24,7 +26,12 @@ LEADER_POLICIES = ("brake", "cruise")
 
 
 def check_finite(field: str, value: Any, exc: type[ParameterError] = ParameterError) -> float:
-    """Return ``value`` as a float, or raise ``exc`` naming ``field`` if it is not finite."""
+    """Return ``value`` as a float, or raise ``exc`` naming ``field`` if it is not finite.
+
+    Strings and booleans are refused (no silent ``"25"`` -> 25.0 coercion).
+    """
+    if isinstance(value, (str, bytes, bool, np.bool_)):
+        raise exc(field, value, "must be a real number")
     try:
         x = float(value)
     except (TypeError, ValueError):

@@ -136,12 +136,18 @@ class QP:
         if n == 1:
             if lb.item(0) > ub.item(0):
                 raise ParameterError("lb", lb, f"must be <= ub={ub}")
+            if P.item(0) < 0.0:
+                raise ParameterError("P", P, "must be positive semi-definite (convex QP)")
         else:
             if np.any(lb > ub):
                 raise ParameterError("lb", lb, f"must be <= ub={ub}")
             # np.allclose(P, P.T) (rtol 1e-5, atol 1e-8) without its overhead
             if not np.all(np.abs(P - P.T) <= 1e-8 + 1e-5 * np.abs(P.T)):
                 raise ParameterError("P", P, "must be symmetric")
+            lam = float(np.linalg.eigvalsh(P)[0])
+            if lam < -1e-10 * max(1.0, float(np.max(np.abs(P)))):
+                raise ParameterError("P", P, f"must be positive semi-definite (convex QP); "
+                                     f"smallest eigenvalue {lam:.3g}")
 
     @property
     def n(self) -> int:

@@ -260,3 +260,42 @@ def test_a_ahead_period_rule_applies_to_the_sampled_form_only():
     cont = Controller(P, form="continuous").solve_batch(
         np.array([25.0]), np.array([40.0]), np.array([20.1]), np.array([-3.0]))
     assert cont.status[0] == K.OPTIMAL
+
+
+def test_no_silent_coercions():
+    with pytest.raises(StateError, match="real number"):
+        Controller(P).solve({"v": "25"})
+    with pytest.raises(ParameterError, match="real number"):
+        Params(v_min=True)
+    ctl = Controller(P)
+    with pytest.raises(StateError, match="bool"):
+        ctl.solve_batch(np.full(2, 25.0), deadline_relaxed=np.array([0.0, 1.0]))
+    with pytest.raises(StateError, match="only used with deadline"):
+        ctl.solve_batch(np.full(2, 25.0), exit_position=np.full(2, 100.0))
+    lane = ctl.solve_lane(np.array([100.0, 50.0]), np.full(2, 25.0),
+                          exit_position=np.full(2, 1000.0), deadline=np.full(2, 40.0), t=0.0)
+    assert len(lane) == 2
+
+
+def test_subclassed_drag_model_is_used_not_its_parent_compiled_copy():
+    class TenTimes(cdqp.ZabatDrag):
+        def flow_ratio(self, v, gap):
+            return 10.0 * super().flow_ratio(v, gap)
+
+    assert TenTimes.kernel_code == 0 and cdqp.ZabatDrag.kernel_code == 1
+    state = {"v": 25.0, "gap": 30.0, "v_ahead": 25.5}
+    base, ten = Controller(P).solve(state), Controller(P, TenTimes()).solve(state)
+    assert ten.accel == pytest.approx(10.0 * base.accel)
+    batch = Controller(P, TenTimes()).solve_batch(np.array([25.0]), np.array([30.0]),
+                                                  np.array([25.5]))
+    assert batch.accel[0] == pytest.approx(ten.accel, abs=1e-12)
+
+
+def test_non_convex_qp_is_refused():
+    with pytest.raises(ParameterError, match="positive semi-definite"):
+        cdqp.QP(P=np.array([[-1.0]]), q=np.zeros(1), G=np.zeros((0, 1)), h=np.zeros(0),
+                lb=-np.ones(1), ub=np.ones(1), row_names=())
+    with pytest.raises(ParameterError, match="positive semi-definite"):
+        cdqp.QP(P=np.array([[1.0, 0.0], [0.0, -2.0]]), q=np.zeros(2), G=np.zeros((0, 2)),
+                h=np.zeros(0), lb=-np.ones(2), ub=np.ones(2), row_names=(),
+                var_names=("a", "s"))

@@ -8,7 +8,7 @@ import pytest
 
 from cdqp import Controller, Params
 from cdqp import kernel as K
-from cdqp.testing import min_gap_over_step, random_safe_pairs
+from cdqp.testing import min_gap_over_step, random_safe_pairs, sampled_safety
 
 P = Params()
 
@@ -81,8 +81,13 @@ def _rollout(ctl: Controller, n_pairs: int, steps: int, seed: int):
         worst = min(worst, float(np.min(min_gap_over_step(gap, v, va, a, a_p, p.dt)
                                         - p.delta)))
         gap = gap + (va - v) * p.dt + 0.5 * (a_p - a) * p.dt ** 2
-        v = np.clip(v + a * p.dt, p.v_min, p.v_max)
-        va = np.clip(va + a_p * p.dt, p.v_min, p.v_max)
+        v = v + a * p.dt
+        va = va + a_p * p.dt
+        # the speed rows keep both within bounds (to rounding): assert, never clip
+        if ctl.form == "sampled":
+            assert np.all((v >= p.v_min - 1e-9) & (v <= p.v_max + 1e-9))
+        v = np.clip(v, p.v_min, p.v_max)  # rounding only (<= 1e-9 m/s) in sampled form
+        va = np.clip(va, p.v_min, p.v_max)
         if k % 50 == 0:  # re-seed some pairs at fresh safe states (entries)
             fresh = rng.random(n_pairs) < 0.1
             nv, nva, ngap = random_safe_pairs(p, n_pairs, rng)
@@ -114,3 +119,39 @@ def test_sampled_margin_is_small_and_vanishes_with_dt():
         m = np.array([K.sampled_margin(xi, 3.0, dt) for xi in x])
         assert np.all(np.diff(m) >= -1e-15)  # non-decreasing
         assert m.max() == pytest.approx(3.0 * dt * dt / 8)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_theorem_s_every_action_of_the_hard_interval_is_safe(seed):
+    """Theorem S is about every action the hard rows admit, not only the chosen one:
+    lowest, highest and middle, random parameters, both predecessor models."""
+    rng = np.random.default_rng(100 + seed)
+    p = Params(v_min=rng.uniform(5, 25), a_min=-rng.uniform(0.5, 8), a_max=rng.uniform(0.5, 4),
+               delta=rng.uniform(0.5, 5), dt=float(rng.choice([0.02, 0.1, 0.3, 1.0])))
+    p = p.replace(v_max=p.v_min + rng.uniform(3, 20))
+    for pred in ("worst_case", "communicated"):
+        ctl = Controller(p, predecessor=pred)
+        v, va, gap = random_safe_pairs(p, 300, rng, max_slack=10.0)
+        v[:20], va[20:40] = p.v_min, p.v_max  # edges of the speed box
+        gap = np.maximum(gap, sampled_safety(p, v, va, 0.0) + 1e-9)  # still safe
+        a_p = np.clip(rng.uniform(p.a_min, p.a_max, 300), (p.v_min - va) / p.dt,
+                      (p.v_max - va) / p.dt)
+        for i in range(300):
+            state = {"v": v[i], "gap": gap[i], "v_ahead": va[i]}
+            if pred == "communicated":
+                state["a_ahead"] = a_p[i]
+            hard = [r for r in ctl.problem(state).rows if r.kind == "hard"]
+            lo = max(r.value for r in hard if r.sense == "lower")
+            hi = min(r.value for r in hard if r.sense == "upper")
+            assert lo <= hi + 1e-9, (state, lo, hi)
+            # the vehicle ahead: its communicated action, or anything in [a_min, 0]
+            aps = [a_p[i]] if pred == "communicated" else [
+                max(p.a_min * f, (p.v_min - va[i]) / p.dt) for f in (0.0, 0.5, 1.0)]
+            for a in (lo, 0.5 * (lo + hi), hi):
+                for ap in aps:
+                    assert min_gap_over_step(gap[i], v[i], va[i], a, ap, p.dt) >= \
+                        p.delta - 1e-9
+                    nxt = {"v": min(max(v[i] + a * p.dt, p.v_min), p.v_max),
+                           "gap": gap[i] + (va[i] - v[i]) * p.dt + 0.5 * (ap - a) * p.dt ** 2,
+                           "v_ahead": min(max(va[i] + ap * p.dt, p.v_min), p.v_max)}
+                    assert ctl.solve(nxt).status != "emergency", (state, a, ap)

@@ -82,4 +82,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"outputs: {out}/ (trajectories.parquet, vehicles.parquet, sumo_summary.json"
           + (", comparison.md, comparison.json, cdqp_sim/" if comparison else "")
           + (", figures/" if not args.no_figures else "") + ", sumo/)")
-    return 1 if sumo_run.n_collisions else 0
+    # any of SUMO's signals counts: colliding pairs, collision-output elements, or a
+    # gap below delta in what SUMO reported
+    collided = (sumo_run.n_collisions > 0 or sumo_run.collision_elements > 0
+                or sumo_run.min_sumo_gap < scenario.params.delta - 1e-9)
+    return 1 if collided else 0

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from ..errors import CdqpError
 from ..kernel import FEAS_TOL
 from ..problem import QP
 
@@ -414,8 +415,14 @@ class Backend:
         """
         t0 = time.perf_counter()
         G = qp.G
-        raw = self._solve_data(qp.P, qp.q, G, qp.h, qp.lb, qp.ub, None,
-                               (G.shape[1], G.shape[0]))
+        try:
+            raw = self._solve_data(qp.P, qp.q, G, qp.h, qp.lb, qp.ub, None,
+                                   (G.shape[1], G.shape[0]))
+        except (CdqpError, KeyboardInterrupt):
+            raise
+        except Exception as exc:  # the solver's own exception: an explicit failure
+            return Solution(None, False, "failed", f"{type(exc).__name__}: {exc}",
+                            solve_time=time.perf_counter() - t0)
         sol = self._judge(qp, raw)
         if sol.build_time == 0.0 and sol.solve_time == 0.0:
             sol.solve_time = time.perf_counter() - t0

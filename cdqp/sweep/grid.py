@@ -119,9 +119,13 @@ class Grid:
 
 
 def run_hash(base: Mapping[str, Any], overrides: Mapping[str, Any], seed: int) -> str:
-    """The run id: 16 hex digits of SHA-256 over the canonical JSON of the run's config."""
+    """The run id: 16 hex digits of SHA-256 over the canonical JSON of the run's config
+    and the cdqp version (a new version does not reuse an older one's results)."""
+    from .. import __version__
+
     blob = json.dumps({"base": base, "overrides": dict(sorted(overrides.items())),
-                       "seed": seed}, sort_keys=True, separators=(",", ":"), default=str)
+                       "seed": seed, "cdqp": __version__}, sort_keys=True,
+                      separators=(",", ":"), default=str)
     return hashlib.sha256(blob.encode("utf-8")).hexdigest()[:16]
 
 

@@ -379,7 +379,7 @@ def run_verification(config: VerifyConfig) -> dict[str, Any]:
                     time_s=time.perf_counter() - t0,
                     details={"horizon_s": cfg.theorem2_horizon, "tol_v": cfg.platoon_tol_v,
                              "tol_gap": cfg.platoon_tol_gap, "dt": p0.dt,
-                             "time_to_platoon_max_s": _f(t_form.max(initial=math.nan)),
+                             "time_to_platoon_max_s": _f(t_form.max()) if t_form.size else None,
                              "time_to_platoon_median_s": _f(np.median(t_form))
                              if t_form.size else None,
                              "min_vhat": _f(r["min_vhat"].min())})
