@@ -262,6 +262,8 @@ def test_config_round_trip(tmp_path):
     ("backend=nope", "backend"), ("drag.name=magic", "drag"), ("initial_speed=[10, 30]",
                                                              "initial_speed"),
     ("duration", "--set"), ("drag.c1=2", "drag.c1"), ("include_start=1", "include_start"),
+    ("drag.name=magic", "drag.name"), ("duration=20.05", "whole number of control periods"),
+    ("duration=1e9", "at most"),
 ])
 def test_config_errors_name_key_and_rule(override, key):
     with pytest.raises(ConfigError) as info:
@@ -278,3 +280,8 @@ def test_config_file_errors(tmp_path):
         load_scenario(tmp_path / "missing.toml")
     with pytest.raises(ConfigError, match="road_length"):
         Scenario(road_length=-1.0)
+
+
+def test_continuous_form_with_a_qp_backend_is_refused_before_running():
+    with pytest.raises(ConfigError, match="continuous form runs with the closed form only"):
+        load_scenario("paper", ["form=continuous", "backend=osqp"])

@@ -176,12 +176,20 @@ class Scenario:
             raise ConfigError("duration", d, "must be > 0 [s]")
         if d < self.params.dt:
             raise ConfigError("duration", d, f"must be >= params.dt={self.params.dt} [s]")
+        steps = d / self.params.dt
+        if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
+            raise ConfigError("duration", d, f"must be a whole number of control periods "
+                              f"params.dt={self.params.dt} s (got {steps:.6g} periods)")
         put("duration", d)
         ia = _as_floats("interarrival", self.interarrival)
         if len(ia) != 2 or not 0.0 < ia[0] <= ia[1]:
             raise ConfigError("interarrival", list(ia),
                               "must be [lo, hi] with 0 < lo <= hi [s]")
         put("interarrival", ia)
+        if d / ia[0] > MAX_CANDIDATES:
+            raise ConfigError("duration", d, f"with interarrival lo={ia[0]} s this draws up "
+                              f"to {d / ia[0]:.3g} arrivals; at most {MAX_CANDIDATES:.0e} "
+                              "are allowed (memory)")
         p = self.params
         if self.initial_speed is None:
             put("initial_speed", (p.v_min, p.v_max))
@@ -206,6 +214,11 @@ class Scenario:
         from ..solvers import available_backends
 
         put("backend", _as_choice("backend", self.backend, tuple(available_backends())))
+        if self.form == "continuous" and self.backend != "closed_form":
+            raise ConfigError("backend", self.backend, "the continuous form runs with the "
+                              "closed form only: applied at dt it lets speeds leave "
+                              "[v_min, v_max] (eq. vConst), which the controller's state "
+                              "check then refuses; use form='sampled' with a QP backend")
         pg = _as_float("platoon_gap", self.platoon_gap)
         if pg < 0:
             raise ConfigError("platoon_gap", pg, "must be >= 0 [m]")
@@ -467,6 +480,9 @@ def entry_feasible(scenario: Scenario | Params, position: float, speed: float,
 
 # ---- dict / TOML round trip ------------------------------------------------------------
 
+#: most arrivals a scenario may draw (the candidate table lives in memory)
+MAX_CANDIDATES = 1e7
+
 _FLOAT_KEYS = ("road_length", "duration", "initial_gap_extra", "platoon_gap",
                "platoon_speed_tol")
 _LIST_KEYS = ("on_ramps", "off_ramps", "interarrival", "initial_speed")
@@ -521,7 +537,8 @@ def scenario_from_dict(data: Mapping[str, Any], base: Scenario | None = None) ->
             except TypeError as exc:
                 raise ConfigError(f"drag.{name}", kwargs, f"bad drag field: {exc}") from None
             except ParameterError as exc:
-                raise ConfigError(f"drag.{exc.field}", exc.value, exc.rule) from None
+                field = "name" if exc.field == "drag" else exc.field
+                raise ConfigError(f"drag.{field}", exc.value, exc.rule) from None
         values[key] = value
     try:
         return base.replace(**values)
