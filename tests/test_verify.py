@@ -152,3 +152,17 @@ def test_runner_counts_follow_config():
     assert names["theorem1/sampled/dt=0.2/communicated"]["states"] == 300
     assert names["theorem1/sampled/dt=0.2/worst_case"]["details"]["settled"] > 0
     assert rep["summary"]["passed"]
+
+
+@pytest.mark.parametrize(("text", "needle"), [
+    ('[verify]\nsamples = "abc"\n', "verify.samples"),
+    ('[verify]\ndt = [0.1, "x"]\n', "verify.dt"),
+    ("[verify]\nseed = 1.5\n", "verify.seed"),
+    ("params = 3\n", "params"),
+])
+def test_bad_config_values_exit_2_naming_the_key(tmp_path, capsys, text, needle):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(text)
+    assert main(["verify", "--config", str(cfg), "--quick", "--report",
+                 str(tmp_path / "r")]) == 2
+    assert needle in capsys.readouterr().err

@@ -42,6 +42,8 @@ EPS_OUT = 1e-4   # [m] slide exit
 EPS_V = 1e-7     # [m/s] floor entry above v_min
 #: tolerances [m] of the dense-output checks (integration error, rtol = atol = 1e-10)
 GAP_TOL = 1e-6
+#: speed excursion beyond [v_min, v_max] counted as a violation [m/s] (integrator noise)
+V_TOL = 1e-6
 G_TOL = 1e-6
 FREE, SLIDE, FLOOR = 0, 1, 2
 
@@ -59,6 +61,11 @@ class ContinuousOutcome:
     emergency, empty, gap_violation, g_violation : ndarray of bool
         Whether the status ``emergency`` occurred, the hard rows conflicted
         (safe set empty), ``gap < delta - GAP_TOL`` or ``g_s > G_TOL`` occurred.
+    integration_failed : ndarray of bool
+        The integrator failed, or the segment cap was hit before the horizon: the
+        trajectory was not checked to the end (counted as a violation, never a pass).
+    speed_violation : ndarray of bool
+        The follower's speed left ``[v_min - V_TOL, v_max + V_TOL]``.
     settled : ndarray of bool
         Both vehicles reached ``v_min`` within the horizon.
     segments, slides : ndarray of int
@@ -74,6 +81,8 @@ class ContinuousOutcome:
     gap_violation: np.ndarray
     g_violation: np.ndarray
     settled: np.ndarray
+    integration_failed: np.ndarray
+    speed_violation: np.ndarray
     segments: np.ndarray
     slides: np.ndarray
     t_end: np.ndarray
@@ -132,6 +141,9 @@ def _simulate_one(ctl, v0, gap0, vp0, horizon):
     emergency = empty = False
     segments = slides = 0
     settled = False
+    failed = False
+    v_lo, v_hi = v_min, float(ctl.params.v_max)
+    speed_bad = False
     while t < horizon and segments < 400:
         segments += 1
         events = [ev_pred] if y[2] > v_min + 1e-12 else []
@@ -145,6 +157,7 @@ def _simulate_one(ctl, v0, gap0, vp0, horizon):
         ts = np.unique(np.concatenate([sol.t, np.linspace(t, t_end, 40)]))
         ys = sol.sol(ts)
         min_margin = min(min_margin, float(np.min(ys[0] - delta)))
+        speed_bad |= bool(np.any(ys[1] < v_lo - V_TOL) or np.any(ys[1] > v_hi + V_TOL))
         for j in range(ts.size):
             yj = ys[:, j]
             max_g = max(max_g, g_of(yj))
@@ -156,7 +169,10 @@ def _simulate_one(ctl, v0, gap0, vp0, horizon):
         y[1] = max(y[1], v_min)
         y[2] = max(y[2], v_min)
         t = t_end
-        if sol.status != 1:  # horizon reached (or integrator failure: stop either way)
+        if sol.status == -1:  # the integrator failed: the check did not finish
+            failed = True
+            break
+        if sol.status != 1:  # horizon reached
             break
         # which event fired decides the next mode
         fired = [k for k, te in enumerate(sol.t_events) if te.size]
@@ -173,7 +189,10 @@ def _simulate_one(ctl, v0, gap0, vp0, horizon):
         if mode == FLOOR and y[2] <= v_min + 1e-12:
             settled = True
             break
-    return (min_margin, max_g, emergency, empty, settled, segments, slides, t)
+    if not settled and t < horizon - 1e-9 and segments >= 400:
+        failed = True  # segment cap before the horizon: not checked to the end
+    return (min_margin, max_g, emergency, empty, settled, segments, slides, t, failed,
+            speed_bad)
 
 
 def _worker(args):
@@ -228,7 +247,7 @@ def run_continuous(params, v, gap, v_ahead, *, drag_name="zabat", backend="close
                 rows.extend(res)
                 if progress:
                     progress(len(job[3]))
-    cols = list(zip(*rows, strict=True)) if rows else [[]] * 8
+    cols = list(zip(*rows, strict=True)) if rows else [[]] * 10
     min_margin = np.array(cols[0], dtype=float)
     max_g = np.array(cols[1], dtype=float)
     return ContinuousOutcome(
@@ -236,4 +255,6 @@ def run_continuous(params, v, gap, v_ahead, *, drag_name="zabat", backend="close
         empty=np.array(cols[3], dtype=bool), gap_violation=min_margin < -GAP_TOL,
         g_violation=max_g > G_TOL, settled=np.array(cols[4], dtype=bool),
         segments=np.array(cols[5], dtype=int), slides=np.array(cols[6], dtype=int),
-        t_end=np.array(cols[7], dtype=float))
+        t_end=np.array(cols[7], dtype=float),
+        integration_failed=np.array(cols[8], dtype=bool),
+        speed_violation=np.array(cols[9], dtype=bool))

@@ -153,6 +153,9 @@ def load_config(path: str | os.PathLike) -> dict[str, Any]:
         raise ConfigError(unknown[0], data[unknown[0]],
                           "unknown section; known: ['params', 'verify']")
     out: dict[str, Any] = {}
+    for section in ("params", "verify"):
+        if section in data and not isinstance(data[section], dict):
+            raise ConfigError(section, data[section], "must be a table")
     if "params" in data:
         try:
             out["params"] = Params().replace(**dict(data["params"]))
@@ -169,10 +172,40 @@ def load_config(path: str | os.PathLike) -> dict[str, Any]:
     if bad:
         raise ConfigError(f"verify.{bad[0]}", verify[bad[0]],
                           f"unknown key; known: {sorted(allowed | {'dt'})}")
+    for key, value in verify.items():
+        _check_type(key, value)
     if "dts" in verify:
         verify["dts"] = tuple(float(x) for x in verify["dts"])
     out.update(verify)
     return out
+
+
+_INT_KEYS = ("samples", "continuous_samples", "seed", "workers")
+_STR_KEYS = ("drag", "backend")
+_BOOL_KEYS = ("progress",)
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool)
+
+
+def _check_type(key: str, value: Any) -> None:
+    """Refuse a ``[verify]`` value of the wrong type, naming key, value and rule."""
+    if key in _INT_KEYS:
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise ConfigError(f"verify.{key}", value, "must be an integer")
+    elif key in _STR_KEYS:
+        if not isinstance(value, str):
+            raise ConfigError(f"verify.{key}", value, "must be a string")
+    elif key in _BOOL_KEYS:
+        if not isinstance(value, bool):
+            raise ConfigError(f"verify.{key}", value, "must be true or false")
+    elif key == "dts":
+        if not all(_is_number(x) for x in value):
+            raise ConfigError("verify.dt", list(value), "must be a number or a list of "
+                              "numbers [s]")
+    elif not _is_number(value):
+        raise ConfigError(f"verify.{key}", value, "must be a number")
 
 
 # ---- helpers --------------------------------------------------------------------------
@@ -329,8 +362,11 @@ def run_verification(config: VerifyConfig) -> dict[str, Any]:
                                  workers=cfg.workers)
             by = {"safe_set_empty": out.empty.sum(), "gap_below_delta": out.gap_violation.sum(),
                   "status_emergency": out.emergency.sum(),
-                  "left_safe_set": out.g_violation.sum()}
-            bad = out.empty | out.gap_violation | out.emergency | out.g_violation
+                  "left_safe_set": out.g_violation.sum(),
+                  "integration_failed": out.integration_failed.sum(),
+                  "speed_out_of_bounds": out.speed_violation.sum()}
+            bad = (out.empty | out.gap_violation | out.emergency | out.g_violation
+                   | out.integration_failed | out.speed_violation)
             checks.append(_entry(
                 "theorem1/continuous/worst_case",
                 "Theorem 1 (continuous, Definition 1 verbatim, solve_ivp with events): the "
