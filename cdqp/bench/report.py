@@ -23,48 +23,43 @@ def _plt():
     return plt
 
 
-def plot_solvers(result: dict[str, Any], path: str | Path) -> None:
-    """Median per-call time of each backend [us] with min-max bars (log scale)."""
+def _barh(labels: list[str], med: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+          xlabel: str, color: str, path: str | Path, row_height: float) -> None:
+    """Horizontal bars at ``med`` with ``[lo, hi]`` error bars, log x axis, saved to PNG."""
     plt = _plt()
-    single = result["single"]
-    names = list(single)
-    med = np.array([single[n]["median"] for n in names]) * 1e6
-    lo = np.array([single[n]["min"] for n in names]) * 1e6
-    hi = np.array([single[n]["max"] for n in names]) * 1e6
-    fig, ax = plt.subplots(figsize=(6, 0.35 * len(names) + 1.2))
-    y = np.arange(len(names))
-    ax.barh(y, med, color="#4c72b0")
+    fig, ax = plt.subplots(figsize=(6, row_height * len(labels) + 1.2))
+    y = np.arange(len(labels))
+    ax.barh(y, med, color=color)
     ax.errorbar(med, y, xerr=[med - lo, hi - med], fmt="none", ecolor="k", capsize=2,
                 lw=0.8)
-    ax.set_yticks(y, names, fontsize=8)
+    ax.set_yticks(y, labels, fontsize=8)
     ax.invert_yaxis()
     ax.set_xscale("log")
-    ax.set_xlabel("time per Problem 1 solve [us] (median, min-max)")
+    ax.set_xlabel(xlabel)
     ax.grid(True, axis="x", which="both", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
 
 
+def plot_solvers(result: dict[str, Any], path: str | Path) -> None:
+    """Median per-call time of each backend [us] with min-max bars (log scale)."""
+    single = result["single"]
+    names = list(single)
+    med = np.array([single[n]["median"] for n in names]) * 1e6
+    lo = np.array([single[n]["min"] for n in names]) * 1e6
+    hi = np.array([single[n]["max"] for n in names]) * 1e6
+    _barh(names, med, lo, hi, "time per Problem 1 solve [us] (median, min-max)",
+          "#4c72b0", path, 0.35)
+
+
 def plot_simulator(result: dict[str, Any], path: str | Path) -> None:
     """Vehicle-steps per second of each simulator case (median; bar = min-max time)."""
-    plt = _plt()
     cases = result["cases"]
     labels = [f"{c['scenario']} {c['predecessor']} rec={c['record_every']}" for c in cases]
     steps = np.array([c["vehicle_steps"] for c in cases], dtype=float)
     med = steps / np.array([c["sim_time_median_s"] for c in cases])
     fast = steps / np.array([c["sim_time_min_s"] for c in cases])
     slow = steps / np.array([c["sim_time_max_s"] for c in cases])
-    fig, ax = plt.subplots(figsize=(6, 0.4 * len(cases) + 1.2))
-    y = np.arange(len(cases))
-    ax.barh(y, med, color="#55a868")
-    ax.errorbar(med, y, xerr=[med - slow, fast - med], fmt="none", ecolor="k", capsize=2,
-                lw=0.8)
-    ax.set_yticks(y, labels, fontsize=8)
-    ax.invert_yaxis()
-    ax.set_xscale("log")
-    ax.set_xlabel("vehicle-steps per second (simulation only)")
-    ax.grid(True, axis="x", which="both", alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    _barh(labels, med, slow, fast, "vehicle-steps per second (simulation only)",
+          "#55a868", path, 0.4)
