@@ -300,7 +300,7 @@ class Controller:
         solve_time = 0.0
         if not self.backend.is_closed_form and status != K.EMERGENCY:
             a, act, status, message, solve_time = self._solve_with_backend(
-                bounds, a, role, dropped, has_ahead, cond, lo, hi, act, status)
+                bounds, role, dropped, has_ahead, cond, lo, hi, status)
         return Result(
             accel=a, status=K.STATUS_NAMES[status], role=K.ROLE_NAMES[role],
             active=K.bits_to_names(act, K.ROW_NAMES),
@@ -311,8 +311,7 @@ class Controller:
             message=message, solve_time=solve_time)
 
     def _final_problem(self, bounds, role: int, dropped: int, has_ahead: bool,
-                       cond: int, a_closed: float, lo: float,
-                       hi: float) -> tuple[Problem1, float]:
+                       cond: int, lo: float, hi: float) -> tuple[Problem1, float]:
         """The policy's final problem and the target ``t`` of its objective
         ``1/2 (a - t)^2`` [m/s^2] (0 for followers; the leader policy's choice otherwise).
         The batch path's :func:`cdqp.solvers.batch.final_masks` follows the same rule."""
@@ -337,14 +336,9 @@ class Controller:
             target = 0.0
         return problem, target
 
-    def _solve_with_backend(self, bounds, a_closed, role, dropped, has_ahead, cond, lo, hi,
-                            act, status):
-        problem, target = self._final_problem(bounds, role, dropped, has_ahead, cond,
-                                              a_closed, lo, hi)
-        qp = problem.to_qp()
-        if target != 0.0:
-            qp = type(qp)(P=qp.P, q=np.array([-target]), G=qp.G, h=qp.h, lb=qp.lb,
-                          ub=qp.ub, row_names=qp.row_names, var_names=qp.var_names)
+    def _solve_with_backend(self, bounds, role, dropped, has_ahead, cond, lo, hi, status):
+        problem, target = self._final_problem(bounds, role, dropped, has_ahead, cond, lo, hi)
+        qp = problem.to_qp(target)
         t0 = time.perf_counter()
         sol = self.backend.solve(qp)
         elapsed = time.perf_counter() - t0

@@ -46,6 +46,7 @@ from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+from numba.extending import register_jitable
 
 from .errors import DragModelError
 from .params import Params, check_finite
@@ -56,6 +57,8 @@ __all__ = [
     "QuadraticDrag",
     "ZabatDrag",
     "check_assumption1",
+    "compiled_coefficient",
+    "compiled_flow_ratio",
     "get_drag_model",
 ]
 
@@ -63,8 +66,45 @@ ArrayLike = npt.ArrayLike
 AIR_DENSITY = 1.225  # [kg/m^3] at sea level, 15 degC
 
 
-# --- pure functions: the one source of each model's math -------------------------
-# Written with numpy calls that work on arrays (numpy) and on scalars (numba).
+# --- the shipped models' math -----------------------------------------------------
+# Two forms of each formula: numpy functions on arrays (the classes' methods) and one
+# scalar, numba-compiled pair by model code (the controller's batch path, the simulator,
+# the verifier). ``tests/test_model.py`` checks that the two forms agree on a grid.
+
+
+@register_jitable
+def compiled_coefficient(code, p0, p1, p2, p3, gap):
+    """``C_D(gap)/C_D0`` [-] of shipped model ``code`` (scalar; ``gap = inf``: free stream).
+
+    ``p0..p3`` are :meth:`DragModel.kernel_params`.
+    """
+    if not gap < math.inf:
+        return 1.0
+    if code == 1:  # Zabat: 1 - c1 exp(-c2 d / L)
+        x = p2 * gap / p0
+        if x > 40.0:  # c1 exp(-x) < 2^-57: 1 - it rounds to exactly 1.0
+            return 1.0
+        return 1.0 - p1 * math.exp(-x)
+    if code == 2:  # Hussein & Rakha: min(1, a max(d, floor)^b + c)
+        d = gap if gap > p3 else p3
+        c = p0 * d ** p1 + p2
+        return c if c < 1.0 else 1.0
+    return 1.0
+
+
+@register_jitable(inline="always")
+def compiled_flow_ratio(code, p0, p1, p2, p3, v, gap):
+    """``|F_phat|/F_v`` [1/s] of shipped model ``code`` (scalar; 0 for no interaction)."""
+    if code == 1:  # Zabat: v |eta'| / (2 (1 - eta))
+        e = p1 * math.exp(-p2 * gap / p0)
+        return v * (p2 / p0) * e / (2.0 * (1.0 - e))
+    if code == 2:  # Hussein & Rakha: v a b d^(b-1) / (2 min(1, a d^b + c))
+        d = gap if gap > p3 else p3
+        raw = p0 * d ** p1 + p2
+        if gap <= p3 or raw >= 1.0:
+            return 0.0
+        return v * p0 * p1 * d ** (p1 - 1.0) / (2.0 * raw)
+    return 0.0
 
 
 def zabat_eta(gap: Any, length: float, c1: float, c2: float) -> Any:

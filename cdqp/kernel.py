@@ -33,8 +33,15 @@ from __future__ import annotations
 import math
 
 import numba
-import numpy as np
 from numba.extending import register_jitable
+
+from . import drag as _drag
+from ._numba_cache import invalidate_stale_cache
+from .drag import compiled_flow_ratio
+
+#: source files the compiled kernels are built from (for cache invalidation)
+SOURCES = (__file__, _drag.__file__)
+invalidate_stale_cache(*SOURCES)
 
 __all__ = [
     "COND_NAMES",
@@ -575,19 +582,8 @@ def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_poli
     return (a, status, LEADER, act, dropped & present, cond, 0, lo, hi, relaxed)
 
 
-@register_jitable(inline="always")
-def flow_ratio_builtin(code, p0, p1, p2, p3, v, gap):
-    """Compiled flow ratio ``|F_phat|/F_v`` [1/s] of the shipped drag models (by code)."""
-    if code == 1:  # Zabat: v |eta'| / (2 (1 - eta))
-        e = p1 * math.exp(-p2 * gap / p0)
-        return v * (p2 / p0) * e / (2.0 * (1.0 - e))
-    if code == 2:  # Hussein & Rakha: v a b d^(b-1) / (2 min(1, a d^b + c))
-        d = gap if gap > p3 else p3
-        raw = p0 * d ** p1 + p2
-        if gap <= p3 or raw >= 1.0:
-            return 0.0
-        return v * p0 * p1 * d ** (p1 - 1.0) / (2.0 * raw)
-    return 0.0
+#: the shipped drag models' compiled flow ratio (one source: :mod:`cdqp.drag`)
+flow_ratio_builtin = compiled_flow_ratio
 
 
 # ---- compiled versions ---------------------------------------------------------------
@@ -761,8 +757,3 @@ def bits_to_names(bits: int, names: tuple[str, ...]) -> tuple[str, ...]:
         if names is ROW_NAMES or names is COND_NAMES:
             table[bits] = out
         return out
-
-
-def names_array(bits: np.ndarray, names: tuple[str, ...]) -> list[tuple[str, ...]]:
-    """:func:`bits_to_names` over an integer array."""
-    return [bits_to_names(int(b), names) for b in bits]

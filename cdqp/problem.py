@@ -239,11 +239,13 @@ class Problem1:
         lo, hi = self.interval()
         return closest_to_zero(lo, hi)
 
-    def to_qp(self) -> QP:
+    def to_qp(self, target: float = 0.0) -> QP:
         """The problem as a general QP with no infinite entries.
 
         ``accel_min``/``accel_max`` become ``lb``/``ub`` (they are always present and
-        finite); the other present rows become ``G a <= h``.
+        finite); the other present rows become ``G a <= h``. The objective is
+        ``1/2 (a - target)^2`` up to a constant: ``P = [[1]]``, ``q = [-target]``
+        (``target = 0`` is Problem 1; a leader policy's choice otherwise).
         """
         names, G, h = [], [], []
         for row in self.rows:
@@ -254,7 +256,7 @@ class Problem1:
             h.append(row.rhs)
         lb = self._bounds[ACCEL_MIN] if (self.mask >> ACCEL_MIN) & 1 else -1e20
         ub = self._bounds[ACCEL_MAX] if (self.mask >> ACCEL_MAX) & 1 else 1e20
-        return QP(P=np.array([[1.0]]), q=np.zeros(1),
+        return QP(P=np.array([[1.0]]), q=np.array([-float(target)]),
                   G=np.array(G, dtype=float).reshape(len(names), 1),
                   h=np.array(h, dtype=float), lb=np.array([lb]), ub=np.array([ub]),
                   row_names=tuple(names), var_names=("a",))

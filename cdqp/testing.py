@@ -13,7 +13,13 @@ __all__ = ["min_gap_over_step", "random_safe_pairs", "sampled_safety"]
 
 
 def sampled_safety(params: Params, v, v_ahead, gap) -> np.ndarray:
-    """The sampled safety function ``g_dt`` [m] (docs/derivation.md, eq. S3), vectorised."""
+    """The sampled safety function ``g_dt`` [m] (docs/derivation.md, eq. S3), vectorised.
+
+    Written from the compact form (S1) + (S2), not from the paper's eq. rearSafety as
+    :func:`cdqp.kernel.rear_safety_sampled` is: a deliberately independent second
+    implementation, so that states generated with it cross-check the kernel (the test
+    suite asserts the two agree).
+    """
     v, v_ahead, gap = np.broadcast_arrays(*(np.asarray(a, dtype=float)
                                             for a in (v, v_ahead, gap)))
     x, y = v - params.v_min, v_ahead - params.v_min

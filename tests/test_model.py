@@ -174,3 +174,19 @@ def test_drag_constructor_validation():
         ZabatDrag(c1=1.5)
     with pytest.raises(DragModelError, match="mass"):
         QuadraticDrag(mass=-1.0)
+
+
+@pytest.mark.parametrize("model", [ZabatDrag(), HusseinRakhaDrag(), QuadraticDrag()])
+def test_compiled_and_numpy_forms_of_each_model_agree(model):
+    """The scalar compiled pair (batch path, simulator, verifier) and the classes'
+    numpy methods are two forms of one formula: they must agree."""
+    from cdqp.drag import compiled_coefficient, compiled_flow_ratio
+
+    code, prm = model.kernel_code, model.kernel_params()
+    for gap in (0.5, 1.0, 2.5, 10.0, 60.0, 342.0, 400.0, 1e4, math.inf):
+        got = compiled_coefficient(code, *prm, gap)
+        assert got == pytest.approx(float(model.coefficient(gap)), rel=1e-14)
+        if math.isfinite(gap):
+            for v in (20.0, 27.5, 33.0):
+                assert compiled_flow_ratio(code, *prm, v, gap) == pytest.approx(
+                    float(model.flow_ratio(v, gap)), rel=1e-13, abs=1e-300)

@@ -155,3 +155,15 @@ def test_theorem_s_every_action_of_the_hard_interval_is_safe(seed):
                            "gap": gap[i] + (va[i] - v[i]) * p.dt + 0.5 * (ap - a) * p.dt ** 2,
                            "v_ahead": min(max(va[i] + ap * p.dt, p.v_min), p.v_max)}
                     assert ctl.solve(nxt).status != "emergency", (state, a, ap)
+
+
+def test_the_independent_sampled_safety_form_matches_the_kernel():
+    rng = np.random.default_rng(9)
+    for dt in (0.05, 0.1, 0.7):
+        p = P.replace(dt=dt)
+        v = rng.uniform(p.v_min, p.v_max, 2000)
+        va = rng.uniform(p.v_min, p.v_max, 2000)
+        gap = rng.uniform(0.0, 80.0, 2000)
+        ref = [K.rear_safety_sampled(*x, p.v_min, p.a_min, p.delta, dt)
+               for x in zip(v, gap, va, strict=True)]
+        np.testing.assert_allclose(sampled_safety(p, v, va, gap), ref, rtol=0, atol=1e-12)

@@ -2,17 +2,14 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
 from cdqp import kernel as K
-from cdqp.drag import HusseinRakhaDrag, QuadraticDrag, ZabatDrag
+from cdqp.drag import HusseinRakhaDrag
 from cdqp.errors import ConfigError
 from cdqp.params import Params
 from cdqp.sim import Candidates, Scenario, draw_candidates, entry_feasible, simulate
-from cdqp.sim import _kernel as SK
 from cdqp.sim.config import load_scenario, scenario_to_toml
 from cdqp.sim.metrics import summarize
 
@@ -225,13 +222,6 @@ def test_entry_feasible():
     assert not entry_feasible(p, 0.0, 30.0, ahead=(gap0 - 1e-3, 20.0))
     d = entry_feasible(p, 0.0, 40.0)
     assert not d and d.reason == "speed_out_of_bounds"
-
-
-@pytest.mark.parametrize("model", [ZabatDrag(), HusseinRakhaDrag(), QuadraticDrag()])
-def test_kernel_drag_coefficient_matches_model(model):
-    for gap in (0.5, 2.5, 10.0, 60.0, 400.0, 1e4, math.inf):
-        got = SK.drag_coefficient(model.kernel_code, *model.kernel_params(), gap)
-        assert got == pytest.approx(float(model.coefficient(gap)), rel=1e-14)
 
 
 def test_initial_population_and_growth():

@@ -77,12 +77,8 @@ def final_qp(ctl: Controller, state: dict) -> tuple[QP, float] | None:
     if status == K.EMERGENCY:
         return None
     problem, target = ctl._final_problem(bounds, role, dropped, s.gap is not None, cond,
-                                         a, lo, hi)
-    qp = problem.to_qp()
-    if target != 0.0:
-        qp = QP(P=qp.P, q=np.array([-target]), G=qp.G, h=qp.h, lb=qp.lb, ub=qp.ub,
-                row_names=qp.row_names)
-    return qp, a
+                                         lo, hi)
+    return problem.to_qp(target), a
 
 
 def _cases(n: int, seed: int) -> list[tuple[QP, float]]:
@@ -267,8 +263,8 @@ def test_batch_final_masks_match_final_problem():
         if out[1] == K.EMERGENCY:  # never sent to a backend
             continue
         role, dropped, cond = out[2], out[4], out[5]
-        p, _ = CTL._final_problem(bounds, role, dropped, s.gap is not None, cond, out[0],
-                                  out[7], out[8])
+        p, _ = CTL._final_problem(bounds, role, dropped, s.gap is not None, cond, out[7],
+                                  out[8])
         m = final_masks(np.array([bounds]), np.array([role]), np.array([dropped]),
                         np.array([s.gap is not None]))
         assert int(m[0]) == p.mask

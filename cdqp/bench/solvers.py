@@ -57,12 +57,8 @@ def final_qps(ctl: Controller, n: int, seed: int = 0) -> list[tuple[QP, float]]:
         if status == K.EMERGENCY:
             continue
         problem, target = ctl._final_problem(bounds, role, dropped, s.gap is not None,
-                                             cond, a, lo, hi)
-        qp = problem.to_qp()
-        if target != 0.0:
-            qp = QP(P=qp.P, q=np.array([-target]), G=qp.G, h=qp.h, lb=qp.lb, ub=qp.ub,
-                    row_names=qp.row_names)
-        out.append((qp, a))
+                                             cond, lo, hi)
+        out.append((problem.to_qp(target), a))
     return out
 
 

@@ -13,7 +13,7 @@ import numba
 from .. import kernel as K
 from .._numba_cache import invalidate_stale_cache
 
-invalidate_stale_cache(__file__, K.__file__)
+invalidate_stale_cache(__file__, *K.SOURCES)
 
 #: reasons a newcomer is discarded (index = code returned by :func:`entry_code`)
 ENTRY_REASONS = ("", "speed_out_of_bounds", "unsafe_to_vehicle_ahead",

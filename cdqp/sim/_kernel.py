@@ -32,10 +32,11 @@ import numpy as np
 
 from .. import kernel as K
 from .._numba_cache import invalidate_stale_cache
+from ..drag import compiled_coefficient
 from . import _decide
 from ._decide import decide_vehicle, entry_code
 
-invalidate_stale_cache(__file__, K.__file__, _decide.__file__)
+invalidate_stale_cache(__file__, *K.SOURCES, _decide.__file__)
 
 # ---- layouts ---------------------------------------------------------------------------
 # vehicle floats
@@ -106,23 +107,6 @@ OK, NEED_VEHICLES, NEED_RECORDS, NEED_EVENTS = range(4)
 
 #: gaps below delta by more than this [m] count as collisions (float rounding allowance)
 COLLISION_TOL = 1e-9
-
-
-@numba.njit(cache=True)
-def drag_coefficient(code, mp0, mp1, mp2, mp3, gap):
-    """``C_D(gap)/C_D0`` of the shipped models (codes of :mod:`cdqp.drag`); inf = free."""
-    if not gap < math.inf:
-        return 1.0
-    if code == 1:
-        x = mp2 * gap / mp0
-        if x > 40.0:  # mp1 exp(-x) < 2^-57: 1 - it rounds to exactly 1.0
-            return 1.0
-        return 1.0 - mp1 * math.exp(-x)
-    if code == 2:
-        d = gap if gap > mp3 else mp3
-        c = mp0 * d ** mp1 + mp2
-        return c if c < 1.0 else 1.0
-    return 1.0
 
 
 @numba.njit(cache=True)
@@ -473,7 +457,7 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, cf, ci, ev_f, ev_i, rec_f, rec_i, bufn
         ds = v * dt + 0.5 * a * dt * dt
         f_free = kdrag * v * v
         e_base = f_free * ds
-        e = e_base * drag_coefficient(code, mp0, mp1, mp2, mp3, gap) if has_ahead else e_base
+        e = e_base * compiled_coefficient(code, mp0, mp1, mp2, mp3, gap) if has_ahead else e_base
         vf[E_ACC, i] += e
         vf[E0_ACC, i] += e_base
         vf[TON_ACC, i] += dt

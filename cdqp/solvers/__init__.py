@@ -20,6 +20,7 @@ through :func:`get_backend`.
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 from typing import Any
 
@@ -44,26 +45,14 @@ _EXTRAS: dict[str, str] = {"osqp": "osqp", "clarabel": "clarabel", "cvxpy": "cvx
 #: why a backend could not be imported (name -> ImportError text)
 IMPORT_ERRORS: dict[str, str] = {}
 
-try:
-    from .osqp_ import OSQPBackend
-except ImportError as exc:  # pragma: no cover - depends on the environment
-    IMPORT_ERRORS["osqp"] = str(exc)
-else:
-    _FACTORIES["osqp"] = OSQPBackend
-
-try:
-    from .clarabel_ import ClarabelBackend
-except ImportError as exc:  # pragma: no cover
-    IMPORT_ERRORS["clarabel"] = str(exc)
-else:
-    _FACTORIES["clarabel"] = ClarabelBackend
-
-try:
-    from .cvxpy_ import CvxpyBackend
-except ImportError as exc:  # pragma: no cover
-    IMPORT_ERRORS["cvxpy"] = str(exc)
-else:
-    _FACTORIES["cvxpy"] = CvxpyBackend
+# one module per backend; a missing package only removes that backend
+for _name, _module, _cls in (("osqp", "osqp_", "OSQPBackend"),
+                             ("clarabel", "clarabel_", "ClarabelBackend"),
+                             ("cvxpy", "cvxpy_", "CvxpyBackend")):
+    try:
+        _FACTORIES[_name] = getattr(importlib.import_module(f".{_module}", __name__), _cls)
+    except ImportError as exc:  # pragma: no cover - depends on the environment
+        IMPORT_ERRORS[_name] = str(exc)
 
 try:
     from .qpsolvers_ import QpsolversBackend, installed_solvers

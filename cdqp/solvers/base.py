@@ -269,19 +269,14 @@ def _check_one(P, q, G, h, lb, ub, x, z, z_box, tol, interval: bool = False):
                          lb.item(0), ub.item(0), float(x[0]), zs, zb, tol, interval)
 
 
-def _check_scalar(p, qv, g_rows, h_rows, lo_b, hi_b, a, zs, zb, tol, interval):
-    """The scalar KKT (and interval) check of one variable ``a`` (see :func:`_check_one`);
-    ``zs`` (list) and ``zb`` are the multipliers, ``zs=None`` when there are none."""
-    if not math.isfinite(a):
-        return math.inf, math.nan, math.nan, f"non-finite answer x=[{a!r}]"
-    primal = 0.0
-    lo, hi = lo_b, hi_b
+def rows_interval(g_rows, h_rows, lo: float, hi: float) -> tuple[float, float, bool]:
+    """The interval ``[lo, hi]`` cut from ``[lo, hi]`` by one-variable rows ``g a <= h``.
+
+    A row with ``g > 0`` is an upper bound ``h/g``, one with ``g < 0`` a lower bound; a row
+    with ``g = 0`` and ``h < 0`` makes the set empty (third value ``True``).
+    """
     empty = False
-    if len(h_rows) != len(g_rows):
-        raise ValueError("G and h disagree in length")
     for g, hk in zip(g_rows, h_rows, strict=True):
-        if g * a - hk > primal * (1.0 + abs(hk)):
-            primal = (g * a - hk) / (1.0 + abs(hk))
         if g > 0.0:
             if hk < hi * g:
                 hi = hk / g
@@ -290,6 +285,21 @@ def _check_scalar(p, qv, g_rows, h_rows, lo_b, hi_b, a, zs, zb, tol, interval):
                 lo = hk / g
         elif hk < -FEAS_TOL:
             empty = True
+    return lo, hi, empty
+
+
+def _check_scalar(p, qv, g_rows, h_rows, lo_b, hi_b, a, zs, zb, tol, interval):
+    """The scalar KKT (and interval) check of one variable ``a`` (see :func:`_check_one`);
+    ``zs`` (list) and ``zb`` are the multipliers, ``zs=None`` when there are none."""
+    if not math.isfinite(a):
+        return math.inf, math.nan, math.nan, f"non-finite answer x=[{a!r}]"
+    primal = 0.0
+    if len(h_rows) != len(g_rows):
+        raise ValueError("G and h disagree in length")
+    for g, hk in zip(g_rows, h_rows, strict=True):
+        if g * a - hk > primal * (1.0 + abs(hk)):
+            primal = (g * a - hk) / (1.0 + abs(hk))
+    lo, hi, empty = rows_interval(g_rows, h_rows, lo_b, hi_b)
     if abs(lo_b) < BIG and lo_b - a > primal * (1.0 + abs(lo_b)):
         primal = (lo_b - a) / (1.0 + abs(lo_b))
     if abs(hi_b) < BIG and a - hi_b > primal * (1.0 + abs(hi_b)):

@@ -41,7 +41,7 @@ from .._numba_cache import invalidate_stale_cache
 from ..problem import QP
 
 # the compiled bounds kernel below compiles cdqp.kernel in: keep its cache honest
-invalidate_stale_cache(__file__, K.__file__)
+invalidate_stale_cache(__file__, *K.SOURCES)
 
 __all__ = ["batch_bounds", "final_masks", "final_targets", "snap", "solve_batch_with_backend"]
 

@@ -22,7 +22,7 @@ import numpy as np
 from ..errors import VariantNotSupportedError
 from ..kernel import FEAS_TOL
 from ..problem import QP
-from .base import Backend, Solution
+from .base import Backend, Solution, rows_interval
 
 __all__ = ["KNOWN_VARIANTS", "ClosedFormBackend", "interval_of"]
 
@@ -36,17 +36,9 @@ def interval_of(qp: QP) -> tuple[float, float]:
         raise VariantNotSupportedError(
             f"the closed form solves one-variable problems; this one has {qp.n} "
             f"variables {list(qp.var_names)}: choose a QP backend")
-    lo, hi = qp.lb.item(0), qp.ub.item(0)
-    for g, h in zip(qp.G.ravel().tolist(), qp.h.tolist(), strict=True):
-        if g > 0:
-            if h < hi * g:
-                hi = h / g
-        elif g < 0:
-            if h < lo * g:
-                lo = h / g
-        elif h < -FEAS_TOL:
-            return math.inf, -math.inf
-    return lo, hi
+    lo, hi, empty = rows_interval(qp.G.ravel().tolist(), qp.h.tolist(), qp.lb.item(0),
+                                  qp.ub.item(0))
+    return (math.inf, -math.inf) if empty else (lo, hi)
 
 
 class ClosedFormBackend(Backend):

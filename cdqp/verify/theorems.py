@@ -37,7 +37,7 @@ from .zoh import (
     zoh_advance,
 )
 
-invalidate_stale_cache(__file__, K.__file__, __file__.replace("theorems.py", "zoh.py"))
+invalidate_stale_cache(__file__, *K.SOURCES, __file__.replace("theorems.py", "zoh.py"))
 
 __all__ = [
     "CONFLICT_BITS",

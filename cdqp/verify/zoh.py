@@ -36,7 +36,7 @@ from .._numba_cache import invalidate_stale_cache
 
 # numba's cache does not see changes in the functions a kernel calls from other modules;
 # drop this module's cache when cdqp/kernel.py (or this file) changed since it was built
-invalidate_stale_cache(__file__, K.__file__)
+invalidate_stale_cache(__file__, *K.SOURCES)
 
 __all__ = [
     "FLAG_NAMES",
