@@ -307,6 +307,35 @@ def test_kkt_check_rejects_a_feasible_but_wrong_answer():
     assert "not optimal" in failure
 
 
+def test_compiled_one_variable_check_matches_the_general_check():
+    """The compiled 1-D check (the per-call path) and the general numpy check (sparse
+    ``G``) judge the same candidates alike: residuals and which check fails."""
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(4)
+    kinds = {"": 0, "violates": 0, "stationarity": 0, "negative multiplier": 0,
+             "complementarity": 0}
+    for qp, a in CASES[:300]:
+        m = qp.m
+        for _ in range(4):
+            x = np.array([a + rng.choice([0.0, 1e-9, 1e-3, -0.3])])
+            z = np.abs(rng.normal(size=m)) * rng.choice([0.0, 1.0], size=m)
+            if m and rng.random() < 0.2:
+                z[rng.integers(m)] = -0.5
+            zb = np.array([rng.choice([0.0, 0.7, -0.7])])
+            if rng.random() < 0.5:  # multipliers that satisfy stationarity exactly
+                zb = -(qp.P @ x + qp.q + qp.G.T @ z)
+            args = (qp.P, qp.q, qp.G, qp.h, qp.lb, qp.ub, x, z, zb, 1e-6)
+            fast = check_kkt(*args)
+            slow = check_kkt(qp.P, qp.q, sp.csr_matrix(qp.G), *args[3:])
+            np.testing.assert_allclose(fast[:3], slow[:3], rtol=1e-12, atol=1e-15)
+            assert fast[3].split(" ")[:2] == slow[3].split(" ")[:2], (fast[3], slow[3])
+            for k in kinds:
+                if (k in fast[3]) if k else not fast[3]:
+                    kinds[k] += 1
+    assert all(kinds.values()), kinds  # every verdict was exercised
+
+
 # ---- warm start, errors, settings ------------------------------------------------------
 
 @pytest.mark.skipif("osqp" not in BACKENDS, reason="osqp not installed")

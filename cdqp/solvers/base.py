@@ -32,9 +32,13 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import numba
 import numpy as np
 import scipy.sparse as sp
+from numba.extending import register_jitable
 
+from .. import kernel as _kernel
+from .._numba_cache import invalidate_stale_cache
 from ..errors import CdqpError
 from ..kernel import FEAS_TOL
 from ..problem import QP
@@ -53,6 +57,11 @@ __all__ = [
 CHECK_FACTOR = 100.0
 #: a bound of this magnitude or more is a placeholder for "no bound" (Problem1.to_qp)
 BIG = 1e19
+#: the float64 dtype (an identity test against it is the fast type check)
+F64 = np.dtype(np.float64)
+
+# the compiled check below uses cdqp.kernel's FEAS_TOL: keep its cache honest
+invalidate_stale_cache(__file__, _kernel.__file__)
 
 
 def _osqp(tol: float) -> dict[str, Any]:
@@ -209,7 +218,7 @@ def check_kkt(P, q, G, h, lb, ub, x, z, z_box, tol: float) -> tuple[float, float
     """
     if x is None or not np.all(np.isfinite(x)):
         return math.inf, math.nan, math.nan, f"non-finite answer x={x!r}"
-    if x.shape[0] == 1 and isinstance(G, np.ndarray) and G.shape[0] <= 16:
+    if x.shape[0] == 1 and isinstance(G, np.ndarray) and G.ndim == 2 and G.shape[1] == 1:
         return _check_one(P, q, G, h, lb, ub, x, z, z_box, tol)
     Gx = _matvec(G, x) if G.shape[0] else np.zeros(0)
     lb_real = np.abs(lb) < BIG
@@ -254,29 +263,72 @@ def check_kkt(P, q, G, h, lb, ub, x, z, z_box, tol: float) -> tuple[float, float
 
 
 def _check_one(P, q, G, h, lb, ub, x, z, z_box, tol, interval: bool = False):
-    """:func:`check_kkt` for one variable and a few rows, in plain floats (fast path).
+    """:func:`check_kkt` for one variable and a few rows, compiled (the per-call path).
 
     With ``interval=True`` the answer must also lie in the closed form's interval
     ``[lo, hi]`` (:func:`cdqp.solvers.closed_form.interval_of`), to ``tol``.
     """
+    a = x.item(0)
     if z is not None and z_box is not None:
-        zs = z.tolist() if type(z) is np.ndarray else [float(v) for v in np.ravel(z)]
-        zb = z_box.item() if type(z_box) is np.ndarray and z_box.size == 1 \
-            else float(np.ravel(z_box)[0])
+        if type(z) is not np.ndarray or z.dtype is not F64 or z.ndim != 1:
+            z = np.asarray(z, dtype=float).ravel()
+        zb = z_box.item(0) if type(z_box) is np.ndarray else float(np.ravel(z_box)[0])
+        has_z = True
     else:
-        zs, zb = None, 0.0
-    return _check_scalar(P.item(0), q.item(0), G.ravel().tolist(), h.tolist(),
-                         lb.item(0), ub.item(0), float(x[0]), zs, zb, tol, interval)
+        z, zb, has_z = _NO_ROWS, 0.0, False
+    if type(G) is not np.ndarray or G.dtype is not F64 or G.ndim != 2:
+        G = np.asarray(G, dtype=float).reshape(-1, 1)
+    if type(h) is not np.ndarray or h.dtype is not F64:
+        h = np.asarray(h, dtype=float)
+    if G.shape[0] != h.shape[0]:
+        raise ValueError("G and h disagree in length")
+    primal, dual, comp, zneg, code, lo, hi = _check_scalar(
+        P.item(0), q.item(0), G, h, lb.item(0), ub.item(0), a, z, has_z, zb, tol,
+        interval)
+    return primal, dual, comp, _check_failure(code, a, primal, dual, comp, zneg, tol, lo,
+                                              hi, z.shape[0], G.shape[0])
 
 
+_NO_ROWS = np.zeros(0)
+
+#: failure codes of :func:`_check_scalar`
+_OK, _NONFINITE_X, _PRIMAL, _N_MULT, _NONFINITE_Z, _DUAL, _NEG_Z, _COMP, _OUTSIDE = range(9)
+
+
+def _check_failure(code: int, a: float, primal: float, dual: float, comp: float,
+                   zneg: float, tol: float, lo: float, hi: float, n_z: int, n_rows: int) -> str:
+    """The sentence naming the check that failed with ``code`` (``""`` for none)."""
+    if code == _OK:
+        return ""
+    if code == _NONFINITE_X:
+        return f"non-finite answer x=[{a!r}]"
+    if code == _PRIMAL:
+        return f"answer violates its constraints by {primal:.3g} (scaled) > {tol:.3g}"
+    if code == _N_MULT:
+        return f"{n_z} row multipliers for {n_rows} rows"
+    if code == _NONFINITE_Z:
+        return "non-finite multipliers"
+    if code == _DUAL:
+        return f"stationarity residual {dual:.3g} > {tol:.3g}: the answer is not optimal"
+    if code == _NEG_Z:
+        return f"negative multiplier {-zneg:.3g}"
+    if code == _COMP:
+        return f"complementarity residual {comp:.3g} > {tol:.3g}: the answer is not optimal"
+    return f"a={a!r} outside the feasible interval [{lo:.9g}, {hi:.9g}]"
+
+
+@register_jitable
 def rows_interval(g_rows, h_rows, lo: float, hi: float) -> tuple[float, float, bool]:
     """The interval ``[lo, hi]`` cut from ``[lo, hi]`` by one-variable rows ``g a <= h``.
 
     A row with ``g > 0`` is an upper bound ``h/g``, one with ``g < 0`` a lower bound; a row
-    with ``g = 0`` and ``h < 0`` makes the set empty (third value ``True``).
+    with ``g = 0`` and ``h < 0`` makes the set empty (third value ``True``). Takes
+    sequences or 1-D arrays (plain Python or compiled).
     """
     empty = False
-    for g, hk in zip(g_rows, h_rows, strict=True):
+    for k in range(len(h_rows)):
+        g = g_rows[k]
+        hk = h_rows[k]
         if g > 0.0:
             if hk < hi * g:
                 hi = hk / g
@@ -288,36 +340,48 @@ def rows_interval(g_rows, h_rows, lo: float, hi: float) -> tuple[float, float, b
     return lo, hi, empty
 
 
-def _check_scalar(p, qv, g_rows, h_rows, lo_b, hi_b, a, zs, zb, tol, interval):
-    """The scalar KKT (and interval) check of one variable ``a`` (see :func:`_check_one`);
-    ``zs`` (list) and ``zb`` are the multipliers, ``zs=None`` when there are none."""
+@numba.njit(cache=True)
+def _check_scalar(p, qv, G, h, lo_b, hi_b, a, z, has_z, zb, tol, interval):
+    """The KKT (and interval) check of one variable ``a`` with rows ``G[:, 0] a <= h``.
+
+    ``z`` are the row multipliers and ``zb`` the bound multiplier (``has_z=False``: none
+    given, optimality is not checked). Returns ``(primal, dual, comp, zneg, code, lo,
+    hi)``: the scaled residuals, the largest scaled negative multiplier, one of the
+    failure codes (``_OK``: passed) and ``[lo, hi]``, the rows' interval (computed with
+    ``interval=True`` only).
+    """
+    nan = math.nan
+    zneg = 0.0
+    lo = -math.inf
+    hi = math.inf
     if not math.isfinite(a):
-        return math.inf, math.nan, math.nan, f"non-finite answer x=[{a!r}]"
+        return math.inf, nan, nan, zneg, _NONFINITE_X, lo, hi
+    m = h.shape[0]
     primal = 0.0
-    if len(h_rows) != len(g_rows):
-        raise ValueError("G and h disagree in length")
-    for g, hk in zip(g_rows, h_rows, strict=True):
+    for k in range(m):
+        g = G[k, 0]
+        hk = h[k]
         if g * a - hk > primal * (1.0 + abs(hk)):
             primal = (g * a - hk) / (1.0 + abs(hk))
-    lo, hi, empty = rows_interval(g_rows, h_rows, lo_b, hi_b)
     if abs(lo_b) < BIG and lo_b - a > primal * (1.0 + abs(lo_b)):
         primal = (lo_b - a) / (1.0 + abs(lo_b))
     if abs(hi_b) < BIG and a - hi_b > primal * (1.0 + abs(hi_b)):
         primal = (a - hi_b) / (1.0 + abs(hi_b))
     if primal > tol:
-        return primal, math.nan, math.nan, (
-            f"answer violates its constraints by {primal:.3g} (scaled) > {tol:.3g}")
-    if zs is None:
-        dual = comp = math.nan
-    else:
-        if len(zs) != len(g_rows):
-            return primal, math.inf, math.inf, (
-                f"{len(zs)} row multipliers for {len(g_rows)} rows")
+        return primal, nan, nan, zneg, _PRIMAL, lo, hi
+    dual = nan
+    comp = nan
+    if has_z:
+        if z.shape[0] != m:
+            return primal, math.inf, math.inf, zneg, _N_MULT, lo, hi
         grad = p * a + qv
         r = grad + zb
-        comp = zneg = 0.0
-        for g, hk, zk in zip(g_rows, h_rows, zs, strict=True):
+        comp = 0.0
+        for k in range(m):
+            zk = z[k]
             if zk != 0.0:
+                g = G[k, 0]
+                hk = h[k]
                 r += g * zk
                 c = abs(zk * (hk - g * a)) / ((1.0 + abs(zk)) * (1.0 + abs(hk)))
                 if c > comp:
@@ -325,7 +389,7 @@ def _check_scalar(p, qv, g_rows, h_rows, lo_b, hi_b, a, zs, zb, tol, interval):
                 if zk < 0.0 and -zk / (1.0 + abs(hk)) > zneg:
                     zneg = -zk / (1.0 + abs(hk))
         if not (math.isfinite(r) and math.isfinite(comp)):
-            return primal, math.inf, math.inf, "non-finite multipliers"
+            return primal, math.inf, math.inf, zneg, _NONFINITE_Z, lo, hi
         dual = abs(r) / (1.0 + abs(grad))
         if zb > 0.0:
             c = zb * abs(hi_b - a) / ((1 + zb) * (1 + abs(hi_b))) if abs(hi_b) < BIG \
@@ -338,21 +402,19 @@ def _check_scalar(p, qv, g_rows, h_rows, lo_b, hi_b, a, zs, zb, tol, interval):
             if c > comp:
                 comp = c
         if dual > tol:
-            return primal, dual, comp, (
-                f"stationarity residual {dual:.3g} > {tol:.3g}: the answer is not optimal")
+            return primal, dual, comp, zneg, _DUAL, lo, hi
         if zneg > tol:
-            return primal, dual, comp, f"negative multiplier {-zneg:.3g}"
+            return primal, dual, comp, zneg, _NEG_Z, lo, hi
         if comp > tol:
-            return primal, dual, comp, (
-                f"complementarity residual {comp:.3g} > {tol:.3g}: the answer is not "
-                f"optimal")
+            return primal, dual, comp, zneg, _COMP, lo, hi
     if interval:
+        lo, hi, empty = rows_interval(G[:, 0], h, lo_b, hi_b)
         if empty:
-            lo, hi = math.inf, -math.inf
+            lo = math.inf
+            hi = -math.inf
         if not (lo - tol * (1 + abs(lo)) <= a <= hi + tol * (1 + abs(hi))):
-            return primal, dual, comp, (
-                f"a={a!r} outside the feasible interval [{lo:.9g}, {hi:.9g}]")
-    return primal, dual, comp, ""
+            return primal, dual, comp, zneg, _OUTSIDE, lo, hi
+    return primal, dual, comp, zneg, _OK, lo, hi
 
 
 class Backend:
@@ -444,12 +506,12 @@ class Backend:
                             raw.iterations, build_time=raw.build_time,
                             solve_time=raw.solve_time, raw=raw.raw)
         x = raw.x
-        if type(x) is not np.ndarray or x.dtype != np.float64 or x.ndim != 1:
+        if type(x) is not np.ndarray or x.dtype is not F64 or x.ndim != 1:
             x = np.asarray(x, dtype=float).ravel()
         tol = CHECK_FACTOR * self.tolerance
         G = qp.G
-        if x.shape[0] == 1 and G.shape[0] <= 16 and G.shape[1] == 1:
-            # one variable: KKT and the closed form's interval in plain floats
+        if x.shape[0] == 1 and G.shape[1] == 1 and type(G) is np.ndarray:
+            # one variable: KKT and the closed form's interval, compiled
             primal, dual, comp, failure = _check_one(qp.P, qp.q, G, qp.h, qp.lb, qp.ub,
                                                      x, raw.z, raw.z_box, tol, True)
         else:

@@ -129,7 +129,7 @@ class OSQPBackend(Backend):
     def _prepare(self, P, q, G, h, lb, ub, key):
         """The cached solver for this pattern, updated to this problem's data."""
         t0 = time.perf_counter()
-        if not sp.issparse(G):
+        if type(G) is np.ndarray:  # (the fast type test: sp.issparse costs 0.15 us)
             vals = (G.shape, P.tobytes(), G.tobytes())
             c = self._by_vals.get(vals)
             if c is not None and c.vals == vals:

@@ -28,7 +28,7 @@ import qpsolvers
 import scipy.sparse as sp
 
 from ..errors import BackendError
-from .base import Backend, RawResult, solver_options
+from .base import F64, Backend, RawResult, solver_options
 
 __all__ = ["QpsolversBackend", "installed_solvers"]
 
@@ -87,7 +87,8 @@ class QpsolversBackend(Backend):
         is kept and its vectors (and, when they change, matrices) replaced, so the
         per-call cost is a few attribute writes; a solver qpsolvers would convert to
         sparse gets cached CSC matrices (no conversion, no warning per call)."""
-        if sp.issparse(G) or sp.issparse(P):  # the batch path; dense input stays dense
+        if type(G) is not np.ndarray or type(P) is not np.ndarray:
+            # the batch path (scipy.sparse); dense input stays dense
             if sp.issparse(G) and not self.sparse:  # pragma: no cover - batch splits blocks
                 raise BackendError(f"{self.name} is dense-only; it cannot take a sparse QP")
             P, G = sp.csc_matrix(P), sp.csc_matrix(G)
@@ -123,7 +124,7 @@ class QpsolversBackend(Backend):
         init = x0 if (self.warm_start and self.supports_warm_start) else None
         t1 = time.perf_counter()
         try:
-            if self._noisy or sp.issparse(G):
+            if self._noisy or type(G) is not np.ndarray:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore")  # qpsolvers' conversion notes
                     sol = qpsolvers.solve_problem(problem, self.solver, init,
@@ -145,12 +146,12 @@ class QpsolversBackend(Backend):
         z, z_box = sol.z, sol.z_box
         if G.shape[0] == 0:
             z = _EMPTY
-        elif z is not None and not (type(z) is np.ndarray and z.dtype == np.float64):
+        elif z is not None and not (type(z) is np.ndarray and z.dtype is F64):
             z = np.asarray(z, dtype=float)
         if z_box is not None and not (type(z_box) is np.ndarray
-                                      and z_box.dtype == np.float64):
+                                      and z_box.dtype is F64):
             z_box = np.asarray(z_box, dtype=float)
-        if not (type(x) is np.ndarray and x.dtype == np.float64):
+        if not (type(x) is np.ndarray and x.dtype is F64):
             x = np.asarray(x, dtype=float)
         return RawResult(x, True, "solved", "", z, z_box, iters, t1 - t0, t2 - t1, sol)
 
