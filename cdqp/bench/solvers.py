@@ -13,6 +13,10 @@ from __future__ import annotations
 import json
 import math
 import time
+import warnings
+from collections import Counter
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +27,7 @@ from ..params import Params
 from ..problem import QP
 from ..solvers import available_backends, get_backend
 from ..state import as_state
+from ._stdio import captured_c_stdout
 
 __all__ = ["CLOSED_FORM_TARGET", "OVERHEAD_TARGET", "final_qps", "run_solver_benchmark"]
 
@@ -73,6 +78,16 @@ def _batch_arrays(n: int, p: Params, seed: int) -> dict:
     return {"v": v, "gap": gap, "v_ahead": va}
 
 
+@contextmanager
+def _counted_warnings(counter: Counter, backend: str) -> Iterator[None]:
+    """Record the Python warnings raised inside the block as ``"backend: message"``."""
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        yield
+    for w in seen:
+        counter[f"{backend}: {w.category.__name__}: {str(w.message).splitlines()[0]}"] += 1
+
+
 def _fmt(x: float, unit: float = 1e6) -> str:
     return "-" if not math.isfinite(x) else f"{x * unit:.1f}"
 
@@ -97,6 +112,8 @@ def run_solver_benchmark(quick: bool = False, out_dir=None) -> dict:
     cases = final_qps(ctl, n, seed=1)
     backends = available_backends()
     single: dict[str, dict] = {}
+    printed: Counter = Counter()  # what the solvers print from C during the timing loops
+    caught: Counter = Counter()  # Python warnings raised by the solvers' interfaces
     for name in backends:
         # two instances seeing the same sequence of problems: one through cdqp's wrapper
         # (Backend.solve), one through the raw solver call it makes (Backend.raw_call,
@@ -105,23 +122,31 @@ def run_solver_benchmark(quick: bool = False, out_dir=None) -> dict:
         b = get_backend(name)
         r_b = None if b.is_closed_form else get_backend(name)
         times, raw_times, worst, fails = [], [], 0.0, 0
-        for qp, _a in cases[:20]:  # warm-up: set-up and caches
-            b.solve(qp)
-            if r_b is not None:
-                r_b.raw_call(qp)()
-        for qp, a in cases:
-            t0 = time.perf_counter()
-            sol = b.solve(qp)
-            times.append(time.perf_counter() - t0)
-            if r_b is not None:
-                call = r_b.raw_call(qp)
+        with captured_c_stdout(printed), _counted_warnings(caught, name):
+            for qp, _a in cases[:20]:  # warm-up: set-up and caches
+                b.solve(qp)
+                if r_b is not None:
+                    r_b.raw_call(qp)()
+            for k, (qp, a) in enumerate(cases):
+                # the raw call's data are prepared first (untimed); then the two are timed
+                # in alternating order, so that neither always runs right after its own
+                # solver was touched (warm caches favour whichever does)
+                call = r_b.raw_call(qp) if r_b is not None else None
+                if call is not None and k % 2:
+                    t0 = time.perf_counter()
+                    call()
+                    raw_times.append(time.perf_counter() - t0)
                 t0 = time.perf_counter()
-                call()
-                raw_times.append(time.perf_counter() - t0)
-            if sol.found and sol.x is not None:
-                worst = max(worst, abs(float(sol.x[0]) - a))
-            else:
-                fails += 1
+                sol = b.solve(qp)
+                times.append(time.perf_counter() - t0)
+                if call is not None and not k % 2:
+                    t0 = time.perf_counter()
+                    call()
+                    raw_times.append(time.perf_counter() - t0)
+                if sol.found and sol.x is not None:
+                    worst = max(worst, abs(float(sol.x[0]) - a))
+                else:
+                    fails += 1
         t = np.array(times)
         raw = float(np.median(raw_times)) if raw_times else math.nan
         single[name] = {"median": float(np.median(t)), "min": float(t.min()),
@@ -168,11 +193,13 @@ def run_solver_benchmark(quick: bool = False, out_dir=None) -> dict:
         batch[name] = {}
         for size in sizes:
             arrays = _batch_arrays(size, ctl.params, seed=size)
-            c.solve_batch(**arrays)  # set-up, compile, warm start
-            arrays["v"] = np.clip(arrays["v"] + 0.01, ctl.params.v_min, ctl.params.v_max)
-            t0 = time.perf_counter()
-            c.solve_batch(**arrays)
-            batch[name][size] = (time.perf_counter() - t0) / size
+            with captured_c_stdout(printed), _counted_warnings(caught, name):
+                c.solve_batch(**arrays)  # set-up, compile, warm start
+                arrays["v"] = np.clip(arrays["v"] + 0.01, ctl.params.v_min,
+                                      ctl.params.v_max)
+                t0 = time.perf_counter()
+                c.solve_batch(**arrays)
+                batch[name][size] = (time.perf_counter() - t0) / size
         print(f"{name:<20} " + " ".join(f"{_fmt(batch[name][s]):>10}" for s in sizes))
     if qp_names and "closed_form" in batch:
         # the closed form's fast path is the compiled one: per problem inside a batch
@@ -183,7 +210,15 @@ def run_solver_benchmark(quick: bool = False, out_dir=None) -> dict:
               f"(target >= {CLOSED_FORM_TARGET:.0f}x: "
               f"{'met' if ratio_c >= CLOSED_FORM_TARGET else 'MISSED'})")
         single["closed_form"]["compiled_ratio_to_fastest"] = ratio_c
-    data = {"single": single, "batch": batch, "quick": quick}
+    if printed or caught:
+        print("\nPrinted by the solvers during the timing loops (captured, not shown "
+              "inline):")
+        for line, count in printed.most_common():
+            print(f"  {count:>6} x  {line[:100]}")
+        for line, count in caught.most_common():
+            print(f"  {count:>6} x  warning: {line[:100]}")
+    data = {"single": single, "batch": batch, "quick": quick,
+            "solver_stdout": dict(printed), "solver_warnings": dict(caught)}
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)

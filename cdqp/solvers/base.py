@@ -263,11 +263,23 @@ def check_kkt(P, q, G, h, lb, ub, x, z, z_box, tol: float) -> tuple[float, float
 
 
 def _check_one(P, q, G, h, lb, ub, x, z, z_box, tol, interval: bool = False):
-    """:func:`check_kkt` for one variable and a few rows, compiled (the per-call path).
+    """:func:`check_kkt` for one variable, compiled (see :func:`_check_scalar`).
 
     With ``interval=True`` the answer must also lie in the closed form's interval
     ``[lo, hi]`` (:func:`cdqp.solvers.closed_form.interval_of`), to ``tol``.
     """
+    if type(G) is not np.ndarray or G.dtype is not F64 or G.ndim != 2:
+        G = np.asarray(G, dtype=float).reshape(-1, 1)
+    if type(h) is not np.ndarray or h.dtype is not F64:
+        h = np.asarray(h, dtype=float)
+    if G.shape[0] != h.shape[0]:
+        raise ValueError("G and h disagree in length")
+    return _check_qp_one(P, q, G, h, lb, ub, x, z, z_box, tol, interval)
+
+
+def _check_qp_one(P, q, G, h, lb, ub, x, z, z_box, tol, interval):
+    """:func:`_check_one` on a :class:`~cdqp.problem.QP`'s arrays (already float64 of
+    consistent shapes: its constructor checks them), the per-call path."""
     a = x.item(0)
     if z is not None and z_box is not None:
         if type(z) is not np.ndarray or z.dtype is not F64 or z.ndim != 1:
@@ -276,15 +288,11 @@ def _check_one(P, q, G, h, lb, ub, x, z, z_box, tol, interval: bool = False):
         has_z = True
     else:
         z, zb, has_z = _NO_ROWS, 0.0, False
-    if type(G) is not np.ndarray or G.dtype is not F64 or G.ndim != 2:
-        G = np.asarray(G, dtype=float).reshape(-1, 1)
-    if type(h) is not np.ndarray or h.dtype is not F64:
-        h = np.asarray(h, dtype=float)
-    if G.shape[0] != h.shape[0]:
-        raise ValueError("G and h disagree in length")
     primal, dual, comp, zneg, code, lo, hi = _check_scalar(
         P.item(0), q.item(0), G, h, lb.item(0), ub.item(0), a, z, has_z, zb, tol,
         interval)
+    if code == _OK:
+        return primal, dual, comp, ""
     return primal, dual, comp, _check_failure(code, a, primal, dual, comp, zneg, tol, lo,
                                               hi, z.shape[0], G.shape[0])
 
@@ -512,8 +520,8 @@ class Backend:
         G = qp.G
         if x.shape[0] == 1 and G.shape[1] == 1 and type(G) is np.ndarray:
             # one variable: KKT and the closed form's interval, compiled
-            primal, dual, comp, failure = _check_one(qp.P, qp.q, G, qp.h, qp.lb, qp.ub,
-                                                     x, raw.z, raw.z_box, tol, True)
+            primal, dual, comp, failure = _check_qp_one(qp.P, qp.q, G, qp.h, qp.lb, qp.ub,
+                                                        x, raw.z, raw.z_box, tol, True)
         else:
             primal, dual, comp, failure = check_kkt(qp.P, qp.q, G, qp.h, qp.lb, qp.ub, x,
                                                     raw.z, raw.z_box, tol)

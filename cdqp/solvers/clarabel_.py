@@ -8,9 +8,10 @@ objectives", arXiv:2405.12762, 2024), on
 
 **Warm start: not supported** (interior-point methods restart from a central point).
 **Data updates: supported** (clarabel >= 0.10, checked at run time with
-``is_data_update_allowed``): one ``DefaultSolver`` is built per sparsity pattern and
-later problems with the same pattern are passed by ``update(q=, b=)`` (and ``P=``/``A=``
-when those values change), which skips the symbolic factorisation.
+``is_data_update_allowed``): one ``DefaultSolver`` is built per dense matrix data (per
+sparsity pattern for the batch path's sparse input) and later problems with the same
+matrices are passed by ``update(q=, b=)`` (sparse: and ``P=``/``A=`` when those values
+change), which skips the symbolic factorisation. At most 32 solvers are kept.
 """
 
 from __future__ import annotations
@@ -80,8 +81,12 @@ class ClarabelBackend(Backend):
                 return s, iu, il, time.perf_counter() - t0
         iu = np.flatnonzero(np.abs(ub) < BIG)
         il = np.flatnonzero(np.abs(lb) < BIG)
-        k = (key, iu.tobytes(), il.tobytes(),
-             (G != 0).tobytes() if dense else None, (P != 0).tobytes() if dense else None)
+        # dense input is keyed by its matrices' values, not only their pattern: Problem 1
+        # alternates between row sets of one shape whose signs differ (e.g. speed_max vs
+        # deadline as the second row), and one solver per pattern would be rebuilt on
+        # every switch
+        k = (key, iu.tobytes(), il.tobytes(), G.tobytes() if dense else None,
+             P.tobytes() if dense else None)
         c = self._cache.get(k)
         if (dense and c is not None and c[0].is_data_update_allowed()
                 and np.array_equal(c[3], P) and np.array_equal(c[4], G)):
@@ -104,7 +109,7 @@ class ClarabelBackend(Backend):
         else:
             cones = [clarabel.NonnegativeConeT(A.shape[0])] if A.shape[0] else []
             s = clarabel.DefaultSolver(Pt, q.copy(), A, b, cones, self.settings)
-            if len(self._cache) >= 16:
+            if len(self._cache) >= 32:
                 self._cache.pop(next(iter(self._cache)))
             self._cache[k] = (s, Pt.data.copy(), A.data.copy(), *keep)
         if dense and s.is_data_update_allowed():

@@ -5,9 +5,10 @@ Algorithm: the alternating direction method of multipliers on
 Goulart, Bemporad, Boyd, "OSQP: an operator splitting solver for quadratic programs",
 Math. Prog. Comp. 12, 2020).
 
-**Warm start: supported.** One ``osqp.OSQP`` object is set up per sparsity pattern and
-kept; each later problem with the same pattern is passed by ``update(q=, l=, u=)`` (and
-``Px=``/``Ax=`` only when those values change) and starts from the previous iterate. The
+**Warm start: supported.** One ``osqp.OSQP`` object is set up per dense matrix data (per
+sparsity pattern for the batch path's sparse input; at most 32 kept); each later problem
+with the same matrices is passed by ``update(q=, l=, u=)`` (sparse: and ``Px=``/``Ax=``
+only when those values change) and starts from the previous iterate. The
 batch path also passes the previous step's answer explicitly (``warm_start(x=...)``).
 
 cdqp's rows ``G x <= h`` and bounds ``lb <= x <= ub`` become ``A = [G; I]``. A one-sided
@@ -22,6 +23,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
+import numba
 import numpy as np
 import osqp
 import scipy.sparse as sp
@@ -33,43 +35,39 @@ __all__ = ["OSQPBackend"]
 _SOLVED = 1
 
 
+@numba.njit(cache=True)
+def _fill_lu(G, h, lb, ub, lbuf, ubuf):
+    """OSQP's ``l``, ``u`` of :func:`_lu` for dense ``G`` (m x n), written into buffers."""
+    m, n = G.shape
+    for k in range(m):
+        implied = 0.0
+        for j in range(n):
+            g = G[k, j]
+            implied += min(g * lb[j], g * ub[j])
+        hk = h[k]
+        lbuf[k] = (implied if implied < hk else hk) - 1.0
+        ubuf[k] = hk
+    for j in range(n):
+        lbuf[m + j] = lb[j]
+        ubuf[m + j] = ub[j]
+
+
 class _Cached:
     """A set-up OSQP solver and the buffers its per-call ``l``, ``u`` are written into."""
 
-    __slots__ = ("Ax", "Px", "box", "implied", "lbuf", "solver", "ubuf", "vals",
-                 "views")
+    __slots__ = ("Ax", "Px", "lbuf", "solver", "ubuf", "vals")
 
-    def __init__(self, solver, Px, Ax, vals=None) -> None:
+    def __init__(self, solver, Px, Ax, vals=None, size: int = 0) -> None:
         self.solver = solver
         self.Px = Px
         self.Ax = Ax
         self.vals = vals  # dense input's (P, G) bytes last seen: unchanged = no Px/Ax work
-        self.box = None  # (lb, ub) bytes the cached implied row bounds are for
-        self.implied = None
-        self.lbuf = self.ubuf = None
-        self.views = ()
+        self.lbuf, self.ubuf = np.empty(size), np.empty(size)
 
-    def lower(self, G, h, lb, ub):
-        """OSQP's ``l`` (as :func:`_lu`), in a reused buffer."""
-        box = (lb.tobytes(), ub.tobytes())
-        if self.box != box:
-            m, n = G.shape
-            self.implied = np.minimum(G * lb, G * ub).sum(axis=1) if m else np.zeros(0)
-            self.box = box
-            self.lbuf, self.ubuf = np.empty(m + n), np.empty(m + n)
-            self.views = (self.lbuf[:m], self.lbuf[m:], self.ubuf[:m], self.ubuf[m:])
-        lhead, ltail, _, _ = self.views
-        np.minimum(self.implied, h, out=lhead)
-        np.subtract(lhead, 1.0, out=lhead)
-        ltail[:] = lb
-        return self.lbuf
-
-    def upper(self, h, ub):
-        """OSQP's ``u`` (``[h; ub]``), in a reused buffer (after :meth:`lower`)."""
-        _, _, uhead, utail = self.views
-        uhead[:] = h
-        utail[:] = ub
-        return self.ubuf
+    def bounds(self, G, h, lb, ub):
+        """OSQP's ``l``, ``u`` (as :func:`_lu`) for dense ``G``, in reused buffers."""
+        _fill_lu(G, h, lb, ub, self.lbuf, self.ubuf)
+        return self.lbuf, self.ubuf
 
 
 def _lu(G, h, lb, ub):
@@ -134,15 +132,18 @@ class OSQPBackend(Backend):
             c = self._by_vals.get(vals)
             if c is not None and c.vals == vals:
                 # the usual case (Problem 1's matrices never change): only q, l, u do
-                c.solver.update(q=q.copy(), l=c.lower(G, h, lb, ub), u=c.upper(h, ub))
+                lo, up = c.bounds(G, h, lb, ub)
+                c.solver.update(q=q.copy(), l=lo, u=up)
                 return c, time.perf_counter() - t0
         return self._prepare_general(P, q, G, h, lb, ub, key, t0)
 
     def _prepare_general(self, P, q, G, h, lb, ub, key, t0):
         dense = not sp.issparse(G)
         if dense:
-            k = (G.shape, (G != 0).tobytes(), (P != 0).tobytes())
+            # keyed by values (as clarabel_): row sets of one shape differ in sign, and a
+            # solver per pattern would be re-factorised on every switch between them
             vals = (G.shape, P.tobytes(), G.tobytes())
+            k = vals
         else:
             k, vals = key, None
         lo, up = _lu(G, h, lb, ub)
@@ -151,8 +152,8 @@ class OSQPBackend(Backend):
             Pt, A = _osqp_matrices(P, G)
             s = osqp.OSQP()
             s.setup(Pt, q.copy(), A, lo, up, **self.settings)
-            c = _Cached(s, Pt.data.copy(), A.data.copy(), vals)
-            if len(self._cache) >= 16:
+            c = _Cached(s, Pt.data.copy(), A.data.copy(), vals, A.shape[0])
+            if len(self._cache) >= 32:
                 self._cache.pop(next(iter(self._cache)))
             self._cache[k] = c
         else:

@@ -185,6 +185,8 @@ def _iterations(extras: dict) -> int:
                                                                            None)
             if val is None:
                 continue
+            if type(val) is int:
+                return val
             try:
                 return int(np.asarray(val).ravel()[0])
             except (TypeError, ValueError, IndexError):
