@@ -431,10 +431,14 @@ class Controller:
                                  "must be an array of bool (no coercion of numbers)")
             relaxed = np.ascontiguousarray(raw)
         p = self.params
-        code, i = K.validate_batch(p.v_min - SPEED_TOL, p.v_max + SPEED_TOL, p.a_min,
-                                   p.a_max, p.dt, v, use_gap, gap, v_ahead, use_a, a_ahead,
-                                   use_dl, position, exit_position, deadline, t,
-                                   self._form == K.FORM_SAMPLED)
+        # every entry is checked before anything is written (a reused ``out`` keeps its
+        # previous result on error); chunks in index order, so the first error found in
+        # the first failing chunk is the first in the batch
+        found = _run_chunked(K.validate_batch, n, (
+            p.v_min - SPEED_TOL, p.v_max + SPEED_TOL, p.a_min, p.a_max, p.dt, v, use_gap,
+            gap, v_ahead, use_a, a_ahead, use_dl, position, exit_position, deadline, t,
+            self._form == K.FORM_SAMPLED))
+        code, i = next((r for r in found if r[0]), (0, -1))
         if code:
             field_name, rule = K.BATCH_ERRORS[code]
             value = {"v": v, "gap": gap, "v_ahead": v_ahead, "a_ahead": a_ahead,
@@ -562,20 +566,21 @@ PARALLEL_MIN = 20_000
 _POOL: ThreadPoolExecutor | None = None
 
 
-def _run_chunked(kernel, n: int, args: tuple) -> None:
-    """Run a GIL-free ``kernel(start, stop, *args)`` over ``[0, n)`` on all cores."""
+def _run_chunked(kernel, n: int, args: tuple) -> list:
+    """Run a GIL-free ``kernel(start, stop, *args)`` over ``[0, n)`` on all cores.
+
+    Returns the kernel's return values, one per chunk, in index order.
+    """
     global _POOL
     workers = os.cpu_count() or 1
     if n < PARALLEL_MIN or workers == 1:
-        kernel(0, n, *args)
-        return
+        return [kernel(0, n, *args)]
     if _POOL is None:
         _POOL = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="cdqp")
     edges = np.linspace(0, n, workers + 1).astype(np.int64)
     futures = [_POOL.submit(kernel, int(a), int(b), *args)
                for a, b in itertools.pairwise(edges)]
-    for f in futures:
-        f.result()
+    return [f.result() for f in futures]
 
 
 def _pack(results: list[Result], like: BatchResult) -> BatchResult:

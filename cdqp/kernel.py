@@ -613,15 +613,17 @@ BATCH_ERRORS = (
 )
 
 
-@numba.njit(cache=True)
-def validate_batch(v_lo, v_hi, a_lo, a_hi, dt, v, use_gap, gap, v_ahead, use_a, a_ahead,
-                   use_dl, position, exit_position, deadline, t, sampled=True):
-    """First malformed entry of a batch: ``(code, index)`` (``(0, -1)`` if none).
+@numba.njit(cache=True, nogil=True)
+def validate_batch(start, stop, v_lo, v_hi, a_lo, a_hi, dt, v, use_gap, gap, v_ahead,
+                   use_a, a_ahead, use_dl, position, exit_position, deadline, t,
+                   sampled=True):
+    """First malformed entry of the index range ``[start, stop)`` of a batch:
+    ``(code, index)`` (``(0, -1)`` if none).
 
-    ``code`` indexes :data:`BATCH_ERRORS`. One pass over the arrays.
+    ``code`` indexes :data:`BATCH_ERRORS`. One pass over the arrays, without the GIL (so
+    callers split N over threads and take the first chunk's error).
     """
-    n = v.shape[0]
-    for i in range(n):
+    for i in range(start, stop):
         vi = v[i]
         if not math.isfinite(vi):
             return 1, i

@@ -145,6 +145,28 @@ def test_batch_errors_name_field_and_index():
         ctl.solve_batch(v, deadline=v)
 
 
+def test_large_batch_error_is_the_first_and_a_reused_out_is_kept():
+    """Above PARALLEL_MIN the batch is validated in chunks on several threads: the error
+    named is still the first bad index, and nothing is written before all are valid."""
+    from cdqp.controller import PARALLEL_MIN
+
+    ctl = Controller(P)
+    n = 3 * PARALLEL_MIN
+    rng = np.random.default_rng(2)
+    v = rng.uniform(P.v_min, P.v_max, n)
+    gap = rng.uniform(30.0, 80.0, n)
+    va = rng.uniform(P.v_min, P.v_max, n)
+    out = ctl.solve_batch(v, gap, va)
+    kept = [a.copy() for a in out.arrays()]
+    bad = gap.copy()
+    bad[[n - 5, n // 2 + 7, PARALLEL_MIN // 3]] = -1.0  # in the last, middle, first chunk
+    with pytest.raises(StateError, match=rf"gap\[{PARALLEL_MIN // 3}\]=-1.0"):
+        # other speeds: any chunk written before the error would change ``out``
+        ctl.solve_batch(np.clip(v + 0.5, P.v_min, P.v_max), bad, va, out=out)
+    for a, b in zip(out.arrays(), kept, strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 @pytest.mark.parametrize(("kwargs", "field"), [
     ({"form": "discrete"}, "form"),
     ({"predecessor": "psychic"}, "predecessor"),
