@@ -1,0 +1,48 @@
+"""Every example in ``examples/`` runs as it stands (the README promises it)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+EXAMPLES = Path(__file__).parents[1] / "examples"
+
+
+def _run(script: str, *args: str, cwd: Path) -> str:
+    env = {**os.environ, "MPLBACKEND": "Agg"}
+    proc = subprocess.run([sys.executable, str(EXAMPLES / script), *args], cwd=cwd,
+                          env=env, capture_output=True, text=True, timeout=600,
+                          check=False)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc.stdout
+
+
+def test_controller_basic(tmp_path):
+    out = _run("controller_basic.py", cwd=tmp_path)
+    assert "status=emergency" in out and "infeasible1" in out
+
+
+def test_simulate_paper(tmp_path):
+    out = _run("simulate_paper.py", cwd=tmp_path)
+    summary = json.loads((tmp_path / "runs/example-paper/summary.json").read_text())
+    assert summary["safety"]["collisions"] == 0
+    assert (tmp_path / "runs/example-paper/figures/position_time_steady.png").stat().st_size
+    assert "worst-case predecessor" in out
+
+
+def test_control_platoon(tmp_path):
+    pytest.importorskip("control")
+    out = _run("control_platoon.py", cwd=tmp_path)
+    assert out.count("smallest gap on the way") == 2
+
+
+def test_sumo_paper(tmp_path):
+    pytest.importorskip("libsumo")
+    out = _run("sumo_paper.py", "10", cwd=tmp_path)
+    assert "0 collisions reported by SUMO" in out
+    assert (tmp_path / "runs/example-sumo/comparison.md").is_file()
