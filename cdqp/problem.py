@@ -256,7 +256,7 @@ class Problem1:
             h.append(row.rhs)
         lb = self._bounds[ACCEL_MIN] if (self.mask >> ACCEL_MIN) & 1 else -1e20
         ub = self._bounds[ACCEL_MAX] if (self.mask >> ACCEL_MAX) & 1 else 1e20
-        return QP(P=np.array([[1.0]]), q=np.array([-float(target)]),
+        return QP(P=np.array([[1.0]]), q=np.array([-float(target) if target else 0.0]),
                   G=np.array(G, dtype=float).reshape(len(names), 1),
                   h=np.array(h, dtype=float), lb=np.array([lb]), ub=np.array([ub]),
                   row_names=tuple(names), var_names=("a",))

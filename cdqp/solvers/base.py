@@ -218,7 +218,7 @@ def check_kkt(P, q, G, h, lb, ub, x, z, z_box, tol: float) -> tuple[float, float
     """
     if x is None or not np.all(np.isfinite(x)):
         return math.inf, math.nan, math.nan, f"non-finite answer x={x!r}"
-    if x.shape[0] == 1 and isinstance(G, np.ndarray) and G.ndim == 2 and G.shape[1] == 1:
+    if x.shape[0] == 1 and isinstance(G, np.ndarray) and (G.ndim == 1 or G.shape[1] == 1):
         return _check_one(P, q, G, h, lb, ub, x, z, z_box, tol)
     Gx = _matvec(G, x) if G.shape[0] else np.zeros(0)
     lb_real = np.abs(lb) < BIG

@@ -98,7 +98,7 @@ def _dense_values(P, G):
 
 
 class OSQPBackend(Backend):
-    """OSQP, set up once per sparsity pattern and then updated (see module docstring).
+    """OSQP, set up once per matrix data and then updated (see module docstring).
 
     Parameters
     ----------
