@@ -55,13 +55,12 @@ def _fill_lu(G, h, lb, ub, lbuf, ubuf):
 class _Cached:
     """A set-up OSQP solver and the buffers its per-call ``l``, ``u`` are written into."""
 
-    __slots__ = ("Ax", "Px", "lbuf", "solver", "ubuf", "vals")
+    __slots__ = ("Ax", "Px", "lbuf", "solver", "ubuf")
 
-    def __init__(self, solver, Px, Ax, vals=None, size: int = 0) -> None:
+    def __init__(self, solver, Px, Ax, size: int) -> None:
         self.solver = solver
-        self.Px = Px
+        self.Px = Px  # the matrix values it was set up with (sparse input: to compare)
         self.Ax = Ax
-        self.vals = vals  # dense input's (P, G) bytes last seen: unchanged = no Px/Ax work
         self.lbuf, self.ubuf = np.empty(size), np.empty(size)
 
     def bounds(self, G, h, lb, ub):
@@ -90,13 +89,6 @@ def _osqp_matrices(P, G):
     return (sp.csc_matrix(np.triu(P)), sp.csc_matrix(np.vstack([G, np.eye(n)])))
 
 
-def _dense_values(P, G):
-    """The CSC data vectors of :func:`_osqp_matrices` for dense input, without scipy."""
-    At = np.vstack([G, np.eye(P.shape[0])]).T
-    Pt = np.triu(P).T
-    return Pt[Pt != 0], At[At != 0]
-
-
 class OSQPBackend(Backend):
     """OSQP, set up once per matrix data and then updated (see module docstring).
 
@@ -120,61 +112,43 @@ class OSQPBackend(Backend):
         super().__init__(tolerance, warm_start, **options)
         self.settings = {**solver_options("osqp", self.tolerance), "verbose": False,
                          "warm_starting": self.warm_start, **options}
+        #: dense input: (shape, P bytes, G bytes) -> its solver; sparse (the batch path):
+        #: sparsity pattern -> its solver, whose matrix values are updated when they change
         self._cache: dict[Any, _Cached] = {}
-        #: dense (shape, P bytes, G bytes) -> its solver, when that is its current data
-        self._by_vals: dict[Any, _Cached] = {}
 
     def _prepare(self, P, q, G, h, lb, ub, key):
-        """The cached solver for this pattern, updated to this problem's data."""
+        """The cached solver for this problem's matrices, updated to its vectors."""
         t0 = time.perf_counter()
         if type(G) is np.ndarray:  # (the fast type test: sp.issparse costs 0.15 us)
-            vals = (G.shape, P.tobytes(), G.tobytes())
-            c = self._by_vals.get(vals)
-            if c is not None and c.vals == vals:
-                # the usual case (Problem 1's matrices never change): only q, l, u do
+            # keyed by values, not pattern: Problem 1's row sets of one shape differ in
+            # sign, and one solver per pattern would be re-factorised at every switch
+            k = (G.shape, P.tobytes(), G.tobytes())
+            c = self._cache.get(k)
+            if c is not None:  # the usual case: only q, l, u change
                 lo, up = c.bounds(G, h, lb, ub)
                 c.solver.update(q=q.copy(), l=lo, u=up)
                 return c, time.perf_counter() - t0
-        return self._prepare_general(P, q, G, h, lb, ub, key, t0)
-
-    def _prepare_general(self, P, q, G, h, lb, ub, key, t0):
-        dense = not sp.issparse(G)
-        if dense:
-            # keyed by values (as clarabel_): row sets of one shape differ in sign, and a
-            # solver per pattern would be re-factorised on every switch between them
-            vals = (G.shape, P.tobytes(), G.tobytes())
-            k = vals
         else:
-            k, vals = key, None
+            k = key
+            c = self._cache.get(k)
         lo, up = _lu(G, h, lb, ub)
-        c = self._cache.get(k)
+        Pt, A = _osqp_matrices(P, G)
         if c is None:
-            Pt, A = _osqp_matrices(P, G)
             s = osqp.OSQP()
             s.setup(Pt, q.copy(), A, lo, up, **self.settings)
-            c = _Cached(s, Pt.data.copy(), A.data.copy(), vals, A.shape[0])
+            c = _Cached(s, Pt.data.copy(), A.data.copy(), A.shape[0])
             if len(self._cache) >= 32:
                 self._cache.pop(next(iter(self._cache)))
             self._cache[k] = c
-        else:
-            if dense:
-                Px, Ax = _dense_values(P, G)
-                c.vals = vals
-            else:
-                Pt, A = _osqp_matrices(P, G)
-                Px, Ax = Pt.data, A.data
+        else:  # sparse input with this pattern seen before
             upd: dict[str, Any] = {"q": q.copy(), "l": lo, "u": up}
-            if not np.array_equal(c.Px, Px):
-                upd["Px"] = Px.copy()
-                c.Px = Px.copy()
-            if not np.array_equal(c.Ax, Ax):
-                upd["Ax"] = Ax.copy()
-                c.Ax = Ax.copy()
+            if not np.array_equal(c.Px, Pt.data):
+                upd["Px"] = Pt.data.copy()
+                c.Px = Pt.data.copy()
+            if not np.array_equal(c.Ax, A.data):
+                upd["Ax"] = A.data.copy()
+                c.Ax = A.data.copy()
             c.solver.update(**upd)
-        if dense:
-            if len(self._by_vals) >= 64:
-                self._by_vals.pop(next(iter(self._by_vals)))
-            self._by_vals[vals] = c
         return c, time.perf_counter() - t0
 
     def _solve_data(self, P, q, G, h, lb, ub, x0, key) -> RawResult:
