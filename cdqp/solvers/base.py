@@ -469,7 +469,8 @@ class Backend:
     # ---- to implement ---------------------------------------------------------------
     def _solve_data(self, P, q, G, h, lb, ub, x0: np.ndarray | None,
                     key: Any) -> RawResult:  # pragma: no cover - interface
-        """Solve one QP given as arrays; ``key`` identifies its sparsity pattern."""
+        """Solve one QP given as arrays; ``key`` identifies its shape (the batch path:
+        its sparsity pattern and ``G``'s values)."""
         raise NotImplementedError
 
     def raw_call(self, qp: QP) -> Callable[[], Any]:  # pragma: no cover - interface
