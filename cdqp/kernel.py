@@ -475,8 +475,9 @@ def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_poli
        keeping rear-end safety to the vehicle physically ahead.
     3. A leader (nobody ahead, or split) uses ``flow_leader`` (``a <= 0``). If its
        deadline conflicts with ``flow_leader`` the flow row gives way; a *late* leader
-       (deadline relaxed and ``h_d > 0``) drops the flow row and accelerates as much as
-       the hard rows allow until the deadline holds again, when the deadline returns.
+       (deadline relaxed — before or in this period — and ``h_d > 0``) drops the flow
+       row and accelerates as much as the hard rows allow until the deadline holds
+       again, when the deadline returns.
     4. The action is the point of the final interval closest to 0 for followers; for
        leaders ``brake`` (the paper's simulation: lowest feasible, i.e. ``a_min`` until
        ``v_min``) or ``cruise`` (closest to 0).
@@ -568,6 +569,13 @@ def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_poli
             dropped |= 1 << DEADLINE
             relaxed = True
             mask &= ~(1 << DEADLINE)
+            if h_d > 0.0 and not late:
+                # relaxed because it is late: a late leader from this period on, not
+                # one period of the leader's braking first
+                late = True
+                cond |= 1 << LATE_LEADER
+                dropped |= 1 << FLOW_LEADER
+                mask &= ~(1 << FLOW_LEADER)
             lo, hi = interval(bounds, mask)
     if late:
         a = hi

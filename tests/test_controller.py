@@ -93,6 +93,22 @@ def test_late_leader_accelerates_until_the_deadline_holds():
     assert not r.deadline_relaxed and "late_leader" not in r.conditions
 
 
+def test_a_leader_that_relaxes_its_deadline_because_it_is_late_accelerates_at_once():
+    """Relaxing in this period (no flag carried in) makes it a late leader now: it must
+    not brake for one period first (as it did before the flag came back next period)."""
+    ctl = Controller(P)
+    for deadline in (38.0, 10.0):  # late but reachable later; never reachable
+        state = _deadline_state(v=25.0, deadline=deadline)
+        first = ctl.solve(state)
+        assert first.deadline_relaxed and "late_leader" in first.conditions
+        assert first.accel == P.a_max and "flow_leader" in first.dropped
+        carried = ctl.solve({**state, "deadline_relaxed": True})
+        assert carried.accel == first.accel and carried.conditions == ("late_leader",)
+    # relaxed for safety while on time (h_d <= 0): not late, the leader brakes
+    r = ctl.solve(_deadline_state(v=25.0, deadline=49.0))
+    assert r.accel == P.a_min and "late_leader" not in r.conditions
+
+
 def test_deadline_passed_is_reported():
     r = Controller(P).solve(_deadline_state(t=60.0, deadline=40.0))
     assert "deadline_passed" in r.conditions
