@@ -57,6 +57,11 @@ def test_bench_solvers_quick(tmp_path, capsys):
         assert r["min"] <= r["median"] <= r["max"]
         assert r["max_disagreement"] < 1e-3
     assert "closed_form" in text
+    if "osqp" in data["single"]:
+        # OSQP 1.1.3 prints this from C on solves without an active row (osqp#785): the
+        # benchmark captures and counts it instead of letting it bury the table
+        assert any("Polishing not needed" in k for k in data["solver_stdout"])
+        assert not any(line.startswith("Polishing") for line in text.splitlines())
 
 
 def test_bench_sumo_quick(tmp_path, capsys):

@@ -27,7 +27,7 @@ from ..params import Params
 from ..problem import QP
 from ..solvers import available_backends, get_backend
 from ..state import as_state
-from ._stdio import captured_c_stdout
+from ._stdio import captured_solver_output
 
 __all__ = ["CLOSED_FORM_TARGET", "OVERHEAD_TARGET", "final_qps", "run_solver_benchmark"]
 
@@ -122,7 +122,7 @@ def run_solver_benchmark(quick: bool = False, out_dir=None) -> dict:
         b = get_backend(name)
         r_b = None if b.is_closed_form else get_backend(name)
         times, raw_times, worst, fails = [], [], 0.0, 0
-        with captured_c_stdout(printed), _counted_warnings(caught, name):
+        with captured_solver_output(printed), _counted_warnings(caught, name):
             for qp, _a in cases[:20]:  # warm-up: set-up and caches
                 b.solve(qp)
                 if r_b is not None:
@@ -193,7 +193,7 @@ def run_solver_benchmark(quick: bool = False, out_dir=None) -> dict:
         batch[name] = {}
         for size in sizes:
             arrays = _batch_arrays(size, ctl.params, seed=size)
-            with captured_c_stdout(printed), _counted_warnings(caught, name):
+            with captured_solver_output(printed), _counted_warnings(caught, name):
                 c.solve_batch(**arrays)  # set-up, compile, warm start
                 arrays["v"] = np.clip(arrays["v"] + 0.01, ctl.params.v_min,
                                       ctl.params.v_max)
