@@ -22,12 +22,12 @@ from pathlib import Path
 import numpy as np
 
 from .. import kernel as K
+from .._stdio import captured_report, captured_solver_output
 from ..controller import Controller
 from ..params import Params
 from ..problem import QP
 from ..solvers import available_backends, get_backend
 from ..state import as_state
-from ._stdio import captured_solver_output
 
 __all__ = ["CLOSED_FORM_TARGET", "OVERHEAD_TARGET", "final_qps", "run_solver_benchmark"]
 
@@ -210,13 +210,11 @@ def run_solver_benchmark(quick: bool = False, out_dir=None) -> dict:
               f"(target >= {CLOSED_FORM_TARGET:.0f}x: "
               f"{'met' if ratio_c >= CLOSED_FORM_TARGET else 'MISSED'})")
         single["closed_form"]["compiled_ratio_to_fastest"] = ratio_c
-    if printed or caught:
-        print("\nPrinted by the solvers during the timing loops (captured, not shown "
-              "inline):")
-        for line, count in printed.most_common():
-            print(f"  {count:>6} x  {line[:100]}")
-        for line, count in caught.most_common():
-            print(f"  {count:>6} x  warning: {line[:100]}")
+    report = captured_report(printed + Counter({f"warning: {k}": v
+                                                for k, v in caught.items()}),
+                             "the timing loops")
+    if report:
+        print("\n" + "\n".join(report))
     data = {"single": single, "batch": batch, "quick": quick,
             "solver_stdout": dict(printed), "solver_warnings": dict(caught)}
     if out_dir is not None:

@@ -39,8 +39,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``cdqp simulate``; returns the exit status (0 ok, 1 collisions found)."""
+    from collections import Counter
     from pathlib import Path
 
+    from .._stdio import captured_report, captured_solver_output
     from ..errors import ConfigError
     from .config import load_scenario
     from .engine import simulate
@@ -57,10 +59,15 @@ def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario, overrides)
     out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-seed{args.seed}"
     long_run = scenario.n_steps * 50 > 200_000 or scenario.backend != "closed_form"
-    result = simulate(scenario, args.seed, record_every=args.record_every,
-                      progress=long_run and not args.no_progress and sys.stderr.isatty())
+    printed: Counter = Counter()
+    with captured_solver_output(printed):  # OSQP prints on solves with no active row
+        result = simulate(scenario, args.seed, record_every=args.record_every,
+                          progress=long_run and not args.no_progress
+                          and sys.stderr.isatty())
     summary = write_run(result, out, figures=not args.no_figures)
     print(summary_table(summary))
+    for line in captured_report(printed):
+        print(line)
     print(f"outputs: {out}/ (trajectories.parquet, events.parquet, vehicles.parquet, "
           "summary.json, config.toml" + (", figures/" if summary.get("figures") else "")
           + ")")

@@ -54,9 +54,14 @@ def run(args: argparse.Namespace) -> int:
         continuous_samples=args.continuous_samples, backend=args.backend, drag=args.drag,
         seed=args.seed, workers=args.workers, safety_offset=args.inject_safety_offset,
         progress=False if args.no_progress or not sys.stderr.isatty() else None)
+    from collections import Counter
+
+    from .._stdio import captured_report, captured_solver_output
     from .runner import run_verification
 
-    report = run_verification(cfg)
+    printed: Counter = Counter()
+    with captured_solver_output(printed):  # OSQP prints on solves with no active row
+        report = run_verification(cfg)
     print(format_table(report["checks"], title="checks"))
     print()
     print(format_table(report["control_experiments"],
@@ -76,4 +81,6 @@ def run(args: argparse.Namespace) -> int:
             if sys.argv[1:2] == ["verify"] else "cdqp verify"
         d = write_report(report, args.report, command)
         print(f"report: {d / 'report.md'}")
+    for line in captured_report(printed):
+        print(line)
     return 0 if s["passed"] else 1

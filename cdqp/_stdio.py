@@ -1,5 +1,9 @@
 """Capture what compiled solvers print on the process's standard output.
 
+Used by the commands that run many solves in this process (``cdqp bench solvers``,
+``cdqp simulate``/``verify``/``sumo`` with a QP backend), never by the library calls
+(``Controller.solve``): swapping ``sys.stdout`` is process-wide.
+
 OSQP 1.1.3 prints "Polishing not needed - no active set detected at optimal point" on
 every solve whose optimum has no active constraint, whatever ``verbose`` says (upstream
 osqp/osqp#785). A benchmark solving thousands of problems would bury its table under
@@ -21,7 +25,7 @@ from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager, redirect_stdout
 
-__all__ = ["captured_solver_output"]
+__all__ = ["captured_report", "captured_solver_output"]
 
 
 def _flush_c_stdio() -> None:
@@ -33,22 +37,42 @@ def _flush_c_stdio() -> None:
 
 @contextmanager
 def captured_solver_output(lines: Counter) -> Iterator[None]:
-    """Capture ``sys.stdout`` and fd 1 inside the block; count their lines into ``lines``."""
+    """Capture ``sys.stdout`` and fd 1 inside the block; count their lines into ``lines``.
+
+    If the block raises, what was captured is written out unchanged before the exception
+    goes on (it may explain the failure): nothing is lost.
+    """
     sys.stdout.flush()
     _flush_c_stdio()
     saved = os.dup(1)
     text = io.StringIO()
+    failed = False
     with tempfile.TemporaryFile(mode="w+b") as tmp:
         os.dup2(tmp.fileno(), 1)
         try:
             with redirect_stdout(text):
                 yield
+        except BaseException:
+            failed = True
+            raise
         finally:
             _flush_c_stdio()
             os.dup2(saved, 1)
             os.close(saved)
             tmp.seek(0)
-            raw = tmp.read().decode("utf-8", "replace")
-            for line in (raw + "\n" + text.getvalue()).splitlines():
+            captured = tmp.read().decode("utf-8", "replace") + text.getvalue()
+            if failed:
+                sys.stdout.write(captured)
+                sys.stdout.flush()
+            for line in captured.splitlines():
                 if line.strip():
                     lines[line.strip()] += 1
+
+
+def captured_report(lines: Counter, what: str = "the run") -> list[str]:
+    """The lines to print about what the solvers printed during ``what`` (none if none)."""
+    if not lines:
+        return []
+    out = [f"Printed by the solvers during {what} (captured, not shown inline):"]
+    out += [f"  {count:>6} x  {line[:100]}" for line, count in lines.most_common()]
+    return out
