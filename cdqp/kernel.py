@@ -76,6 +76,8 @@ LOWER_MASK = (1 << ACCEL_MIN) | (1 << SPEED_MIN) | (1 << DEADLINE)
 HARD_MASK = ((1 << ACCEL_MIN) | (1 << SPEED_MIN) | (1 << ACCEL_MAX) | (1 << SPEED_MAX)
              | (1 << SAFETY) | (1 << SAFETY_IN_STEP))
 ALL_MASK = (1 << N_ROWS) - 1
+#: the rows a follower's Problem 1 uses (all but the leader's flow row)
+FOLLOWER_MASK = ALL_MASK & ~(1 << FLOW_LEADER)
 
 # ---- conditions, statuses, roles, option codes --------------------------------------
 INFEASIBLE1, INFEASIBLE2, INFEASIBLE3, INFEASIBLE4, DEADLINE_UNREACHABLE, UNSAFE_STATE, \
@@ -488,6 +490,43 @@ def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_poli
         ``(a, status, role, active, dropped, cond, violated, lo, hi, relaxed_out)``;
         masks are bit masks over ``ROW_NAMES`` / ``COND_NAMES``.
     """
+    if has_ahead and not relaxed and not passed and not g > SAFE_TOL:
+        # the common case, a feasible follower, without the masks: the same comparisons
+        # in the same order as the general path below (a row absent, +-inf, or NaN is
+        # never taken by ``b > lo`` / ``b < hi``, as there), so the same answer to the
+        # bit; ``tests/test_closed_form.py`` checks the two on random bounds
+        lo = -INF
+        if bounds[ACCEL_MIN] > lo:
+            lo = bounds[ACCEL_MIN]
+        if bounds[SPEED_MIN] > lo:
+            lo = bounds[SPEED_MIN]
+        hi = INF
+        if bounds[ACCEL_MAX] < hi:
+            hi = bounds[ACCEL_MAX]
+        if bounds[SPEED_MAX] < hi:
+            hi = bounds[SPEED_MAX]
+        if bounds[SAFETY] < hi:
+            hi = bounds[SAFETY]
+        if bounds[SAFETY_IN_STEP] < hi:
+            hi = bounds[SAFETY_IN_STEP]
+        if not lo > hi + FEAS_TOL:  # hard rows consistent: no emergency
+            if bounds[DEADLINE] > lo:
+                lo = bounds[DEADLINE]
+            if bounds[FLOW] < hi:
+                hi = bounds[FLOW]
+            if not lo > hi + FEAS_TOL:
+                a = closest_to_zero(lo, hi)
+                act = active_rows_at(bounds, FOLLOWER_MASK, a, lo, hi)
+                return (a, OPTIMAL, FOLLOWER, act, 0, 0, 0, lo, hi, False)
+    return decide_general(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed,
+                          leader_policy)
+
+
+@register_jitable
+def decide_general(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed,
+                   leader_policy):
+    """:func:`decide` without its fast path for a feasible follower (same arguments and
+    results)."""
     cond = 0
     dropped = 0
     if passed:

@@ -142,3 +142,45 @@ def test_interval_table_names_conditions():
     b = [P.a_min, -10.0, 0.5, P.a_max, 130.0, 0.2, math.inf, 1.0, 0.0]
     names = K.bits_to_names(K.conflicts(b, K.ALL_MASK & ~(1 << K.FLOW_LEADER)), K.COND_NAMES)
     assert names == ("infeasible4",)
+
+
+@pytest.mark.parametrize("leader_policy", [K.LEADER_BRAKE, K.LEADER_CRUISE])
+def test_the_policys_fast_path_equals_its_general_path(leader_policy):
+    """``kernel.decide`` answers a feasible follower without the row masks; on random
+    bounds with absent (+-inf), NaN, signed-zero and near-tolerance entries and random
+    flags it must give exactly what ``decide_general`` gives."""
+    import numba
+
+    @numba.njit
+    def mismatches(B, G, HD, flags, pol):
+        bad = 0
+        for i in range(B.shape[0]):
+            b = (B[i, 0], B[i, 1], B[i, 2], B[i, 3], B[i, 4], B[i, 5], B[i, 6], B[i, 7],
+                 B[i, 8])
+            f = flags[i]
+            r1 = K.decide(b, G[i], HD[i], f[0], f[1], f[2], f[3], pol)
+            r2 = K.decide_general(b, G[i], HD[i], f[0], f[1], f[2], f[3], pol)
+            for x1, x2 in ((r1[0], r2[0]), (r1[7], r2[7]), (r1[8], r2[8])):
+                if not (x1 == x2 or (math.isnan(x1) and math.isnan(x2))):
+                    bad += 1
+            if (r1[1], r1[2], r1[3], r1[4], r1[5], r1[6], r1[9]) != \
+                    (r2[1], r2[2], r2[3], r2[4], r2[5], r2[6], r2[9]):
+                bad += 1
+        return bad
+
+    rng = np.random.default_rng(11)
+    n = 300_000
+    special = np.array([-np.inf, np.inf, np.nan, 0.0, -0.0, 1e-9, -1e-9, 2e-9, P.a_min,
+                        P.a_max])
+    B = rng.uniform(-5.0, 5.0, (n, 9))
+    pick = rng.random((n, 9)) < 0.15
+    B[pick] = rng.choice(special, int(pick.sum()))
+    B[:, K.DEADLINE] = np.where(rng.random(n) < 0.5, -np.inf, B[:, K.DEADLINE])
+    B[:, K.FLOW_LEADER] = 0.0
+    G = rng.choice(np.array([-1.0, 0.0, 1e-10, 2e-9, 1.0, np.nan]), n)
+    HD = rng.choice(np.array([-np.inf, -1.0, 0.0, 1.0]), n)
+    flags = rng.random((n, 4)) < np.array([0.05, 0.8, 0.2, 0.1])
+    assert mismatches(B, G, HD, flags, leader_policy) == 0
+    # and the fast path is taken for most of these (else the test proves little)
+    taken = (flags[:, 1] & ~flags[:, 3] & ~flags[:, 0]).mean()
+    assert taken > 0.5
