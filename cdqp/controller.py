@@ -33,7 +33,7 @@ import numpy as np
 from . import kernel as K
 from .drag import DragModel, ZabatDrag, check_assumption1
 from .errors import ParameterError, StateError
-from .params import FORMS, LEADER_POLICIES, PREDECESSOR_MODELS, Params
+from .params import FORMS, LEADER_POLICIES, PREDECESSOR_MODELS, Params, check_finite
 from .problem import Problem1
 from .state import SPEED_TOL, VehicleState, as_state
 
@@ -223,8 +223,15 @@ class Controller:
         self._leader = _code(leader_policy, LEADER_POLICIES, "leader_policy")
         from .solvers import get_backend  # solvers know nothing of the controller
 
+        if backend_options is not None and not isinstance(backend_options, Mapping):
+            raise ParameterError("backend_options", backend_options,
+                                 "must be a mapping of option names to values")
+        opts = dict(backend_options or {})
+        if not all(isinstance(k, str) for k in opts):
+            raise ParameterError("backend_options", backend_options,
+                                 "option names must be str")
+        self.backend = get_backend(backend, **opts)
         self.backend_name = backend
-        self.backend = get_backend(backend, **dict(backend_options or {}))
         p = self.params
         self._pargs = (p.v_min, p.v_max, p.a_min, p.a_max, p.delta, p.dt, p.safety_eps)
         self._kparams = self.drag.kernel_params()
@@ -393,6 +400,9 @@ class Controller:
         StateError
             Naming the field, the first offending index and value, and the rule.
         """
+        if out is not None and not isinstance(out, BatchResult):
+            raise StateError("out", type(out).__name__,
+                             "must be a BatchResult from an earlier solve_batch call")
         v = _as_1d("v", v)
         n = v.shape[0]
         dummy = np.zeros(1)
@@ -529,7 +539,8 @@ class Controller:
                                  f"decreasing positions); position[{i - 1}]="
                                  f"{float(position[i - 1])}")
         if t is not None and np.ndim(t) == 0:
-            t = np.full(n, t, dtype=float)  # one clock for the whole lane
+            # one clock for the whole lane
+            t = np.full(n, check_finite("t", t, StateError), dtype=float)
         gap = np.full(n, np.nan)
         v_ahead = np.full(n, np.nan)
         gap[1:] = position[:-1] - self.params.vehicle_length - position[1:]
@@ -603,9 +614,21 @@ def _pack(results: list[Result], like: BatchResult) -> BatchResult:
 
 
 def _as_1d(name: str, value: Any, n: int | None = None) -> np.ndarray:
+    """``value`` as a contiguous float64 array of shape (N,), refusing what the scalar
+    path refuses: strings, booleans, complex numbers, objects, masked arrays."""
+    if isinstance(value, np.ma.MaskedArray):
+        raise StateError(name, "masked array",
+                         "must be a plain array (NaN, not a mask, marks a missing value)")
     try:
-        arr = np.ascontiguousarray(value, dtype=float)
-    except (TypeError, ValueError):
+        raw = np.asarray(value)
+    except (TypeError, ValueError, OverflowError):
+        raise StateError(name, value, "must be an array of real numbers") from None
+    if raw.dtype.kind not in "iuf":
+        raise StateError(name, f"array of dtype {raw.dtype}",
+                         "must be an array of real numbers (int or float)")
+    try:
+        arr = np.ascontiguousarray(raw, dtype=float)
+    except (TypeError, ValueError, OverflowError):
         raise StateError(name, value, "must be an array of real numbers") from None
     if arr.ndim != 1:
         raise StateError(name, arr.shape, "must be one-dimensional, shape (N,)")

@@ -160,6 +160,13 @@ def predecessor_step(v_p, a_p, dt, v_min, brake, worst):
     return v_p * dt + 0.5 * a_p * dt * dt, v_p + a_p * dt
 
 
+@register_jitable  # (IR inlining of its conditional trips numba's inliner)
+def _sqrt0(x):
+    """``sqrt(max(x, 0))``: the discriminants below are >= 0 in exact arithmetic and may
+    round (or underflow, with extreme parameters) to a tiny negative number."""
+    return math.sqrt(x) if x > 0.0 else 0.0
+
+
 @register_jitable
 def sampled_safety_bound(v, gap, disp_p, v_p_end, v_min, brake, dt, delta):
     r"""Largest ``a`` [m/s^2] whose end-of-period state is in the sampled safe set.
@@ -185,8 +192,8 @@ def sampled_safety_bound(v, gap, disp_p, v_p_end, v_min, brake, dt, delta):
             psi_b1 = dt * c - c * c / (2.0 * brake)
             psi_b2 = 0.5 * dt * y + top
             if K <= psi_b1:  # w <= c <= y
-                w = 2.0 * brake * K / (brake * dt + math.sqrt(brake * brake * dt * dt
-                                                               - 2.0 * brake * K))
+                w = 2.0 * brake * K / (brake * dt + _sqrt0(brake * brake * dt * dt
+                                                            - 2.0 * brake * K))
             elif K <= psi_b2:  # c < w <= y
                 w = 2.0 * (K - top) / dt
             else:  # w > y >= c
@@ -195,8 +202,8 @@ def sampled_safety_bound(v, gap, disp_p, v_p_end, v_min, brake, dt, delta):
             psi_b1 = dt * y - y * y / (2.0 * brake)
             psi_b2 = dt * c - y * y / (2.0 * brake)
             if K <= psi_b1:  # w <= y < c
-                w = 2.0 * brake * K / (brake * dt + math.sqrt(brake * brake * dt * dt
-                                                               - 2.0 * brake * K))
+                w = 2.0 * brake * K / (brake * dt + _sqrt0(brake * brake * dt * dt
+                                                            - 2.0 * brake * K))
             elif K <= psi_b2:  # y < w <= c
                 w = (K + y * y / (2.0 * brake)) / dt
             else:  # w > c > y

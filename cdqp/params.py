@@ -28,14 +28,17 @@ LEADER_POLICIES = ("brake", "cruise")
 def check_finite(field: str, value: Any, exc: type[ParameterError] = ParameterError) -> float:
     """Return ``value`` as a float, or raise ``exc`` naming ``field`` if it is not finite.
 
-    Strings and booleans are refused (no silent ``"25"`` -> 25.0 coercion).
+    Strings, booleans and complex numbers are refused (no silent ``"25"`` -> 25.0 or
+    ``25+5j`` -> 25.0 coercion).
     """
-    if isinstance(value, (str, bytes, bool, np.bool_)):
+    if isinstance(value, (str, bytes, bool, np.bool_, complex, np.complexfloating)):
         raise exc(field, value, "must be a real number")
     try:
         x = float(value)
     except (TypeError, ValueError):
         raise exc(field, value, "must be a real number") from None
+    except OverflowError:  # a Python int beyond the float range
+        raise exc(field, value, "must be finite") from None
     if not math.isfinite(x):
         raise exc(field, value, "must be finite")
     return x

@@ -81,6 +81,16 @@ class Row:
         return self.coef * a <= self.rhs + tol * (1.0 + abs(self.rhs))
 
 
+def _bound(name: str, value) -> float:
+    """A row bound as a float (``+-inf`` allowed: an absent row; NaN is refused below)."""
+    if isinstance(value, (str, bytes, bool, np.bool_, complex, np.complexfloating)):
+        raise ParameterError(name, value, "row bound must be a real number")
+    try:
+        return float(value)
+    except (TypeError, ValueError, OverflowError):
+        raise ParameterError(name, value, "row bound must be a real number") from None
+
+
 @dataclass(frozen=True)
 class QP:
     """A general QP ``min 1/2 x'Px + q'x  s.t.  G x <= h,  lb <= x <= ub``.
@@ -115,12 +125,19 @@ class QP:
     def __post_init__(self) -> None:
         n = len(self.var_names)
         m = len(self.row_names)
+        if n == 0:
+            raise ParameterError("var_names", self.var_names, "must name at least one "
+                                 "decision variable")
         checks = (("P", (n, n)), ("q", (n,)), ("G", (m, n)), ("h", (m,)), ("lb", (n,)),
                   ("ub", (n,)))
         for name, shape in checks:
             arr = getattr(self, name)
             if type(arr) is not np.ndarray or arr.dtype != np.float64:
-                arr = np.asarray(arr, dtype=float)
+                raw = np.asarray(arr)
+                if raw.dtype.kind not in "iuf":  # no str, bool, complex, object coercion
+                    raise ParameterError(name, f"array of dtype {raw.dtype}",
+                                         "must be an array of real numbers")
+                arr = raw.astype(float)
                 object.__setattr__(self, name, arr)
             if arr.shape != shape:
                 raise ParameterError(name, arr.shape, f"must have shape {shape}")
@@ -198,9 +215,16 @@ class Problem1:
 
     def __init__(self, bounds, mask: int = (1 << N_ROWS) - 1,
                  dropped: tuple[str, ...] = ()) -> None:
-        if len(bounds) != N_ROWS:
-            raise ParameterError("bounds", len(bounds), f"must have {N_ROWS} entries")
-        self._bounds = tuple(float(b) for b in bounds)
+        try:
+            count = len(bounds)
+        except TypeError:
+            raise ParameterError("bounds", bounds, f"must be a sequence of {N_ROWS} "
+                                 "numbers") from None
+        if count != N_ROWS:
+            raise ParameterError("bounds", count, f"must have {N_ROWS} entries")
+        if isinstance(mask, bool) or not isinstance(mask, (int, np.integer)):
+            raise ParameterError("mask", mask, "must be an int (bit k: row k is used)")
+        self._bounds = tuple(_bound(ROW_NAMES[k], b) for k, b in enumerate(bounds))
         present = 0
         for k, b in enumerate(self._bounds):
             if math.isnan(b):

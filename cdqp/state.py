@@ -25,6 +25,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from typing import Any
 
+import numpy as np
+
 from .errors import StateError
 from .params import Params, check_finite
 
@@ -102,6 +104,8 @@ class VehicleState:
             raise StateError(absent[0], None,
                              f"deadline fields {list(_DEADLINE_FIELDS)} come together "
                              f"(given: {given})")
+        if isinstance(self.deadline_relaxed, np.bool_):  # as numpy floats are accepted
+            object.__setattr__(self, "deadline_relaxed", bool(self.deadline_relaxed))
         if not isinstance(self.deadline_relaxed, bool):
             raise StateError("deadline_relaxed", self.deadline_relaxed, "must be a bool")
 
@@ -184,9 +188,9 @@ def as_state(state: VehicleState | Mapping[str, Any]) -> VehicleState:
     if isinstance(state, VehicleState):
         return state
     if isinstance(state, Mapping):
-        unknown = sorted(set(state) - _FIELD_NAMES)
+        unknown = sorted(set(state) - _FIELD_NAMES, key=repr)
         if unknown:
-            raise StateError(unknown[0], state[unknown[0]],
+            raise StateError(str(unknown[0]), state[unknown[0]],
                              f"unknown state key; known: {sorted(_FIELD_NAMES)}")
         if "v" not in state:
             raise StateError("v", None, "is required")

@@ -79,11 +79,15 @@ class TwoAheadDrag:
     def __post_init__(self) -> None:
         for name in ("length", "c1", "c2", "beta"):
             check_finite(name, getattr(self, name))
-        if self.length <= 0 or self.c2 <= 0:
-            raise ParameterError("length/c2", (self.length, self.c2), "must be > 0")
-        if self.beta < 0 or not 0 < self.c1 * (1 + self.beta) < 1:
-            raise ParameterError("beta", self.beta, f"must be >= 0 with c1 (1 + beta) < 1 "
-                                 f"(c1={self.c1}) so that F_v > 0")
+        for name in ("length", "c1", "c2"):
+            if getattr(self, name) <= 0:
+                raise ParameterError(name, getattr(self, name), "must be > 0")
+        if self.beta < 0:
+            raise ParameterError("beta", self.beta, "must be >= 0")
+        if not self.c1 * (1 + self.beta) < 1:
+            raise ParameterError("c1, beta", (self.c1, self.beta),
+                                 "must satisfy c1 (1 + beta) < 1 so that F_v > 0 "
+                                 "(Assumption 1)")
 
     def eta(self, d: float) -> float:
         """``eta(d) = c1 exp(-c2 d / L)`` [-]."""
@@ -114,10 +118,13 @@ class TwoAheadDrag:
 
 
 def _controller(controller):
-    if controller is None:
-        from .controller import Controller
+    from .controller import Controller
 
+    if controller is None:
         return Controller()
+    if not isinstance(controller, Controller):
+        raise ParameterError("controller", type(controller).__name__,
+                             "must be a cdqp.Controller (or None for the default)")
     return controller
 
 
@@ -171,7 +178,15 @@ def extended_drag_qp(state: VehicleState | Mapping[str, Any], gap2: float, v_ahe
     if check_finite("gap2", gap2) < 0:
         raise ParameterError("gap2", gap2, "must be >= 0 [m]")
     v2 = check_finite("v_ahead2", v_ahead2)
+    if not ctl.params.v_min <= v2 <= ctl.params.v_max:
+        raise ParameterError("v_ahead2", v_ahead2,
+                             f"must be within [v_min, v_max] = [{ctl.params.v_min}, "
+                             f"{ctl.params.v_max}] m/s (eq. vConst)")
     drag = drag if drag is not None else TwoAheadDrag()
+    if not isinstance(drag, TwoAheadDrag):
+        raise ParameterError("drag", type(drag).__name__,
+                             "must be a TwoAheadDrag (drag on the two vehicles ahead); the "
+                             "paper's one-ahead models are the controller's drag")
     problem = ctl.problem(s)
     bound = drag.flow_bound(s.v, s.gap, s.v_ahead, gap2, v2, ctl.params.vehicle_length)
     bounds = list(problem.bounds)
@@ -337,7 +352,16 @@ def solve_variant(qp: QP, backend: str | Backend = "osqp", **options: Any) -> Va
     VariantNotSupportedError
         With the closed-form backend.
     """
-    b = get_backend(backend, **options) if isinstance(backend, str) else backend
+    if not isinstance(qp, QP):
+        raise ParameterError("qp", type(qp).__name__,
+                             "must be a cdqp.problem.QP (e.g. from extended_drag_qp; "
+                             "Problem1.to_qp() gives Problem 1's)")
+    if isinstance(backend, str):
+        b = get_backend(backend, **options)
+    elif isinstance(backend, Backend):
+        b = backend
+    else:
+        raise ParameterError("backend", backend, "must be a backend name or a Backend")
     sol = b.solve(qp)
     if not sol.found or sol.x is None:
         return VariantResult(False, math.nan, math.nan, sol.status, sol.message, sol)

@@ -24,7 +24,7 @@ import importlib
 from collections.abc import Callable
 from typing import Any
 
-from ..errors import UnknownBackendError
+from ..errors import CdqpError, ParameterError, UnknownBackendError
 from .base import TOLERANCE_OPTIONS, Backend, Solution, solver_options
 from .closed_form import ClosedFormBackend
 
@@ -86,8 +86,20 @@ def get_backend(name: str, **options: Any) -> Backend:
         If ``name`` is unknown or its package is not installed; the message lists the
         installed backends and the ``pip install`` that brings a missing one.
     """
+    if not isinstance(name, str):
+        raise UnknownBackendError(
+            f"backend={name!r}: must be a backend name (str); installed: "
+            f"{available_backends()}")
     if name in _FACTORIES:
-        return _FACTORIES[name](**options)
+        try:
+            return _FACTORIES[name](**options)
+        except CdqpError:
+            raise
+        except (TypeError, ValueError, AttributeError, KeyError) as exc:
+            # an option the solver's own settings refuse (unknown name, wrong type)
+            raise ParameterError("backend_options", options,
+                                 f"refused by backend {name!r}: "
+                                 f"{type(exc).__name__}: {exc}") from exc
     prefix = name.split(":", 1)[0]
     hint = ""
     if prefix in _EXTRAS:

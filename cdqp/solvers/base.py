@@ -39,7 +39,7 @@ from numba.extending import register_jitable
 
 from .. import kernel as _kernel
 from .._numba_cache import invalidate_stale_cache
-from ..errors import CdqpError
+from ..errors import CdqpError, ParameterError
 from ..kernel import FEAS_TOL
 from ..problem import QP
 
@@ -453,6 +453,13 @@ class Backend:
 
     def __init__(self, tolerance: float = 1e-8, warm_start: bool = True,
                  **options: Any) -> None:
+        if (isinstance(tolerance, bool) or not isinstance(tolerance, (int, float, np.number))
+                or not (0.0 < float(tolerance) < 1.0)):
+            # (a tolerance of inf or nan would make every answer pass the checks)
+            raise ParameterError("tolerance", tolerance,
+                                 "must be a number in (0, 1) [units of x]")
+        if not isinstance(warm_start, (bool, np.bool_)):
+            raise ParameterError("warm_start", warm_start, "must be a bool")
         self.tolerance = float(tolerance)
         self.warm_start = bool(warm_start)
         self.options = options
