@@ -78,6 +78,8 @@ HARD_MASK = ((1 << ACCEL_MIN) | (1 << SPEED_MIN) | (1 << ACCEL_MAX) | (1 << SPEE
 ALL_MASK = (1 << N_ROWS) - 1
 #: the rows a follower's Problem 1 uses (all but the leader's flow row)
 FOLLOWER_MASK = ALL_MASK & ~(1 << FLOW_LEADER)
+#: the rows of a leader with nobody ahead (no follower flow row, no safety rows)
+LEADER_ALONE_MASK = ALL_MASK & ~((1 << FLOW) | (1 << SAFETY) | (1 << SAFETY_IN_STEP))
 
 # ---- conditions, statuses, roles, option codes --------------------------------------
 INFEASIBLE1, INFEASIBLE2, INFEASIBLE3, INFEASIBLE4, DEADLINE_UNREACHABLE, UNSAFE_STATE, \
@@ -498,7 +500,8 @@ def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_poli
         masks are bit masks over ``ROW_NAMES`` / ``COND_NAMES``.
     """
     if has_ahead and not relaxed and not passed and not g > SAFE_TOL:
-        # the common case, a feasible follower, without the masks: the same comparisons
+        # the common cases, a feasible follower and (below) a leader on time, without the
+        # masks: the same comparisons
         # in the same order as the general path below (a row absent, +-inf, or NaN is
         # never taken by ``b > lo`` / ``b < hi``, as there), so the same answer to the
         # bit; ``tests/test_closed_form.py`` checks the two on random bounds
@@ -523,8 +526,33 @@ def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_poli
                 hi = bounds[FLOW]
             if not lo > hi + FEAS_TOL:
                 a = closest_to_zero(lo, hi)
-                act = active_rows_at(bounds, FOLLOWER_MASK, a, lo, hi)
-                return (a, OPTIMAL, FOLLOWER, act, 0, 0, 0, lo, hi, False)
+                if -INF < a < INF:  # (then an absent row, +-inf, is never "active")
+                    act = active_rows_at(bounds, FOLLOWER_MASK, a, lo, hi)
+                    return (a, OPTIMAL, FOLLOWER, act, 0, 0, 0, lo, hi, False)
+    elif not has_ahead and not relaxed and not passed:
+        # the same for a leader whose rows are consistent (nobody ahead: no safety rows)
+        lo = -INF
+        if bounds[ACCEL_MIN] > lo:
+            lo = bounds[ACCEL_MIN]
+        if bounds[SPEED_MIN] > lo:
+            lo = bounds[SPEED_MIN]
+        hi = INF
+        if bounds[ACCEL_MAX] < hi:
+            hi = bounds[ACCEL_MAX]
+        if bounds[SPEED_MAX] < hi:
+            hi = bounds[SPEED_MAX]
+        if not lo > hi + FEAS_TOL:
+            if bounds[DEADLINE] > lo:
+                lo = bounds[DEADLINE]
+            if bounds[FLOW_LEADER] < hi:
+                hi = bounds[FLOW_LEADER]
+            if not lo > hi + FEAS_TOL:
+                a = lo if leader_policy == LEADER_BRAKE else closest_to_zero(lo, hi)
+                if a > hi:
+                    a = hi
+                if -INF < a < INF:
+                    act = active_rows_at(bounds, LEADER_ALONE_MASK, a, lo, hi)
+                    return (a, OPTIMAL, LEADER, act, 0, 0, 0, lo, hi, False)
     return decide_general(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed,
                           leader_policy)
 

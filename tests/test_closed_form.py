@@ -146,7 +146,8 @@ def test_interval_table_names_conditions():
 
 @pytest.mark.parametrize("leader_policy", [K.LEADER_BRAKE, K.LEADER_CRUISE])
 def test_the_policys_fast_path_equals_its_general_path(leader_policy):
-    """``kernel.decide`` answers a feasible follower without the row masks; on random
+    """``kernel.decide`` answers a feasible follower and a leader on time without the row
+    masks; on random
     bounds with absent (+-inf), NaN, signed-zero and near-tolerance entries and random
     flags it must give exactly what ``decide_general`` gives."""
     import numba
@@ -176,11 +177,11 @@ def test_the_policys_fast_path_equals_its_general_path(leader_policy):
     pick = rng.random((n, 9)) < 0.15
     B[pick] = rng.choice(special, int(pick.sum()))
     B[:, K.DEADLINE] = np.where(rng.random(n) < 0.5, -np.inf, B[:, K.DEADLINE])
-    B[:, K.FLOW_LEADER] = 0.0
+    B[:, K.FLOW_LEADER] = np.where(rng.random(n) < 0.9, 0.0, B[:, K.FLOW_LEADER])
     G = rng.choice(np.array([-1.0, 0.0, 1e-10, 2e-9, 1.0, np.nan]), n)
     HD = rng.choice(np.array([-np.inf, -1.0, 0.0, 1.0]), n)
-    flags = rng.random((n, 4)) < np.array([0.05, 0.8, 0.2, 0.1])
+    flags = rng.random((n, 4)) < np.array([0.05, 0.6, 0.2, 0.1])
     assert mismatches(B, G, HD, flags, leader_policy) == 0
-    # and the fast path is taken for most of these (else the test proves little)
-    taken = (flags[:, 1] & ~flags[:, 3] & ~flags[:, 0]).mean()
-    assert taken > 0.5
+    # and the fast paths' conditions hold for most of these (else the test proves little)
+    taken = (~flags[:, 3] & ~flags[:, 0]).mean()
+    assert taken > 0.8
