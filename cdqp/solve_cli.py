@@ -39,6 +39,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Solve and print; exit status 0, or 3 for an emergency answer."""
+    import math
+    from collections import Counter
+
+    from ._stdio import captured_solver_output
     from .controller import Controller
     from .errors import ConfigError
     from .params import Params
@@ -61,10 +65,16 @@ def run(args: argparse.Namespace) -> int:
     state = {name: getattr(args, name) for name, _ in _FIELDS
              if getattr(args, name) is not None}
     state["deadline_relaxed"] = args.deadline_relaxed
-    r = ctl.solve(state)
+    printed: Counter = Counter()
+    with captured_solver_output(printed):  # OSQP would print into the JSON otherwise
+        r = ctl.solve(state)
     if args.json:
-        print(json.dumps(r._asdict() if hasattr(r, "_asdict") else
-                         {k: getattr(r, k) for k in r.__slots__}, default=list))
+        data = r._asdict() if hasattr(r, "_asdict") else {k: getattr(r, k)
+                                                           for k in r.__slots__}
+        # strict JSON: an absent bound or safety value (+-inf) is null
+        data = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                for k, v in data.items()}
+        print(json.dumps(data, default=list, allow_nan=False))
     else:
         print(f"accel    {r.accel:+.6f} m/s^2\nstatus   {r.status}\nrole     {r.role}\n"
               f"active   {', '.join(r.active) or '-'}\ndropped  {', '.join(r.dropped) or '-'}\n"

@@ -59,7 +59,15 @@ def run_benchmark(name: str, quick: bool, out: Path) -> dict[str, Any]:
     dict
         The benchmark's result (as written to its JSON file).
     """
-    out.mkdir(parents=True, exist_ok=True)
+    from ..errors import ConfigError
+
+    if out.exists() and not out.is_dir():
+        raise ConfigError("--out", str(out), "exists and is not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError("--out", str(out), f"cannot be created: {exc.strerror or exc}") \
+            from None
     json_name, png_name = BENCHMARKS[name]
     if name == "solvers":
         from .report import plot_solvers

@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
     from .config import load_scenario
     from .engine import simulate
     from .metrics import summary_table
-    from .output import write_run
+    from .output import check_out_dir, write_run
 
     overrides = list(args.overrides)
     if args.backend:
@@ -58,6 +58,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--record-every", args.record_every, "must be >= 0")
     scenario = load_scenario(args.scenario, overrides)
     out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-seed{args.seed}"
+    check_out_dir(out)  # before the run, not after it
     long_run = scenario.n_steps * 50 > 200_000 or scenario.backend != "closed_form"
     printed: Counter = Counter()
     with captured_solver_output(printed):  # OSQP prints on solves with no active row

@@ -115,7 +115,12 @@ def load_scenario(source: str | Path | Mapping[str, Any] = "paper",
         if not path.is_file():
             raise ConfigError("scenario", str(source), "is neither a built-in "
                               f"({list(BUILTIN_SCENARIOS)}) nor an existing TOML file")
-        data = _read_toml(path.read_text("utf-8"), str(path))
+        try:
+            text = path.read_text("utf-8")
+        except UnicodeDecodeError as exc:
+            raise ConfigError("scenario", str(source), f"is not UTF-8 text (TOML): byte "
+                              f"{exc.start}") from None
+        data = _read_toml(text, str(path))
     data = apply_overrides(data, overrides)
     return scenario_from_dict(data)
 

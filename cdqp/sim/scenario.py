@@ -43,7 +43,10 @@ def _as_float(key: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float, np.floating,
                                                           np.integer)):
         raise ConfigError(key, value, "must be a number")
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:  # an int beyond the float range
+        raise ConfigError(key, value, "must be finite") from None
     if not math.isfinite(x):
         raise ConfigError(key, value, "must be finite")
     return x
@@ -180,6 +183,10 @@ class Scenario:
         if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
             raise ConfigError("duration", d, f"must be a whole number of control periods "
                               f"params.dt={self.params.dt} s (got {steps:.6g} periods)")
+        if steps > MAX_STEPS:
+            raise ConfigError("duration", d, f"is {steps:.3g} control periods of "
+                              f"params.dt={self.params.dt} s; at most {MAX_STEPS:.0e} are "
+                              "allowed (run time)")
         put("duration", d)
         ia = _as_floats("interarrival", self.interarrival)
         if len(ia) != 2 or not 0.0 < ia[0] <= ia[1]:
@@ -202,6 +209,9 @@ class Scenario:
         n0 = _as_int("initial_vehicles", self.initial_vehicles)
         if n0 < 0:
             raise ConfigError("initial_vehicles", n0, "must be >= 0")
+        if n0 > MAX_CANDIDATES:
+            raise ConfigError("initial_vehicles", n0, f"at most {MAX_CANDIDATES:.0e} are "
+                              "allowed (memory)")
         put("initial_vehicles", n0)
         ge = _as_float("initial_gap_extra", self.initial_gap_extra)
         if ge < 0:
@@ -482,6 +492,8 @@ def entry_feasible(scenario: Scenario | Params, position: float, speed: float,
 
 #: most arrivals a scenario may draw (the candidate table lives in memory)
 MAX_CANDIDATES = 1e7
+#: the most control periods one run may have (run time: the paper's run has 1400)
+MAX_STEPS = 1e7
 
 _FLOAT_KEYS = ("road_length", "duration", "initial_gap_extra", "platoon_gap",
                "platoon_speed_tol")

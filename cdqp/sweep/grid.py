@@ -45,6 +45,8 @@ __all__ = ["Grid", "RunSpec", "load_grid", "resolve_run"]
 
 _SECTIONS = ("sweep", "set", "axes")
 _SWEEP_KEYS = ("name", "base", "seeds")
+#: the most runs one grid may have
+MAX_RUNS = 1e6
 
 
 @dataclass(frozen=True)
@@ -232,6 +234,9 @@ def load_grid(source: str | Path | Mapping[str, Any]) -> Grid:
             data = tomllib.loads(path.read_text("utf-8"))
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError("grid", str(path), f"is not valid TOML: {exc}") from None
+        except UnicodeDecodeError as exc:
+            raise ConfigError("grid", str(path), f"is not UTF-8 text (TOML): byte "
+                              f"{exc.start}") from None
     for key in data:
         if key not in _SECTIONS:
             raise ConfigError(key, data[key], f"unknown grid section; known: {list(_SECTIONS)}")
@@ -273,9 +278,24 @@ def load_grid(source: str | Path | Mapping[str, Any]) -> Grid:
             raise ConfigError(f"axes.{key}", values, "must be a non-empty list of values")
         if key in fixed:
             raise ConfigError(f"axes.{key}", values, "is also set in [set]; keep one")
+        for v in values:
+            if not isinstance(v, int | float | str | bool | list):
+                raise ConfigError(f"axes.{key}", v, "values must be numbers, strings, "
+                                  "booleans or lists (not TOML dates or tables)")
+    n_runs = len(seeds)
+    for values in axes.values():
+        n_runs *= len(values)
+    if n_runs > MAX_RUNS:
+        raise ConfigError("axes", {k: len(v) for k, v in axes.items()},
+                          f"with {len(seeds)} seeds make {n_runs:.3g} runs; at most "
+                          f"{MAX_RUNS:.0e} in one grid")
     try:
         base_sc = load_scenario(base_src)
         base = scenario_to_dict(base_sc)
+        if tuple(base_sc.initial_speed) == (base_sc.params.v_min, base_sc.params.v_max):
+            # the default (the speed bounds): leave it to follow a run's own params.v_min
+            # and v_max, as `cdqp simulate --set params.v_min=...` does
+            base.pop("initial_speed", None)
         base_fixed = apply_run_overrides(base, fixed)
         load_scenario(base_fixed)
     except ConfigError as exc:

@@ -29,6 +29,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
+from ..errors import ConfigError
 from .grid import Grid, RunSpec, apply_run_overrides, load_grid
 
 __all__ = ["SweepResult", "execute_run", "flatten_summary", "run_sweep"]
@@ -122,7 +123,11 @@ def _cluster_client(scheduler: str | None, workers: int | None):
     from distributed import Client, LocalCluster
 
     if scheduler:
-        return Client(scheduler), None
+        try:
+            return Client(scheduler, timeout="10s"), None
+        except (OSError, ValueError, TypeError) as exc:
+            raise ConfigError("--scheduler", scheduler,
+                              f"no Dask scheduler reachable there: {exc}") from None
     n = workers or os.cpu_count() or 1
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                            dashboard_address=":0",
@@ -175,7 +180,13 @@ def run_sweep(grid: Grid | str | Path | Mapping[str, Any], out_dir: str | Path, 
     t_start = time.perf_counter()
     out = Path(out_dir)
     runs_dir = out / "runs"
-    runs_dir.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise ConfigError("--out", str(out), "exists and is not a directory")
+    try:
+        runs_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError("--out", str(out), f"cannot be created: {exc.strerror or exc}") \
+            from None
     specs = grid.runs()
     records: dict[str, dict[str, Any]] = {}
     todo: list[RunSpec] = []

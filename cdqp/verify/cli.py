@@ -59,6 +59,10 @@ def run(args: argparse.Namespace) -> int:
     from .._stdio import captured_report, captured_solver_output
     from .runner import run_verification
 
+    if args.report:
+        from ..sim.output import check_out_dir
+
+        check_out_dir(args.report, "--report")  # before the run, not after it
     printed: Counter = Counter()
     with captured_solver_output(printed):  # OSQP prints on solves with no active row
         report = run_verification(cfg)

@@ -98,8 +98,31 @@ class VerifyConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ParameterError(name, value, "must be finite and > 0")
+        for name in ("horizon", "random_horizon", "theorem2_horizon"):
+            steps = getattr(self, name) / min(self.dts)
+            if steps > MAX_ROLLOUT_STEPS:
+                raise ParameterError(name, getattr(self, name),
+                                     f"is {steps:.3g} control periods of dt={min(self.dts)}"
+                                     f" s per rollout; at most {MAX_ROLLOUT_STEPS:.0e} "
+                                     "(run time)")
         if int(self.workers) < 1:
             raise ParameterError("workers", self.workers, "must be >= 1")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int | np.integer) \
+                or not 0 <= int(self.seed) < 2**63:
+            raise ParameterError("seed", self.seed, "must be an integer in [0, 2**63)")
+        if not math.isfinite(self.safety_offset):
+            raise ParameterError("safety_offset", self.safety_offset, "must be finite")
+        p = self.params
+        if p.v_max - p.v_min < 1.0:
+            # the samplers draw speed differences over [-(v_max - v_min), ...] in 1 m/s
+            # margins from the bounds
+            raise ParameterError("params.v_max", p.v_max,
+                                 f"must exceed v_min={p.v_min} by at least 1 m/s for the "
+                                 "verifier's state samplers")
+        if not 1e-3 <= -p.a_min <= 1e3 or not 1e-3 <= p.a_max <= 1e3:
+            raise ParameterError("params.a_min/a_max", (p.a_min, p.a_max),
+                                 "must be within 1e-3..1e3 m/s^2 in size for the "
+                                 "verifier's integrators")
 
     @classmethod
     def quick(cls, **changes: Any) -> VerifyConfig:
@@ -167,6 +190,12 @@ def load_config(path: str | os.PathLike) -> dict[str, Any]:
     if "dt" in verify:
         dt = verify.pop("dt")
         verify["dts"] = tuple(dt) if isinstance(dt, list | tuple) else (dt,)
+    if "dts" in verify and not isinstance(verify["dts"], list | tuple):
+        verify["dts"] = (verify["dts"],)  # one period given as a number
+    if "dts" in verify:
+        for x in verify["dts"]:
+            if not _is_number(x):
+                raise ConfigError("verify.dts", verify["dts"], "must be numbers [s]")
     allowed = {f.name for f in fields(VerifyConfig)} - {"params"}
     bad = sorted(set(verify) - allowed)
     if bad:
@@ -179,6 +208,9 @@ def load_config(path: str | os.PathLike) -> dict[str, Any]:
     out.update(verify)
     return out
 
+
+#: the most control periods one rollout may have (run time)
+MAX_ROLLOUT_STEPS = 1e6
 
 _INT_KEYS = ("samples", "continuous_samples", "seed", "workers")
 _STR_KEYS = ("drag", "backend")
