@@ -1,0 +1,127 @@
+"""Bad command-line and config input: a clear error, exit 2, nothing left behind
+(cases found by fuzzing the CLI)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from cdqp.cli import main
+from cdqp.sweep.grid import load_grid
+
+SHORT = ["--set", "duration=5", "--no-figures"]
+
+
+def _fails(args, capsys, *needles):
+    code = main(args)
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert "Traceback" not in err
+    for needle in needles:
+        assert needle in err, err
+    return err
+
+
+@pytest.mark.parametrize(("extra", "needle"), [
+    (["--set", "initial_vehicles=1000000000"], "initial_vehicles"),
+    (["--set", "initial_vehicles=99999999999999999999"], "initial_vehicles"),
+    (["--set", "road_length=1" + "0" * 400], "road_length"),
+    (["--set", "params.dt=1e-12"], "control periods"),
+])
+def test_simulate_values(tmp_path, capsys, extra, needle):
+    _fails(["simulate", "paper", *SHORT, *extra, "--out", str(tmp_path / "o")], capsys,
+           needle)
+    assert not (tmp_path / "o").exists()
+
+
+def test_simulate_refuses_a_file_a_symlink_and_the_cwd_as_out(tmp_path, capsys,
+                                                               monkeypatch):
+    f = tmp_path / "important.txt"
+    f.write_text("keep me")
+    _fails(["simulate", "paper", *SHORT, "--out", str(f)], capsys, "not a directory")
+    assert f.read_text() == "keep me"
+    link = tmp_path / "link"
+    link.symlink_to(tmp_path / "elsewhere")
+    _fails(["simulate", "paper", *SHORT, "--out", str(link)], capsys, "not a directory")
+    _fails(["simulate", "paper", *SHORT, "--out", str(f / "sub")], capsys,
+           "cannot be created")
+    monkeypatch.chdir(tmp_path)
+    _fails(["simulate", "paper", *SHORT, "--out", "."], capsys, "current directory")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["important.txt", "link"]
+
+
+def test_non_utf8_config_and_grid(tmp_path, capsys):
+    bad = tmp_path / "b.toml"
+    bad.write_bytes(b'name = "\xff"\n')
+    _fails(["simulate", str(bad), "--out", str(tmp_path / "o")], capsys, "UTF-8")
+    _fails(["sweep", str(bad), "--out", str(tmp_path / "s")], capsys, "UTF-8")
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (["--seed", "-1"], "seed"),
+    (["--seed", "99999999999999999999999"], "seed"),
+    (["--dt", "1e-9"], "control periods"),
+    (["--inject-safety-offset", "nan"], "safety_offset"),
+])
+def test_verify_values(capsys, args, needle):
+    _fails(["verify", "--quick", *args], capsys, needle)
+
+
+@pytest.mark.parametrize(("toml", "needle"), [
+    ("[params]\nv_min = 32.5\n", "params.v_max"),
+    ("[params]\na_min = -1e300\n", "a_min"),
+    ("[verify]\nhorizon = 1e18\n", "horizon"),
+])
+def test_verify_config_values(tmp_path, capsys, toml, needle):
+    cfg = tmp_path / "v.toml"
+    cfg.write_text(toml)
+    _fails(["verify", "--quick", "--config", str(cfg)], capsys, needle)
+
+
+def test_verify_report_path_is_checked_before_the_run(tmp_path, capsys):
+    f = tmp_path / "report"
+    f.write_text("x")
+    _fails(["verify", "--quick", "--report", str(f)], capsys, "--report")
+
+
+def test_verify_dts_may_be_one_number(tmp_path):
+    from cdqp.verify.runner import load_config
+
+    cfg = tmp_path / "v.toml"
+    cfg.write_text("[verify]\ndts = 0.1\n")
+    assert load_config(cfg)["dts"] == (0.1,)
+
+
+def test_sweep_grid_checks(tmp_path):
+    base = {"sweep": {"base": "paper", "seeds": [0]}, "set": {"road_length": 1750.0}}
+    from datetime import date
+
+    from cdqp.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="dates"):
+        load_grid({**base, "axes": {"interarrival": [date(2020, 1, 1)]}})
+    with pytest.raises(ConfigError, match="runs"):
+        load_grid({**base, "axes": {"duration": [5.0] * 1000,
+                                    "params": {"v_min": [20.0] * 1000,
+                                               "delta": [2.5] * 1000}}})
+    # a speed-bound axis: the base does not pin initial_speed to the default bounds
+    grid = load_grid({**base, "axes": {"params.v_min": [22.0]}})
+    from cdqp.sweep.grid import resolve_run
+
+    sc = resolve_run(grid.runs()[0])
+    assert sc.params.v_min == 22.0 and sc.initial_speed[0] == 22.0
+
+
+def test_sweep_out_that_is_a_file(tmp_path, capsys):
+    grid = tmp_path / "g.toml"
+    grid.write_text('[sweep]\nbase = "paper"\nseeds = [0]\n[set]\nduration = 5.0\n')
+    f = tmp_path / "f"
+    f.write_text("x")
+    _fails(["sweep", str(grid), "--out", str(f)], capsys, "not a directory")
+
+
+def test_solve_json_is_strict_json(capsys):
+    assert main(["solve", "--v", "28", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)  # no -Infinity
+    assert data["safety_value"] is None and data["accel"] == -3.0
