@@ -145,6 +145,25 @@ def test_cli_end_to_end(tmp_path, capsys):
         assert (out / name).is_file(), name
 
 
+def test_cli_output_is_atomic(tmp_path, capsys):
+    """A failed SUMO run leaves nothing; a re-run replaces the old directory as a whole
+    (no stale comparison from an earlier run with comparison on)."""
+    from cdqp.cli import main
+
+    out = tmp_path / "run"
+    assert main(["sumo", "paper", "--seed", "1", "--out", str(out), "--set",
+                 "duration=5", "--no-figures"]) == 0
+    assert (out / "comparison.json").is_file()
+    assert main(["sumo", "paper", "--seed", "2", "--out", str(out), "--set",
+                 "duration=5", "--no-figures", "--no-compare"]) == 0
+    assert not (out / "comparison.json").exists() and not (out / "cdqp_sim").exists()
+    bad = tmp_path / "bad"
+    assert main(["sumo", "paper", "--out", str(bad), "--set", "duration=5",
+                 "--set", "params.delta=0.001", "--no-figures"]) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+    capsys.readouterr()
+
+
 def test_trajectory_metrics_on_hand_made_rows():
     sc = load_scenario("paper")
     rows = {"speed": np.array([25.0, 25.0]), "gap": np.array([np.nan, 5.0]),

@@ -33,8 +33,8 @@ from .config import scenario_to_toml
 from .engine import SimResult
 from .metrics import summarize
 
-__all__ = ["check_out_dir", "events_table", "trajectories_table", "vehicles_table",
-           "write_run"]
+__all__ = ["check_out_dir", "events_table", "replace_dir", "staging_dir",
+           "trajectories_table", "vehicles_table", "write_run"]
 
 
 def _names_column(masks: np.ndarray, names: tuple[str, ...]):
@@ -185,8 +185,7 @@ def write_run(result: SimResult, out_dir: str | os.PathLike, *, figures: bool = 
         The summary written.
     """
     out = check_out_dir(out_dir)
-    parent = out.resolve().parent
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=parent))
+    tmp = staging_dir(out)
     try:
         summary = summarize(result)
         if extra_summary:
@@ -210,15 +209,26 @@ def write_run(result: SimResult, out_dir: str | os.PathLike, *, figures: bool = 
                                         for p in (tmp / "figures").glob("*.png"))
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=False)
                                           + "\n", "utf-8")
-        backup = None
-        if out.exists():
-            backup = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=parent))
-            backup.rmdir()
-            out.rename(backup)
-        tmp.rename(out)
-        if backup is not None:
-            shutil.rmtree(backup, ignore_errors=True)
+        replace_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return summary
+
+
+def staging_dir(out: Path) -> Path:
+    """A new hidden directory beside ``out`` to write a run into (see :func:`replace_dir`)."""
+    return Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.resolve().parent))
+
+
+def replace_dir(tmp: Path, out: Path) -> None:
+    """Put the finished directory ``tmp`` at ``out``, replacing an old run there as a
+    whole (renames on one filesystem: a reader sees the old or the new run, never a mix)."""
+    backup = None
+    if out.exists():
+        backup = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.resolve().parent))
+        backup.rmdir()
+        out.rename(backup)
+    tmp.rename(out)
+    if backup is not None:
+        shutil.rmtree(backup, ignore_errors=True)
