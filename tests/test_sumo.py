@@ -158,10 +158,19 @@ def test_cli_output_is_atomic(tmp_path, capsys):
                  "duration=5", "--no-figures", "--no-compare"]) == 0
     assert not (out / "comparison.json").exists() and not (out / "cdqp_sim").exists()
     bad = tmp_path / "bad"
+    # (a configuration SUMO cannot place: see the note on initial_vehicles)
     assert main(["sumo", "paper", "--out", str(bad), "--set", "duration=5",
-                 "--set", "params.delta=0.001", "--no-figures"]) == 2
+                 "--set", "initial_vehicles=1", "--no-figures"]) == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
     capsys.readouterr()
+
+
+def test_a_delta_below_the_point_length_still_runs(tmp_path):
+    """Point vehicles get a SUMO length of at most delta/2, so minGap stays positive."""
+    from cdqp.cli import main
+
+    assert main(["sumo", "paper", "--out", str(tmp_path / "r"), "--set", "duration=5",
+                 "--set", "params.delta=0.001", "--no-figures", "--no-compare"]) == 0
 
 
 def test_trajectory_metrics_on_hand_made_rows():

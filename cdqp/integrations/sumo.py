@@ -56,8 +56,9 @@ below ``delta`` (cdqp's minimum safe distance) as a collision; junctions are che
 too (``--collision.check-junctions``) and the action is ``warn`` (the run goes on).
 Zero collisions reported by SUMO therefore means SUMO never saw a gap below ``delta``.
 SUMO needs a positive vehicle length; with the paper's point vehicles
-(``vehicle_length = 0``) SUMO's cars are :data:`POINT_LENGTH` long and ``minGap`` is
-shortened by as much, which keeps ``cdqp gap = SUMO leader distance + delta`` exact.
+(``vehicle_length = 0``) SUMO's cars are :data:`POINT_LENGTH` long (at most
+``delta/2``) and ``minGap`` is shortened by as much, which keeps
+``cdqp gap = SUMO leader distance + delta`` exact.
 
 Outputs
 -------
@@ -463,7 +464,8 @@ class SumoRun:
 
 def _types_xml(scenario: Any) -> str:
     p = scenario.params
-    length = p.vehicle_length if p.vehicle_length > 0 else POINT_LENGTH
+    # point vehicles: a short car, and never longer than delta/2 so minGap stays > 0
+    length = p.vehicle_length if p.vehicle_length > 0 else min(POINT_LENGTH, 0.5 * p.delta)
     offset = length - p.vehicle_length
     min_gap = p.delta - offset
     decel = abs(p.a_min)
