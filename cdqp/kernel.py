@@ -80,6 +80,8 @@ ALL_MASK = (1 << N_ROWS) - 1
 FOLLOWER_MASK = ALL_MASK & ~(1 << FLOW_LEADER)
 #: the rows of a leader with nobody ahead (no follower flow row, no safety rows)
 LEADER_ALONE_MASK = ALL_MASK & ~((1 << FLOW) | (1 << SAFETY) | (1 << SAFETY_IN_STEP))
+#: its hard rows
+LEADER_HARD_MASK = HARD_MASK & LEADER_ALONE_MASK
 
 # ---- conditions, statuses, roles, option codes --------------------------------------
 INFEASIBLE1, INFEASIBLE2, INFEASIBLE3, INFEASIBLE4, DEADLINE_UNREACHABLE, UNSAFE_STATE, \
@@ -499,58 +501,29 @@ def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_poli
         ``(a, status, role, active, dropped, cond, violated, lo, hi, relaxed_out)``;
         masks are bit masks over ``ROW_NAMES`` / ``COND_NAMES``.
     """
-    if has_ahead and not relaxed and not passed and not g > SAFE_TOL:
-        # the common cases, a feasible follower and (below) a leader on time, without the
-        # masks: the same comparisons
-        # in the same order as the general path below (a row absent, +-inf, or NaN is
-        # never taken by ``b > lo`` / ``b < hi``, as there), so the same answer to the
-        # bit; ``tests/test_closed_form.py`` checks the two on random bounds
-        lo = -INF
-        if bounds[ACCEL_MIN] > lo:
-            lo = bounds[ACCEL_MIN]
-        if bounds[SPEED_MIN] > lo:
-            lo = bounds[SPEED_MIN]
-        hi = INF
-        if bounds[ACCEL_MAX] < hi:
-            hi = bounds[ACCEL_MAX]
-        if bounds[SPEED_MAX] < hi:
-            hi = bounds[SPEED_MAX]
-        if bounds[SAFETY] < hi:
-            hi = bounds[SAFETY]
-        if bounds[SAFETY_IN_STEP] < hi:
-            hi = bounds[SAFETY_IN_STEP]
-        if not lo > hi + FEAS_TOL:  # hard rows consistent: no emergency
-            if bounds[DEADLINE] > lo:
-                lo = bounds[DEADLINE]
-            if bounds[FLOW] < hi:
-                hi = bounds[FLOW]
+    # the common cases, a feasible follower and a leader on time, with constant row masks
+    # (folded at compile time) instead of the general path's run-time ones: the same
+    # comparisons in the same order (a row absent, +-inf, or NaN is never taken by
+    # ``interval``, as there), so the same answer to the bit; an infinite answer
+    # (impossible bounds) goes the general way. ``tests/test_closed_form.py`` checks it.
+    if not relaxed and not passed:
+        if has_ahead:
+            if not g > SAFE_TOL:
+                lo, hi = interval(bounds, HARD_MASK)
+                if not lo > hi + FEAS_TOL:  # hard rows consistent: no emergency
+                    lo, hi = interval(bounds, FOLLOWER_MASK)
+                    a = closest_to_zero(lo, hi)
+                    if not lo > hi + FEAS_TOL and -INF < a < INF:
+                        act = active_rows_at(bounds, FOLLOWER_MASK, a, lo, hi)
+                        return (a, OPTIMAL, FOLLOWER, act, 0, 0, 0, lo, hi, False)
+        else:
+            lo, hi = interval(bounds, LEADER_HARD_MASK)
             if not lo > hi + FEAS_TOL:
-                a = closest_to_zero(lo, hi)
-                if -INF < a < INF:  # (then an absent row, +-inf, is never "active")
-                    act = active_rows_at(bounds, FOLLOWER_MASK, a, lo, hi)
-                    return (a, OPTIMAL, FOLLOWER, act, 0, 0, 0, lo, hi, False)
-    elif not has_ahead and not relaxed and not passed:
-        # the same for a leader whose rows are consistent (nobody ahead: no safety rows)
-        lo = -INF
-        if bounds[ACCEL_MIN] > lo:
-            lo = bounds[ACCEL_MIN]
-        if bounds[SPEED_MIN] > lo:
-            lo = bounds[SPEED_MIN]
-        hi = INF
-        if bounds[ACCEL_MAX] < hi:
-            hi = bounds[ACCEL_MAX]
-        if bounds[SPEED_MAX] < hi:
-            hi = bounds[SPEED_MAX]
-        if not lo > hi + FEAS_TOL:
-            if bounds[DEADLINE] > lo:
-                lo = bounds[DEADLINE]
-            if bounds[FLOW_LEADER] < hi:
-                hi = bounds[FLOW_LEADER]
-            if not lo > hi + FEAS_TOL:
+                lo, hi = interval(bounds, LEADER_ALONE_MASK)
                 a = lo if leader_policy == LEADER_BRAKE else closest_to_zero(lo, hi)
                 if a > hi:
                     a = hi
-                if -INF < a < INF:
+                if not lo > hi + FEAS_TOL and -INF < a < INF:
                     act = active_rows_at(bounds, LEADER_ALONE_MASK, a, lo, hi)
                     return (a, OPTIMAL, LEADER, act, 0, 0, 0, lo, hi, False)
     return decide_general(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed,
@@ -560,8 +533,7 @@ def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_poli
 @register_jitable
 def decide_general(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed,
                    leader_policy):
-    """:func:`decide` without its fast path for a feasible follower (same arguments and
-    results)."""
+    """:func:`decide` without its fast paths (same arguments and results)."""
     cond = 0
     dropped = 0
     if passed:

@@ -155,6 +155,7 @@ def test_the_policys_fast_path_equals_its_general_path(leader_policy):
     @numba.njit
     def mismatches(B, G, HD, flags, pol):
         bad = 0
+        common = 0  # cases the fast paths answer: optimal, nothing dropped, no condition
         for i in range(B.shape[0]):
             b = (B[i, 0], B[i, 1], B[i, 2], B[i, 3], B[i, 4], B[i, 5], B[i, 6], B[i, 7],
                  B[i, 8])
@@ -167,13 +168,22 @@ def test_the_policys_fast_path_equals_its_general_path(leader_policy):
             if (r1[1], r1[2], r1[3], r1[4], r1[5], r1[6], r1[9]) != \
                     (r2[1], r2[2], r2[3], r2[4], r2[5], r2[6], r2[9]):
                 bad += 1
-        return bad
+            if r2[1] == K.OPTIMAL and r2[4] == 0 and r2[5] == 0 and not r2[9]:
+                common += 1
+        return bad, common
 
     rng = np.random.default_rng(11)
     n = 300_000
     special = np.array([-np.inf, np.inf, np.nan, 0.0, -0.0, 1e-9, -1e-9, 2e-9, P.a_min,
                         P.a_max])
     B = rng.uniform(-5.0, 5.0, (n, 9))
+    # half the draws with lower rows mostly below the upper ones (consistent intervals,
+    # the fast paths' domain), half anywhere (conflicts, the general path)
+    sane = rng.random(n) < 0.5
+    lower = [K.ACCEL_MIN, K.SPEED_MIN, K.DEADLINE]
+    B[np.ix_(sane, lower)] = rng.uniform(-5.0, 0.3, (int(sane.sum()), 3))
+    upper = [K.ACCEL_MAX, K.SPEED_MAX, K.SAFETY, K.SAFETY_IN_STEP, K.FLOW]
+    B[np.ix_(sane, upper)] = rng.uniform(-0.3, 5.0, (int(sane.sum()), 5))
     pick = rng.random((n, 9)) < 0.15
     B[pick] = rng.choice(special, int(pick.sum()))
     B[:, K.DEADLINE] = np.where(rng.random(n) < 0.5, -np.inf, B[:, K.DEADLINE])
@@ -181,7 +191,7 @@ def test_the_policys_fast_path_equals_its_general_path(leader_policy):
     G = rng.choice(np.array([-1.0, 0.0, 1e-10, 2e-9, 1.0, np.nan]), n)
     HD = rng.choice(np.array([-np.inf, -1.0, 0.0, 1.0]), n)
     flags = rng.random((n, 4)) < np.array([0.05, 0.6, 0.2, 0.1])
-    assert mismatches(B, G, HD, flags, leader_policy) == 0
-    # and the fast paths' conditions hold for most of these (else the test proves little)
-    taken = (~flags[:, 3] & ~flags[:, 0]).mean()
-    assert taken > 0.8
+    bad, common = mismatches(B, G, HD, flags, leader_policy)
+    assert bad == 0
+    # and a good share of the draws is what the fast paths answer (else this proves little)
+    assert common > 0.1 * n, common
