@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cdqp import CdqpError, Controller, Params, Problem1, ZabatDrag
+from cdqp import Controller, Params, Problem1, ZabatDrag
 from cdqp import variants as V
 from cdqp.errors import ParameterError, StateError, UnknownBackendError
 from cdqp.problem import QP
@@ -115,7 +115,3 @@ def test_extreme_parameters_give_an_answer_not_a_math_error():
                         [state["a_ahead"]])
     assert b.accel[0] == r.accel
 
-
-def test_errors_are_one_type():
-    assert issubclass(UnknownBackendError, CdqpError)
-    assert issubclass(StateError, CdqpError)

@@ -68,17 +68,6 @@ def test_verify_values(capsys, args, needle):
     _fails(["verify", "--quick", *args], capsys, needle)
 
 
-@pytest.mark.parametrize(("toml", "needle"), [
-    ("[params]\nv_min = 32.5\n", "params.v_max"),
-    ("[params]\na_min = -1e300\n", "a_min"),
-    ("[verify]\nhorizon = 1e18\n", "horizon"),
-])
-def test_verify_config_values(tmp_path, capsys, toml, needle):
-    cfg = tmp_path / "v.toml"
-    cfg.write_text(toml)
-    _fails(["verify", "--quick", "--config", str(cfg)], capsys, needle)
-
-
 def test_verify_report_path_is_checked_before_the_run(tmp_path, capsys):
     f = tmp_path / "report"
     f.write_text("x")

@@ -159,6 +159,10 @@ def test_runner_counts_follow_config():
     ('[verify]\ndt = [0.1, "x"]\n', "verify.dt"),
     ("[verify]\nseed = 1.5\n", "verify.seed"),
     ("params = 3\n", "params"),
+    # values the samplers, integrators or run time cannot take (found by fuzzing)
+    ("[params]\nv_min = 32.5\n", "params.v_max"),
+    ("[params]\na_min = -1e300\n", "a_min"),
+    ("[verify]\nhorizon = 1e18\n", "horizon"),
 ])
 def test_bad_config_values_exit_2_naming_the_key(tmp_path, capsys, text, needle):
     cfg = tmp_path / "bad.toml"

@@ -303,26 +303,24 @@ _NO_ROWS = np.zeros(0)
 _OK, _NONFINITE_X, _PRIMAL, _N_MULT, _NONFINITE_Z, _DUAL, _NEG_Z, _COMP, _OUTSIDE = range(9)
 
 
+#: the sentence of each failure code (filled from the residuals by :func:`_check_failure`)
+_FAILURES = {
+    _NONFINITE_X: "non-finite answer x=[{a!r}]",
+    _PRIMAL: "answer violates its constraints by {primal:.3g} (scaled) > {tol:.3g}",
+    _N_MULT: "{n_z} row multipliers for {n_rows} rows",
+    _NONFINITE_Z: "non-finite multipliers",
+    _DUAL: "stationarity residual {dual:.3g} > {tol:.3g}: the answer is not optimal",
+    _NEG_Z: "negative multiplier {neg:.3g}",
+    _COMP: "complementarity residual {comp:.3g} > {tol:.3g}: the answer is not optimal",
+    _OUTSIDE: "a={a!r} outside the feasible interval [{lo:.9g}, {hi:.9g}]",
+}
+
+
 def _check_failure(code: int, a: float, primal: float, dual: float, comp: float,
                    zneg: float, tol: float, lo: float, hi: float, n_z: int, n_rows: int) -> str:
-    """The sentence naming the check that failed with ``code`` (``""`` for none)."""
-    if code == _OK:
-        return ""
-    if code == _NONFINITE_X:
-        return f"non-finite answer x=[{a!r}]"
-    if code == _PRIMAL:
-        return f"answer violates its constraints by {primal:.3g} (scaled) > {tol:.3g}"
-    if code == _N_MULT:
-        return f"{n_z} row multipliers for {n_rows} rows"
-    if code == _NONFINITE_Z:
-        return "non-finite multipliers"
-    if code == _DUAL:
-        return f"stationarity residual {dual:.3g} > {tol:.3g}: the answer is not optimal"
-    if code == _NEG_Z:
-        return f"negative multiplier {-zneg:.3g}"
-    if code == _COMP:
-        return f"complementarity residual {comp:.3g} > {tol:.3g}: the answer is not optimal"
-    return f"a={a!r} outside the feasible interval [{lo:.9g}, {hi:.9g}]"
+    """The sentence naming the check that failed with ``code`` (not ``_OK``)."""
+    return _FAILURES[code].format(a=a, primal=primal, dual=dual, comp=comp, neg=-zneg,
+                                  tol=tol, lo=lo, hi=hi, n_z=n_z, n_rows=n_rows)
 
 
 @register_jitable

@@ -114,8 +114,7 @@ class VerifyConfig:
             raise ParameterError("safety_offset", self.safety_offset, "must be finite")
         p = self.params
         if p.v_max - p.v_min < 1.0:
-            # the samplers draw speed differences over [-(v_max - v_min), ...] in 1 m/s
-            # margins from the bounds
+            # the infeasible2 sampler draws speeds in [v_min + 1, v_max]
             raise ParameterError("params.v_max", p.v_max,
                                  f"must exceed v_min={p.v_min} by at least 1 m/s for the "
                                  "verifier's state samplers")
@@ -188,14 +187,10 @@ def load_config(path: str | os.PathLike) -> dict[str, Any]:
             raise ConfigError(f"params.{exc.field}", exc.value, exc.rule) from None
     verify = dict(data.get("verify", {}))
     if "dt" in verify:
-        dt = verify.pop("dt")
-        verify["dts"] = tuple(dt) if isinstance(dt, list | tuple) else (dt,)
-    if "dts" in verify and not isinstance(verify["dts"], list | tuple):
-        verify["dts"] = (verify["dts"],)  # one period given as a number
-    if "dts" in verify:
-        for x in verify["dts"]:
-            if not _is_number(x):
-                raise ConfigError("verify.dts", verify["dts"], "must be numbers [s]")
+        verify["dts"] = verify.pop("dt")
+    if "dts" in verify:  # one period or a list of them (checked by _check_type below)
+        dts = verify["dts"]
+        verify["dts"] = tuple(dts) if isinstance(dts, list | tuple) else (dts,)
     allowed = {f.name for f in fields(VerifyConfig)} - {"params"}
     bad = sorted(set(verify) - allowed)
     if bad:
