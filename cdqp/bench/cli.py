@@ -59,15 +59,9 @@ def run_benchmark(name: str, quick: bool, out: Path) -> dict[str, Any]:
     dict
         The benchmark's result (as written to its JSON file).
     """
-    from ..errors import ConfigError
+    from .._outdir import make_dir
 
-    if out.exists() and not out.is_dir():
-        raise ConfigError("--out", str(out), "exists and is not a directory")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError("--out", str(out), f"cannot be created: {exc.strerror or exc}") \
-            from None
+    make_dir(out)
     json_name, png_name = BENCHMARKS[name]
     if name == "solvers":
         from .report import plot_solvers

@@ -37,13 +37,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``cdqp sumo``; returns the exit status (0 ok, 1 SUMO reported collisions)."""
-    import shutil
     import sys
     from pathlib import Path
 
+    from .._outdir import staged_output
     from ..errors import ConfigError
     from ..sim import load_scenario, simulate, write_run
-    from ..sim.output import check_out_dir, replace_dir, staging_dir
     from .sumo import compare_runs, cosimulate, write_sumo_run
 
     if args.seed < 0:
@@ -52,11 +51,9 @@ def run(args: argparse.Namespace) -> int:
     out = (Path(args.out) if args.out
            else Path("runs") / f"sumo-{scenario.name}-seed{args.seed}")
     backend = "traci" if (args.traci or args.gui) else "libsumo"
-    check_out_dir(out)
     # everything is written beside --out and put in place at the end: a failed run
     # leaves nothing, and a re-run never mixes with an older one's files
-    tmp = staging_dir(out)
-    try:
+    with staged_output(out) as tmp:
         sumo_run = cosimulate(scenario, args.seed, out_dir=tmp / "sumo", backend=backend,
                               gui=args.gui, progress=sys.stderr.isatty())
         comparison = None
@@ -65,10 +62,6 @@ def run(args: argparse.Namespace) -> int:
             write_run(sim, tmp / "cdqp_sim", figures=not args.no_figures)
             comparison = compare_runs(sumo_run, sim)
         write_sumo_run(sumo_run, tmp, comparison, figures=not args.no_figures)
-        replace_dir(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     c = sumo_run.counters
     print(f"SUMO {sumo_run.sumo_version} ({backend}), scenario {scenario.name}, seed "
           f"{args.seed}, {scenario.duration:g} s, wall {sumo_run.wall_time:.1f} s")

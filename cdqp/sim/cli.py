@@ -42,12 +42,13 @@ def run(args: argparse.Namespace) -> int:
     from collections import Counter
     from pathlib import Path
 
+    from .._outdir import check_out_dir
     from .._stdio import captured_report, captured_solver_output
     from ..errors import ConfigError
     from .config import load_scenario
     from .engine import simulate
     from .metrics import summary_table
-    from .output import check_out_dir, write_run
+    from .output import write_run
 
     overrides = list(args.overrides)
     if args.backend:

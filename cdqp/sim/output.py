@@ -18,23 +18,20 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from .. import kernel as K
-from ..errors import ConfigError
+from .._outdir import staged_output
 from . import _kernel as SK
 from ._decide import ENTRY_REASONS
 from .config import scenario_to_toml
 from .engine import SimResult
 from .metrics import summarize
 
-__all__ = ["check_out_dir", "events_table", "replace_dir", "staging_dir",
-           "trajectories_table", "vehicles_table", "write_run"]
+__all__ = ["events_table", "trajectories_table", "vehicles_table", "write_run"]
 
 
 def _names_column(masks: np.ndarray, names: tuple[str, ...]):
@@ -133,38 +130,6 @@ def _write_parquet(table, path: Path) -> None:
     pq.write_table(table, path, compression="zstd")
 
 
-def check_out_dir(out_dir, field: str = "--out") -> Path:
-    """An output directory cdqp may create or replace as a whole, checked before a run.
-
-    Refused: an existing file or symlink (it would be replaced by a directory), the
-    current directory or one that contains it, and a place where the directory cannot be
-    created (its parent is a file, no permission); the parent is created.
-
-    Raises
-    ------
-    ConfigError
-        Naming ``field``, the path and the rule.
-    """
-    out = Path(out_dir)
-    if out.is_symlink() or (out.exists() and not out.is_dir()):
-        raise ConfigError(field, str(out), "exists and is not a directory: a run directory "
-                          "is replaced as a whole, a file or a symlink is not")
-    resolved = out.resolve()
-    cwd = Path.cwd().resolve()
-    if resolved == cwd or resolved in cwd.parents:
-        raise ConfigError(field, str(out), "must not be the current directory or contain "
-                          "it (the directory is replaced as a whole)")
-    try:
-        resolved.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(field, str(out), f"cannot be created: {exc.strerror or exc}") \
-            from None
-    if not os.access(resolved.parent, os.W_OK):
-        raise ConfigError(field, str(out), f"cannot be created: {resolved.parent} is not "
-                          "writable")
-    return out
-
-
 def write_run(result: SimResult, out_dir: str | os.PathLike, *, figures: bool = True,
               extra_summary: dict[str, Any] | None = None) -> dict[str, Any]:
     """Write every output of ``result`` into ``out_dir`` atomically.
@@ -184,9 +149,7 @@ def write_run(result: SimResult, out_dir: str | os.PathLike, *, figures: bool = 
     dict
         The summary written.
     """
-    out = check_out_dir(out_dir)
-    tmp = staging_dir(out)
-    try:
+    with staged_output(out_dir) as tmp:
         summary = summarize(result)
         if extra_summary:
             for key, value in extra_summary.items():
@@ -209,26 +172,5 @@ def write_run(result: SimResult, out_dir: str | os.PathLike, *, figures: bool = 
                                         for p in (tmp / "figures").glob("*.png"))
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=False)
                                           + "\n", "utf-8")
-        replace_dir(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return summary
 
-
-def staging_dir(out: Path) -> Path:
-    """A new hidden directory beside ``out`` to write a run into (see :func:`replace_dir`)."""
-    return Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.resolve().parent))
-
-
-def replace_dir(tmp: Path, out: Path) -> None:
-    """Put the finished directory ``tmp`` at ``out``, replacing an old run there as a
-    whole (renames on one filesystem: a reader sees the old or the new run, never a mix)."""
-    backup = None
-    if out.exists():
-        backup = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.resolve().parent))
-        backup.rmdir()
-        out.rename(backup)
-    tmp.rename(out)
-    if backup is not None:
-        shutil.rmtree(backup, ignore_errors=True)

@@ -29,6 +29,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
+from .._outdir import make_dir
 from ..errors import ConfigError
 from .grid import Grid, RunSpec, apply_run_overrides, load_grid
 
@@ -180,13 +181,8 @@ def run_sweep(grid: Grid | str | Path | Mapping[str, Any], out_dir: str | Path, 
     t_start = time.perf_counter()
     out = Path(out_dir)
     runs_dir = out / "runs"
-    if out.exists() and not out.is_dir():
-        raise ConfigError("--out", str(out), "exists and is not a directory")
-    try:
-        runs_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError("--out", str(out), f"cannot be created: {exc.strerror or exc}") \
-            from None
+    make_dir(out)
+    make_dir(runs_dir)
     specs = grid.runs()
     records: dict[str, dict[str, Any]] = {}
     todo: list[RunSpec] = []

@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     from .runner import run_verification
 
     if args.report:
-        from ..sim.output import check_out_dir
+        from .._outdir import check_out_dir
 
         check_out_dir(args.report, "--report")  # before the run, not after it
     printed: Counter = Counter()
