@@ -15,7 +15,8 @@ import numpy as np
 
 from .errors import ParameterError
 
-__all__ = ["FORMS", "LEADER_POLICIES", "PREDECESSOR_MODELS", "Params", "check_finite"]
+__all__ = ["FORMS", "LEADER_POLICIES", "PREDECESSOR_MODELS", "Params", "as_real",
+           "check_finite"]
 
 #: Forms of the safe set: the paper's continuous-time form, or the sampled-data form.
 FORMS = ("sampled", "continuous")
@@ -25,20 +26,24 @@ PREDECESSOR_MODELS = ("communicated", "worst_case")
 LEADER_POLICIES = ("brake", "cruise")
 
 
-def check_finite(field: str, value: Any, exc: type[ParameterError] = ParameterError) -> float:
-    """Return ``value`` as a float, or raise ``exc`` naming ``field`` if it is not finite.
-
-    Strings, booleans and complex numbers are refused (no silent ``"25"`` -> 25.0 or
-    ``25+5j`` -> 25.0 coercion).
-    """
+def as_real(field: str, value: Any, exc: type[ParameterError] = ParameterError) -> float:
+    """Return ``value`` as a float (``inf``, ``nan`` allowed), or raise ``exc`` naming
+    ``field``. Strings, booleans and complex numbers are refused (no silent ``"25"`` ->
+    25.0 or ``25+5j`` -> 25.0 coercion); so is a Python int beyond the float range."""
     if isinstance(value, (str, bytes, bool, np.bool_, complex, np.complexfloating)):
         raise exc(field, value, "must be a real number")
     try:
-        x = float(value)
+        return float(value)
     except (TypeError, ValueError):
         raise exc(field, value, "must be a real number") from None
-    except OverflowError:  # a Python int beyond the float range
+    except OverflowError:
         raise exc(field, value, "must be finite") from None
+
+
+def check_finite(field: str, value: Any, exc: type[ParameterError] = ParameterError) -> float:
+    """Return ``value`` as a float, or raise ``exc`` naming ``field`` if it is not finite
+    (or not a real number: :func:`as_real`)."""
+    x = as_real(field, value, exc)
     if not math.isfinite(x):
         raise exc(field, value, "must be finite")
     return x

@@ -37,6 +37,7 @@ from .kernel import (
     closest_to_zero,
     interval,
 )
+from .params import as_real
 
 __all__ = ["QP", "Problem1", "Row"]
 
@@ -79,16 +80,6 @@ class Row:
     def satisfied(self, a: float, tol: float = FEAS_TOL) -> bool:
         """Whether ``a`` satisfies the row to ``tol`` [m/s^2]."""
         return self.coef * a <= self.rhs + tol * (1.0 + abs(self.rhs))
-
-
-def _bound(name: str, value) -> float:
-    """A row bound as a float (``+-inf`` allowed: an absent row; NaN is refused below)."""
-    if isinstance(value, (str, bytes, bool, np.bool_, complex, np.complexfloating)):
-        raise ParameterError(name, value, "row bound must be a real number")
-    try:
-        return float(value)
-    except (TypeError, ValueError, OverflowError):
-        raise ParameterError(name, value, "row bound must be a real number") from None
 
 
 @dataclass(frozen=True)
@@ -224,7 +215,8 @@ class Problem1:
             raise ParameterError("bounds", count, f"must have {N_ROWS} entries")
         if isinstance(mask, bool) or not isinstance(mask, (int, np.integer)):
             raise ParameterError("mask", mask, "must be an int (bit k: row k is used)")
-        self._bounds = tuple(_bound(ROW_NAMES[k], b) for k, b in enumerate(bounds))
+        # +-inf allowed (an absent row); NaN is refused below
+        self._bounds = tuple(as_real(ROW_NAMES[k], b) for k, b in enumerate(bounds))
         present = 0
         for k, b in enumerate(self._bounds):
             if math.isnan(b):
