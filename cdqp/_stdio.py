@@ -1,17 +1,17 @@
 """Capture what compiled solvers print on the process's standard output.
 
-Used by the commands that run many solves in this process (``cdqp bench solvers``,
-``cdqp simulate``/``verify``/``sumo`` with a QP backend), never by the library calls
-(``Controller.solve``): swapping ``sys.stdout`` is process-wide.
+Used by the commands that solve in this process and print their own results
+(``cdqp bench solvers``, ``cdqp simulate``, ``cdqp verify``, ``cdqp solve``), never by
+the library calls (``Controller.solve``): swapping ``sys.stdout`` is process-wide.
 
 OSQP 1.1.3 prints "Polishing not needed - no active set detected at optimal point" on
 every solve whose optimum has no active constraint, whatever ``verbose`` says (upstream
-osqp/osqp#785). A benchmark solving thousands of problems would bury its table under
-those lines, so the timing loops run with both routes a compiled solver prints by
-captured: ``sys.stdout`` (OSQP's Python module prints through ``PySys_WriteStdout``, i.e.
-whatever ``sys.stdout`` is — a pytest capture, a notebook) and file descriptor 1 (C
-``printf``/``std::cout``, e.g. HiGHS's banner). The benchmark then reports how many
-lines the solvers printed instead of printing them.
+osqp/osqp#785); a command solving thousands of problems would bury its output under
+those lines. Both routes a compiled solver prints by are captured: ``sys.stdout``
+(OSQP's Python module prints through ``PySys_WriteStdout``, i.e. into whatever
+``sys.stdout`` is — a pytest capture, a notebook) and file descriptor 1 (C
+``printf``/``std::cout``, e.g. HiGHS's banner). The command then reports how many lines
+the solvers printed instead of printing them.
 """
 
 from __future__ import annotations

@@ -9,7 +9,10 @@ Measured in one run:
   output buffers reused (``out=``) and freshly allocated;
 * beside it, a numpy copy of the same number of bytes the batch path reads and writes
   (inputs ``v, gap, v_ahead, a_ahead``: 32 B; outputs: 43 B per vehicle) — the
-  memory-bandwidth reference.
+  memory-bandwidth reference;
+* where the batch time goes: ns per vehicle on one thread at N = 10^4 (in cache) of
+  the validation pass and of the compiled kernel on the same states, on leaders only
+  and on followers only.
 
 Benchmarks print and write JSON; tests do not time things.
 """
@@ -49,6 +52,43 @@ def _states(p: Params, n: int, rng: np.random.Generator):
     lead = rng.random(n) < 0.1
     gap[lead] = va[lead] = aa[lead] = np.nan
     return v, gap, va, aa
+
+
+def _breakdown(ctl: Controller, rng: np.random.Generator, n: int = 10**4,
+               repeat: int = 9, number: int = 100) -> dict[str, float]:
+    """Single-thread ns per vehicle of the batch path's two compiled passes."""
+    from .. import kernel as K
+    from ..state import SPEED_TOL
+
+    p = ctl.params
+    v, gap, va, aa = _states(p, n, rng)
+    dummy = np.zeros(1)
+    out = ctl.solve_batch(v, gap, va, aa)
+
+    def kernel_args(gap_, va_, aa_):
+        return (ctl._form, ctl._pred, ctl._leader, *ctl._pargs, ctl.drag.kernel_code,
+                *ctl._kparams, v, True, gap_, va_, True, aa_, False, dummy, False, dummy,
+                dummy, dummy, dummy, False, np.zeros(1, np.bool_), *out.arrays())
+
+    lead = ~np.isnan(gap)
+    follow_gap, follow_va = np.where(lead, gap, 40.0), np.where(lead, va, 25.0)
+    follow_aa = np.where(lead, aa, -1.0)
+    nan = np.full(n, np.nan)
+    cases = {
+        "validation": (K.validate_batch, (0, n, p.v_min - SPEED_TOL, p.v_max + SPEED_TOL,
+                                          p.a_min, p.a_max, p.dt, v, True, gap, va, True,
+                                          aa, False, dummy, dummy, dummy, dummy, True)),
+        "kernel, bench states": (K.solve_batch_kernel, (0, n, *kernel_args(gap, va, aa))),
+        "kernel, leaders only": (K.solve_batch_kernel, (0, n, *kernel_args(nan, nan, nan))),
+        "kernel, followers only": (K.solve_batch_kernel,
+                                   (0, n, *kernel_args(follow_gap, follow_va, follow_aa))),
+    }
+    result = {}
+    for name, (fn, args) in cases.items():
+        fn(*args)
+        result[name] = _median_time(lambda fn=fn, args=args: fn(*args), repeat,
+                                    number)[0] / n * 1e9
+    return result
 
 
 def run_controller_benchmark(quick: bool = False, out_dir: str | Path | None = None,
@@ -101,11 +141,13 @@ def run_controller_benchmark(quick: bool = False, out_dir: str | Path | None = N
             "ns_per_vehicle_copy": copy[0] / n * 1e9,
             "copy_GBps": n * BYTES_PER_VEHICLE / copy[0] / 1e9,
         })
+    breakdown = _breakdown(ctl, rng, number=10 if quick else 100)
     result = {
         "solve_state_s": {"median": scalar[0], "min": scalar[1], "max": scalar[2]},
         "solve_mapping_s": {"median": scalar_map[0], "min": scalar_map[1],
                             "max": scalar_map[2]},
         "batch": rows,
+        "breakdown_ns_per_vehicle_one_thread": breakdown,
         "quick": quick,
     }
     print("cdqp controller benchmark (closed form, median of repeats, one run)")
@@ -120,6 +162,9 @@ def run_controller_benchmark(quick: bool = False, out_dir: str | Path | None = N
         print(f"  {r['n']:>9} {r['ns_per_vehicle_reuse']:13.1f} {span:>15} "
               f"{r['ns_per_vehicle_alloc']:13.1f} {r['ns_per_vehicle_copy']:12.2f} "
               f"{r['copy_GBps']:10.1f}")
+    print("  where the batch time goes (one thread, N = 10^4, ns per vehicle):")
+    for name, ns in breakdown.items():
+        print(f"    {name:<24} {ns:6.1f}")
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
