@@ -35,6 +35,10 @@ def test_bench_controller_quick(tmp_path, capsys):
     assert _positive(data["solve_state_s"]["median"])
     assert [r["n"] for r in data["batch"]] == [10**3, 10**4]
     assert all(_positive(r["ns_per_vehicle_reuse"]) for r in data["batch"])
+    parts = data["breakdown_ns_per_vehicle_one_thread"]
+    assert sorted(parts) == ["kernel, bench states", "kernel, followers only",
+                             "kernel, leaders only", "validation"]
+    assert all(_positive(x) for x in parts.values())
     assert "batch ns/veh" in text
 
 
