@@ -68,6 +68,21 @@ def test_verify_values(capsys, args, needle):
     _fails(["verify", "--quick", *args], capsys, needle)
 
 
+def test_verify_report_replaces_its_directory_as_a_whole(tmp_path):
+    from cdqp.verify.report import write_report
+    from cdqp.verify.runner import VerifyConfig, run_verification
+
+    d = tmp_path / "r"
+    d.mkdir()
+    (d / "stale.txt").write_text("from an older run")
+    report = run_verification(VerifyConfig.quick(samples=256, continuous_samples=2,
+                                                 dts=(0.5,), progress=False))
+    write_report(report, d)
+    assert sorted(p.name for p in d.iterdir()) == ["report.json", "report.md",
+                                                   "report.png"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]  # no staging left
+
+
 def test_verify_report_path_is_checked_before_the_run(tmp_path, capsys):
     f = tmp_path / "report"
     f.write_text("x")

@@ -132,16 +132,18 @@ def _plot(report: dict, path: Path) -> None:
 
 
 def write_report(report: dict, directory: str | Path, command: str = "cdqp verify") -> Path:
-    """Write ``report.json``, ``report.md`` and ``report.png`` into ``directory``.
+    """Write ``report.json``, ``report.md`` and ``report.png`` into ``directory``,
+    atomically: the directory is replaced as a whole, and a failure leaves nothing.
 
     Returns
     -------
     Path
         The directory.
     """
-    d = Path(directory)
-    d.mkdir(parents=True, exist_ok=True)
-    (d / "report.json").write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
-    (d / "report.md").write_text(_md(report, command))
-    _plot(report, d / "report.png")
-    return d
+    from .._outdir import staged_output
+
+    with staged_output(directory, "--report") as d:
+        (d / "report.json").write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")
+        (d / "report.md").write_text(_md(report, command))
+        _plot(report, d / "report.png")
+    return Path(directory)
