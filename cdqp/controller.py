@@ -2,9 +2,18 @@ r"""The per-vehicle controller other stacks call: ``Controller(params).solve(sta
 
 One call per vehicle per control period. The controller builds Problem 1's rows for the
 state (:mod:`cdqp.kernel`), applies the paper's policy (split, merge, deadline
-relaxation, late leader; DESIGN.md §3), solves the final problem with the chosen backend
-and explains its answer in a :class:`Result`. :meth:`Controller.solve_batch` does the
-same for N vehicles at once (compiled, fixed array shapes).
+relaxation, late leader; ``docs/derivation.md`` §5), solves the final problem with the
+chosen backend and explains its answer in a :class:`Result`.
+:meth:`Controller.solve_batch` does the same for N vehicles at once (compiled, fixed
+array shapes).
+
+As a **safety filter**, :meth:`Controller.filter` takes the acceleration another stack
+wants (an ACC, IDM, an RL policy) and returns the closest one that keeps the hard rows
+(``docs/filter.md``); :meth:`Controller.filter_batch` and :meth:`Controller.filter_lane`
+are its vectorised forms. A physical state outside the model (a speed outside its
+bounds, a gap below ``delta`` or negative, a vehicle ahead outside its bounds) is
+answered, not refused: ``recovery`` or ``emergency`` with the conditions named; only
+malformed input raises (``strict=True`` refuses more).
 
 Example
 -------
@@ -15,6 +24,9 @@ Example
 ('follower', 'optimal')
 >>> bool(r.accel <= 0.0)  # Lemma 1
 True
+>>> f = ctl.filter({"v": 25.0, "gap": 12.0, "v_ahead": 23.0, "a_ahead": -1.0}, 1.5)
+>>> f.modified, f.active
+(True, ('safety',))
 """
 
 from __future__ import annotations
@@ -48,12 +60,14 @@ class Result:
     ----------
     accel : float
         Commanded acceleration for the coming period [m/s^2]; always finite.
-    status : {"optimal", "relaxed", "emergency", "solver_failed"}
+    status : {"optimal", "relaxed", "emergency", "recovery", "solver_failed"}
         ``relaxed``: the policy dropped a task row (see ``dropped``); ``emergency``: the
         state was outside the safe set (or its hard rows conflicted) and ``accel`` is
         the maximum braking the speed bounds allow, with ``violated`` naming the rows;
-        ``solver_failed``: the backend failed, ``message`` says why and ``accel`` is the
-        same safe braking action.
+        ``recovery``: the own speed is outside ``[v_min, v_max]`` (or must leave it to
+        stay safe behind a vehicle below ``v_min``) and ``accel`` pulls it back while
+        every safety row still holds; ``solver_failed``: the backend failed,
+        ``message`` says why and ``accel`` is the same safe braking action.
     role : {"follower", "leader"}
     active : tuple of str
         Rows whose bound equals ``accel``.
@@ -63,7 +77,10 @@ class Result:
     conditions : tuple of str
         Named conditions found: ``infeasible1`` ... ``infeasible4`` (paper),
         ``deadline_unreachable``, ``unsafe_state``, ``hard_infeasible``,
-        ``deadline_passed``, ``late_leader``.
+        ``deadline_passed``, ``late_leader``; for a state outside the model
+        ``speed_above_max``, ``speed_below_min``, ``ahead_above_max``,
+        ``ahead_below_min``, ``announcement_out_of_model``, ``speed_floor_yields``
+        (docs/filter.md, §3).
     violated : tuple of str
         In an emergency, the rows the state or the action violates.
     lo, hi : float
@@ -76,6 +93,12 @@ class Result:
     message : str
     solve_time : float
         Wall time of the backend call [s] (0 for the closed form's inline path).
+    a_nominal : float or None
+        The nominal acceleration given to :meth:`Controller.filter` [m/s^2] (``None``
+        from :meth:`Controller.solve`).
+    modified : bool
+        Whether the filter changed the nominal (``accel != a_nominal``); ``False`` from
+        :meth:`Controller.solve`.
     """
 
     accel: float
@@ -92,6 +115,8 @@ class Result:
     backend: str
     message: str = ""
     solve_time: float = 0.0
+    a_nominal: float | None = None
+    modified: bool = False
 
 
 @dataclass(frozen=True)
@@ -109,6 +134,8 @@ class BatchResult:
         Bit mask over ``COND_NAMES``.
     lo, hi, safety_value : ndarray of float, shape (N,)
     deadline_relaxed : ndarray of bool, shape (N,)
+    a_nominal : ndarray of float, shape (N,), or None
+        The nominal accelerations filtered (``None`` from the ``solve_*`` entries).
     """
 
     accel: np.ndarray
@@ -124,6 +151,7 @@ class BatchResult:
     safety_value: np.ndarray
     backend: str = "closed_form"
     messages: dict[int, str] = field(default_factory=dict)
+    a_nominal: np.ndarray | None = None
 
     ROW_NAMES = K.ROW_NAMES
     COND_NAMES = K.COND_NAMES
@@ -139,8 +167,17 @@ class BatchResult:
                 self.conditions, self.violated, self.lo, self.hi, self.deadline_relaxed,
                 self.safety_value)
 
+    @property
+    def modified(self) -> np.ndarray:
+        """Boolean array: whether the filter changed vehicle ``i``'s nominal (all
+        ``False`` from the ``solve_*`` entries)."""
+        if self.a_nominal is None:
+            return np.zeros(self.accel.shape, np.bool_)
+        return self.accel != self.a_nominal
+
     def __getitem__(self, i: int) -> Result:
         """Vehicle ``i``'s answer as a :class:`Result`."""
+        nominal = None if self.a_nominal is None else float(self.a_nominal[i])
         return Result(
             accel=float(self.accel[i]), status=K.STATUS_NAMES[self.status[i]],
             role=K.ROLE_NAMES[self.role[i]],
@@ -151,7 +188,8 @@ class BatchResult:
             lo=float(self.lo[i]), hi=float(self.hi[i]),
             deadline_relaxed=bool(self.deadline_relaxed[i]),
             safety_value=float(self.safety_value[i]), backend=self.backend,
-            message=self.messages.get(i, ""))
+            message=self.messages.get(i, ""), a_nominal=nominal,
+            modified=nominal is not None and float(self.accel[i]) != nominal)
 
     def has(self, row: str, which: str = "active") -> np.ndarray:
         """Boolean array: whether row ``row`` is set in ``which`` (active/dropped/violated)."""
@@ -195,6 +233,14 @@ class Controller:
         ``"closed_form"`` is the default and the oracle of the others.
     backend_options : dict, optional
         Options passed to the backend.
+    strict : bool
+        ``False`` (default): a physical state outside the model (own speed outside
+        ``[v_min, v_max]``, a gap below ``delta`` or negative, a vehicle ahead outside its
+        speed bounds, an announced ``a_ahead`` outside the model) gets a finite action
+        and a status (``recovery``, ``emergency``) with the conditions named
+        (docs/filter.md, §3): inside a control loop an exception is a crash. ``True``:
+        such states raise :class:`~cdqp.errors.StateError`, as for analysis. Malformed
+        input (NaN, inf, non-numbers, missing fields) raises either way.
 
     Raises
     ------
@@ -207,7 +253,8 @@ class Controller:
     def __init__(self, params: Params | None = None, drag: DragModel | None = None, *,
                  form: str = "sampled", predecessor: str = "communicated",
                  leader_policy: str = "brake", backend: str = "closed_form",
-                 backend_options: Mapping[str, Any] | None = None) -> None:
+                 backend_options: Mapping[str, Any] | None = None,
+                 strict: bool = False) -> None:
         self.params = params if params is not None else Params()
         if not isinstance(self.params, Params):
             raise ParameterError("params", type(self.params).__name__, "must be a Params")
@@ -218,6 +265,9 @@ class Controller:
         self.form = form
         self.predecessor = predecessor
         self.leader_policy = leader_policy
+        if not isinstance(strict, bool | np.bool_):
+            raise ParameterError("strict", strict, "must be a bool")
+        self.strict = bool(strict)
         self._form = _code(form, FORMS, "form")
         self._pred = _code(predecessor, PREDECESSOR_MODELS, "predecessor")
         self._leader = _code(leader_policy, LEADER_POLICIES, "leader_policy")
@@ -239,10 +289,12 @@ class Controller:
     def __repr__(self) -> str:
         return (f"Controller(params={self.params!r}, drag={type(self.drag).__name__}, "
                 f"form={self.form!r}, predecessor={self.predecessor!r}, "
-                f"leader_policy={self.leader_policy!r}, backend={self.backend_name!r})")
+                f"leader_policy={self.leader_policy!r}, backend={self.backend_name!r}, "
+                f"strict={self.strict!r})")
 
     # ---- scalar path ---------------------------------------------------------------
     def _ratio(self, v: float, gap: float) -> float:
+        gap = max(gap, 0.0)  # the drag of an overlap is that of touching
         code = self.drag.kernel_code
         if code:
             return K.flow_ratio_builtin(code, *self._kparams, v, gap)
@@ -252,10 +304,16 @@ class Controller:
         return r
 
     def _bounds(self, s: VehicleState):
+        """``(bounds, g, h_d, passed)`` of :func:`cdqp.kernel.build_bounds` for ``s``."""
+        return self._bounds_ext(s)[:4]
+
+    def _bounds_ext(self, s: VehicleState):
+        """:func:`cdqp.kernel.build_bounds_ext` for ``s``: the bounds, ``g``, ``h_d``,
+        ``passed`` and the out-of-model conditions."""
         has_ahead = s.gap is not None
         has_dl = s.deadline is not None
         ratio = self._ratio(s.v, s.gap) if has_ahead else 0.0  # type: ignore[arg-type]
-        return K.build_bounds(
+        return K.build_bounds_ext(
             self._form, self._pred, *self._pargs, s.v, has_ahead,
             s.gap if has_ahead else 0.0, s.v_ahead if has_ahead else 0.0,
             s.a_ahead if s.a_ahead is not None else math.nan, ratio, has_dl,
@@ -269,7 +327,8 @@ class Controller:
         ``flow`` and ``deadline``); alone, the leader problem (``flow_leader``).
         """
         s = as_state(state)
-        s.check(self.params, self._form == K.FORM_SAMPLED)
+        if self.strict:
+            s.check(self.params, self._form == K.FORM_SAMPLED)
         bounds, _, _, _ = self._bounds(s)
         excl = K.FLOW_LEADER if s.has_ahead else K.FLOW
         mask = K.ALL_MASK & ~(1 << excl)
@@ -278,7 +337,7 @@ class Controller:
         return Problem1(bounds, mask)
 
     def solve(self, state: VehicleState | Mapping[str, Any]) -> Result:
-        """Decide one vehicle's acceleration for the coming period.
+        """Decide one vehicle's acceleration for the coming period (the paper's controller).
 
         Parameters
         ----------
@@ -292,22 +351,100 @@ class Controller:
         Raises
         ------
         StateError
-            On a malformed state (non-finite value, negative gap, speed outside
-            ``[v_min, v_max]``, ...). A well-formed state outside the safe set is not an
-            error: it gets ``status="emergency"``.
+            On a malformed state (non-finite value, a missing or unknown field, a
+            negative speed). A well-formed state outside the safe set or the model is
+            not an error: it gets ``status="emergency"`` or ``"recovery"`` (with
+            ``strict=True``, a negative gap, a speed outside ``[v_min, v_max]`` or an
+            out-of-model ``a_ahead`` raise).
         """
+        return self._decide_one(state, -1, None)
+
+    def filter(self, state: VehicleState | Mapping[str, Any], a_nominal: float, *,
+               tasks: str | tuple[str, ...] | list[str] = ()) -> Result:
+        r"""The safety filter: the safe acceleration closest to ``a_nominal``.
+
+        Solves
+
+        .. math::
+
+            \min_a \tfrac12 (a - a_{\mathrm{nom}})^2 \quad\text{s.t.}\quad
+            a \in [lo, hi]
+
+        where ``[lo, hi]`` is the interval of the hard rows (acceleration and speed
+        bounds, rear-end safety in the configured form, ``safety_in_step``) and of the
+        task rows named in ``tasks``. Its answer is the projection
+        ``min(max(a_nominal, lo), hi)``: the nominal itself whenever it is safe. Because
+        the hard rows are exactly those of Theorem S, the filter keeps ``gap >= delta``
+        at every instant and the sampled safe set invariant for *any* nominal policy
+        (``docs/filter.md``).
+
+        Parameters
+        ----------
+        state : VehicleState or mapping
+            See :class:`~cdqp.state.VehicleState` (fields and units).
+        a_nominal : float
+            The acceleration the caller's planner wants for the coming period [m/s^2];
+            any finite number (it is projected).
+        tasks : {(), "paper"} or tuple of {"flow", "deadline"}
+            Task rows to keep besides the hard rows: ``()`` (default) none; ``"flow"``
+            the gradient-flow row (``a <= 0`` for a vehicle with nobody ahead);
+            ``"deadline"`` the arrival deadline (needs the deadline fields);
+            ``"paper"`` both, with the paper's policy when they conflict (split,
+            deadline relaxation, late leader; ``deadline_relaxed`` is carried). Without
+            ``"paper"`` a task row that conflicts gives way for that period (named in
+            ``dropped``, status ``relaxed``) — the deadline first, as the paper does.
+
+        Returns
+        -------
+        Result
+            ``accel`` (finite, in ``[a_min, a_max]``), ``a_nominal``, ``modified``
+            (whether the nominal was changed), ``active`` (the rows that bound it),
+            ``lo``, ``hi``, ``status``, ``conditions`` as for :meth:`solve`.
+
+        Raises
+        ------
+        StateError
+            On a malformed state or a non-finite ``a_nominal``.
+        ParameterError
+            On an unknown task name.
+
+        Examples
+        --------
+        >>> from cdqp import Controller
+        >>> ctl = Controller()
+        >>> r = ctl.filter({"v": 25.0, "gap": 40.0, "v_ahead": 25.0}, 0.5)
+        >>> r.accel, r.modified
+        (0.5, False)
+        >>> r = ctl.filter({"v": 25.0, "gap": 3.0, "v_ahead": 25.0}, 0.5)
+        >>> r.modified, r.active
+        (True, ('safety',))
+        """
+        nominal = check_finite("a_nominal", a_nominal, StateError)
+        return self._decide_one(state, task_code(tasks), nominal)
+
+    def _decide_one(self, state, tasks: int, nominal: float | None) -> Result:
+        """:meth:`solve` (``tasks < 0``) or :meth:`filter` of ``nominal``."""
         s = as_state(state)
-        s.check(self.params, self._form == K.FORM_SAMPLED)
-        bounds, g, h_d, passed = self._bounds(s)
+        if self.strict:
+            s.check(self.params, self._form == K.FORM_SAMPLED)
+        bounds, g, h_d, passed, oom = self._bounds_ext(s)
         has_ahead = s.gap is not None
-        a, status, role, act, dropped, cond, violated, lo, hi, relaxed = K.decide(
-            bounds, g, h_d, passed, has_ahead, s.deadline is not None,
-            s.deadline_relaxed, self._leader)
+        if tasks < 0:
+            res = K.decide(bounds, g, h_d, passed, has_ahead, s.deadline is not None,
+                           s.deadline_relaxed, self._leader)
+        else:
+            res = K.decide_filter(bounds, g, h_d, passed, has_ahead,
+                                  s.deadline is not None, s.deadline_relaxed, tasks,
+                                  nominal)
+        a, status, role, act, dropped, cond, violated, lo, hi, relaxed = \
+            K.with_out_of_model(res, oom)
         message = ""
         solve_time = 0.0
         if not self.backend.is_closed_form and status != K.EMERGENCY:
+            problem, target = self.final_problem_of(bounds, role, dropped, has_ahead, cond,
+                                                    lo, hi, tasks, nominal)
             a, act, status, message, solve_time = self._solve_with_backend(
-                bounds, role, dropped, has_ahead, cond, lo, hi, status)
+                bounds, problem, target, lo, hi, status)
         return Result(
             accel=a, status=K.STATUS_NAMES[status], role=K.ROLE_NAMES[role],
             active=K.bits_to_names(act, K.ROW_NAMES),
@@ -315,14 +452,17 @@ class Controller:
             conditions=K.bits_to_names(cond, K.COND_NAMES),
             violated=K.bits_to_names(violated, K.ROW_NAMES), lo=lo, hi=hi,
             deadline_relaxed=relaxed, safety_value=g, backend=self.backend_name,
-            message=message, solve_time=solve_time)
+            message=message, solve_time=solve_time, a_nominal=nominal,
+            modified=nominal is not None and a != nominal)
 
-    def _final_problem(self, bounds, role: int, dropped: int, has_ahead: bool,
-                       cond: int, lo: float, hi: float) -> tuple[Problem1, float]:
+    def final_problem_of(self, bounds, role: int, dropped: int, has_ahead: bool,
+                         cond: int, lo: float, hi: float, tasks: int = -1,
+                         nominal: float | None = None) -> tuple[Problem1, float]:
         """The policy's final problem and the target ``t`` of its objective
-        ``1/2 (a - t)^2`` [m/s^2] (0 for followers; the leader policy's choice otherwise).
+        ``1/2 (a - t)^2`` [m/s^2]: 0 for followers and the leader policy's choice
+        otherwise (:meth:`solve`, ``tasks < 0``), ``nominal`` for the filter.
         The batch path's :func:`cdqp.solvers.batch.final_masks` follows the same rule."""
-        mask = K.ALL_MASK & ~dropped
+        mask = task_rows(tasks, role) & ~dropped
         mask &= ~(1 << (K.FLOW_LEADER if role == K.FOLLOWER else K.FLOW))
         if not has_ahead:
             mask &= ~((1 << K.SAFETY) | (1 << K.SAFETY_IN_STEP))
@@ -331,7 +471,9 @@ class Controller:
             bounds = tuple(min(b, hi) if k in (K.ACCEL_MIN, K.SPEED_MIN, K.DEADLINE)
                            else b for k, b in enumerate(bounds))
         problem = Problem1(bounds, mask)
-        if role == K.LEADER:
+        if nominal is not None:
+            target = nominal
+        elif role == K.LEADER:
             # the leader's choice as a QP objective 1/2 (a - target)^2
             if (cond >> K.LATE_LEADER) & 1:
                 target = bounds[K.ACCEL_MAX]
@@ -343,8 +485,9 @@ class Controller:
             target = 0.0
         return problem, target
 
-    def _solve_with_backend(self, bounds, role, dropped, has_ahead, cond, lo, hi, status):
-        problem, target = self._final_problem(bounds, role, dropped, has_ahead, cond, lo, hi)
+    _final_problem = final_problem_of  # (the name tests and benches used before)
+
+    def _solve_with_backend(self, bounds, problem, target, lo, hi, status):
         qp = problem.to_qp(target)
         t0 = time.perf_counter()
         sol = self.backend.solve(qp)
@@ -363,14 +506,15 @@ class Controller:
         else:
             msg = f"{self.backend_name} failed: {sol.status} {sol.message}".strip()
         backup = max(bounds[K.ACCEL_MIN], bounds[K.SPEED_MIN])
-        return backup, K.active_rows(bounds, problem.mask, backup), 3, msg, elapsed
+        return (backup, K.active_rows(bounds, problem.mask, backup), K.SOLVER_FAILED, msg,
+                elapsed)
 
     # ---- vectorised path -----------------------------------------------------------
     def solve_batch(self, v, gap=None, v_ahead=None, a_ahead=None, *, position=None,
                     exit_position=None, deadline=None, t=None,
                     deadline_relaxed=None, out: BatchResult | None = None,
                     _chain: bool = False, _closed: bool = False) -> BatchResult:
-        """Decide N vehicles' accelerations at once (compiled; both cores).
+        """Decide N vehicles' accelerations at once (compiled; on every core).
 
         The rows are built from the raw states inside the compiled kernel; nothing is
         done per vehicle in Python.
@@ -398,8 +542,48 @@ class Controller:
         Raises
         ------
         StateError
+            Naming the field, the first offending index and value, and the rule
+            (malformed numbers; with ``strict=True`` also states outside the model).
+        """
+        return self._batch(v, gap, v_ahead, a_ahead, position, exit_position, deadline, t,
+                           deadline_relaxed, out, _chain, _closed, -1, None)
+
+    def filter_batch(self, a_nominal, v, gap=None, v_ahead=None, a_ahead=None, *,
+                     tasks: str | tuple[str, ...] | list[str] = (), position=None,
+                     exit_position=None, deadline=None, t=None, deadline_relaxed=None,
+                     out: BatchResult | None = None) -> BatchResult:
+        """:meth:`filter` for N vehicles at once (compiled; on every core).
+
+        Parameters
+        ----------
+        a_nominal : array_like, shape (N,)
+            The accelerations the callers' planners want [m/s^2] (finite).
+        v, gap, v_ahead, a_ahead, position, exit_position, deadline, t, deadline_relaxed, out
+            As in :meth:`solve_batch` (``NaN`` gap/``v_ahead`` = nobody ahead, ``NaN``
+            ``a_ahead`` = not communicated, ``NaN`` deadline = none).
+        tasks : {(), "paper"} or tuple of {"flow", "deadline"}
+            As in :meth:`filter`.
+
+        Returns
+        -------
+        BatchResult
+            With ``a_nominal`` set; ``modified`` tells which nominals were changed.
+
+        Raises
+        ------
+        StateError
             Naming the field, the first offending index and value, and the rule.
         """
+        code = task_code(tasks)
+        nominal = _as_1d("a_nominal", a_nominal)
+        v = _as_1d("v", v, nominal.shape[0])
+        return self._batch(v, gap, v_ahead, a_ahead, position, exit_position, deadline, t,
+                           deadline_relaxed, out, False, False, code, nominal)
+
+    def _batch(self, v, gap, v_ahead, a_ahead, position, exit_position, deadline, t,
+               deadline_relaxed, out, _chain, _closed, tasks, nominal) -> BatchResult:
+        """The batch entries' one body: the paper's controller (``tasks < 0``) or the
+        filter of ``nominal`` (shape (N,))."""
         if out is not None and not isinstance(out, BatchResult):
             raise StateError("out", type(out).__name__,
                              "must be a BatchResult from an earlier solve_batch call")
@@ -440,6 +624,9 @@ class Controller:
                 raise StateError("deadline_relaxed", raw.dtype.name,
                                  "must be an array of bool (no coercion of numbers)")
             relaxed = np.ascontiguousarray(raw)
+        use_nom = nominal is not None
+        if not use_nom:
+            nominal = dummy
         p = self.params
         # every entry is checked before anything is written (a reused ``out`` keeps its
         # previous result on error); chunks in index order, so the first error found in
@@ -447,13 +634,13 @@ class Controller:
         found = _run_chunked(K.validate_batch, n, (
             p.v_min - SPEED_TOL, p.v_max + SPEED_TOL, p.a_min, p.a_max, p.dt, v, use_gap,
             gap, v_ahead, use_a, a_ahead, use_dl, position, exit_position, deadline, t,
-            self._form == K.FORM_SAMPLED))
+            self._form == K.FORM_SAMPLED, self.strict, use_nom, nominal))
         code, i = next((r for r in found if r[0]), (0, -1))
         if code:
             field_name, rule = K.BATCH_ERRORS[code]
             value = {"v": v, "gap": gap, "v_ahead": v_ahead, "a_ahead": a_ahead,
                      "position": position, "exit_position": exit_position,
-                     "t": t, "deadline": deadline}[field_name][i]
+                     "t": t, "deadline": deadline, "a_nominal": nominal}[field_name][i]
             raise StateError(f"{field_name}[{i}]", float(value),
                              f"{rule}; v in [{p.v_min}, {p.v_max}] m/s, a in "
                              f"[{p.a_min}, {p.a_max}] m/s^2")
@@ -461,8 +648,9 @@ class Controller:
         kcode = self.drag.kernel_code
         if kcode == 0 and use_gap:
             ahead = ~np.isnan(gap)
-            with np.errstate(invalid="ignore"):
-                ratio = np.where(ahead, self.drag.flow_ratio(v, np.where(ahead, gap, 1.0)), 0.0)
+            with np.errstate(invalid="ignore"):  # (an overlap's drag is that of touching)
+                ratio = np.where(ahead, self.drag.flow_ratio(
+                    v, np.where(ahead, np.maximum(gap, 0.0), 1.0)), 0.0)
             bad = ~np.isfinite(ratio) | (ratio < 0)
             if bad.any():
                 j = int(np.argmax(bad))
@@ -475,12 +663,13 @@ class Controller:
             arrays = _alloc(n)
         args = (self._form, self._pred, self._leader, *self._pargs, kcode, *self._kparams,
                 v, use_gap, gap, v_ahead, use_a, a_ahead, chain, ratio, use_dl, position,
-                exit_position, deadline, t, use_rel, relaxed, *arrays)
+                exit_position, deadline, t, use_rel, relaxed, tasks, nominal, *arrays)
         if chain:
             K.solve_batch_kernel(0, n, *args)  # sequential: each decides after the one ahead
         else:
             _run_chunked(K.solve_batch_kernel, n, args)
-        res = BatchResult(*arrays, backend=self.backend_name)  # type: ignore[misc, arg-type]
+        res = BatchResult(*arrays, backend=self.backend_name,  # type: ignore[misc, arg-type]
+                          a_nominal=nominal if use_nom else None)
         if not self.backend.is_closed_form and not _closed:
             nan = np.full(n, np.nan)
             has_ahead = ~np.isnan(gap) if use_gap else np.zeros(n, np.bool_)
@@ -491,8 +680,38 @@ class Controller:
                 np.where(has_ahead, full(v_ahead, use_gap), 0.0), full(a_ahead, use_a),
                 has_dl, full(position, use_dl), full(exit_position, use_dl),
                 np.where(has_dl, full(deadline, use_dl), 0.0), full(t, use_dl),
-                relaxed if use_rel else np.zeros(n, np.bool_))
+                relaxed if use_rel else np.zeros(n, np.bool_), tasks=tasks,
+                nominal=nominal if use_nom else None)
         return res
+
+    def filter_lane(self, a_nominal, position, v, *,
+                    tasks: str | tuple[str, ...] | list[str] = (), exit_position=None,
+                    deadline=None, t=None, deadline_relaxed=None) -> BatchResult:
+        """:meth:`filter` for every vehicle of one lane, front to back (Assumption 3).
+
+        As :meth:`solve_lane`, but each vehicle's ``a_nominal[i]`` is filtered; with the
+        communicated predecessor model vehicle ``i`` receives the *filtered* action just
+        decided for vehicle ``i - 1`` as its ``a_ahead``.
+
+        Parameters
+        ----------
+        a_nominal : array_like, shape (N,)
+            The accelerations the vehicles' planners want [m/s^2], front to back.
+        position, v, exit_position, deadline, t, deadline_relaxed
+            As in :meth:`solve_lane`.
+        tasks : {(), "paper"} or tuple of {"flow", "deadline"}
+            As in :meth:`filter`.
+
+        Returns
+        -------
+        BatchResult
+            In the order given (front to back), with ``a_nominal`` set.
+        """
+        code = task_code(tasks)
+        position = _as_1d("position", position)
+        nominal = _as_1d("a_nominal", a_nominal, position.shape[0])
+        return self._lane(position, v, exit_position, deadline, t, deadline_relaxed, code,
+                          nominal)
 
     def solve_lane(self, position, v, *, exit_position=None, deadline=None, t=None,
                    deadline_relaxed=None) -> BatchResult:
@@ -524,6 +743,12 @@ class Controller:
             If the positions are not strictly decreasing (naming the first offending
             index), a gap is negative, or any value is malformed.
         """
+        return self._lane(position, v, exit_position, deadline, t, deadline_relaxed, -1,
+                          None)
+
+    def _lane(self, position, v, exit_position, deadline, t, deadline_relaxed, tasks,
+              nominal) -> BatchResult:
+        """:meth:`solve_lane` (``tasks < 0``) or :meth:`filter_lane` of ``nominal``."""
         position = _as_1d("position", position)
         v = _as_1d("v", v, position.shape[0])
         n = position.shape[0]
@@ -546,15 +771,13 @@ class Controller:
         gap[1:] = position[:-1] - self.params.vehicle_length - position[1:]
         v_ahead[1:] = v[:-1]
         if self.backend.is_closed_form or n == 0:
-            return self.solve_batch(v, gap, v_ahead, position=position,
-                                    exit_position=exit_position, deadline=deadline, t=t,
-                                    deadline_relaxed=deadline_relaxed, _chain=True)
+            return self._batch(v, gap, v_ahead, None, position, exit_position, deadline, t,
+                               deadline_relaxed, None, True, False, tasks, nominal)
         # a QP backend: one solve per vehicle, front to back, each given the backend's
         # own answer for the vehicle ahead
-        first = self.solve_batch(v, gap, v_ahead, position=position,
-                                 exit_position=exit_position, deadline=deadline, t=t,
-                                 deadline_relaxed=deadline_relaxed,
-                                 _closed=True)  # validates all, no backend solve
+        first = self._batch(v, gap, v_ahead, None, position, exit_position, deadline, t,
+                            deadline_relaxed, None, False, True, tasks,
+                            nominal)  # validates all, no backend solve
         results = []
         for i in range(n):
             state: dict[str, Any] = {"v": float(v[i])}
@@ -568,8 +791,54 @@ class Controller:
                              deadline=float(np.asarray(deadline)[i]), t=float(np.asarray(t)[i]))
             if deadline_relaxed is not None:
                 state["deadline_relaxed"] = bool(np.asarray(deadline_relaxed)[i])
-            results.append(self.solve(state))
+            results.append(self._decide_one(state, tasks,
+                                            None if nominal is None else float(nominal[i])))
         return _pack(results, first)
+
+
+TASK_NAMES = ("flow", "deadline")
+
+
+def task_code(tasks: Any) -> int:
+    """The task bits of :func:`cdqp.kernel.decide_filter` for a ``tasks`` argument
+    (``()``, ``"paper"`` or a tuple/list of ``"flow"``/``"deadline"``)."""
+    if isinstance(tasks, str):
+        if tasks == "paper":
+            return K.TASK_PAPER | K.TASK_FLOW | K.TASK_DEADLINE
+        if tasks in TASK_NAMES:
+            tasks = (tasks,)
+        else:
+            raise ParameterError("tasks", tasks, "must be (), 'paper' or a tuple of "
+                                 f"{list(TASK_NAMES)}")
+    if not isinstance(tasks, tuple | list | frozenset | set):
+        raise ParameterError("tasks", tasks, "must be (), 'paper' or a tuple of "
+                             f"{list(TASK_NAMES)}")
+    code = 0
+    for name in tasks:
+        if name == "paper":
+            code |= K.TASK_PAPER | K.TASK_FLOW | K.TASK_DEADLINE
+        elif name == "flow":
+            code |= K.TASK_FLOW
+        elif name == "deadline":
+            code |= K.TASK_DEADLINE
+        else:
+            raise ParameterError("tasks", name, "unknown task row; known: "
+                                 f"{list(TASK_NAMES)} or 'paper'")
+    return code
+
+
+def task_rows(tasks: int, role: int) -> int:
+    """Bit mask over ``ROW_NAMES`` of the rows a final problem may keep: all for the
+    paper's controller (``tasks < 0``) and ``"paper"``, else the hard rows plus the task
+    rows selected (``flow`` or ``flow_leader`` by ``role``)."""
+    if tasks < 0 or tasks & K.TASK_PAPER:
+        return K.ALL_MASK
+    mask = K.HARD_MASK
+    if tasks & K.TASK_FLOW:
+        mask |= (1 << K.FLOW) if role == K.FOLLOWER else (1 << K.FLOW_LEADER)
+    if tasks & K.TASK_DEADLINE:
+        mask |= 1 << K.DEADLINE
+    return mask
 
 
 #: below this many vehicles one thread is faster than two
@@ -610,7 +879,8 @@ def _pack(results: list[Result], like: BatchResult) -> BatchResult:
             arr[i] = value
         if r.message:
             messages[i] = r.message
-    return BatchResult(*arrays, backend=like.backend, messages=messages)  # type: ignore[misc, arg-type]
+    return BatchResult(*arrays, backend=like.backend, messages=messages,  # type: ignore[misc, arg-type]
+                       a_nominal=like.a_nominal)
 
 
 def _as_1d(name: str, value: Any, n: int | None = None) -> np.ndarray:

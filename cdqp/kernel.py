@@ -85,12 +85,22 @@ LEADER_HARD_MASK = HARD_MASK & LEADER_ALONE_MASK
 
 # ---- conditions, statuses, roles, option codes --------------------------------------
 INFEASIBLE1, INFEASIBLE2, INFEASIBLE3, INFEASIBLE4, DEADLINE_UNREACHABLE, UNSAFE_STATE, \
-    HARD_INFEASIBLE, DEADLINE_PASSED, LATE_LEADER = range(9)
+    HARD_INFEASIBLE, DEADLINE_PASSED, LATE_LEADER, SPEED_ABOVE_MAX, SPEED_BELOW_MIN, \
+    AHEAD_ABOVE_MAX, AHEAD_BELOW_MIN, ANNOUNCEMENT_OUT_OF_MODEL, SPEED_FLOOR_YIELDS = range(15)
 COND_NAMES = ("infeasible1", "infeasible2", "infeasible3", "infeasible4",
               "deadline_unreachable", "unsafe_state", "hard_infeasible", "deadline_passed",
-              "late_leader")
-OPTIMAL, RELAXED, EMERGENCY = 0, 1, 2
-STATUS_NAMES = ("optimal", "relaxed", "emergency", "solver_failed")
+              "late_leader", "speed_above_max", "speed_below_min", "ahead_above_max",
+              "ahead_below_min", "announcement_out_of_model", "speed_floor_yields")
+#: the conditions of a physical state outside the model (docs/filter.md, §3)
+OUT_OF_MODEL_MASK = ((1 << SPEED_ABOVE_MAX) | (1 << SPEED_BELOW_MIN) | (1 << AHEAD_ABOVE_MAX)
+                     | (1 << AHEAD_BELOW_MIN) | (1 << ANNOUNCEMENT_OUT_OF_MODEL)
+                     | (1 << SPEED_FLOOR_YIELDS))
+#: those that make a decided action a ``recovery``
+RECOVERY_MASK = (1 << SPEED_ABOVE_MAX) | (1 << SPEED_BELOW_MIN) | (1 << SPEED_FLOOR_YIELDS)
+OPTIMAL, RELAXED, EMERGENCY, SOLVER_FAILED, RECOVERY = 0, 1, 2, 3, 4
+STATUS_NAMES = ("optimal", "relaxed", "emergency", "solver_failed", "recovery")
+#: task selections of :func:`decide_filter` (bits)
+TASK_FLOW, TASK_DEADLINE, TASK_PAPER = 1, 2, 4
 FOLLOWER, LEADER = 0, 1
 ROLE_NAMES = ("follower", "leader")
 FORM_SAMPLED, FORM_CONTINUOUS = 0, 1
@@ -103,6 +113,10 @@ FEAS_TOL = 1e-9
 SAFE_TOL = 1e-9
 #: "on the boundary" tolerance of the paper's continuous-time implications [m] or [m/s]
 BOUNDARY_TOL = 1e-9
+#: a speed within this of a bound [m/s] is on the bound (``cdqp.state.SPEED_TOL``)
+SPEED_TOL_K = 1e-9
+#: tolerance on a communicated acceleration [m/s^2] and the speed it leads to [m/s]
+ANNOUNCE_TOL = 1e-9
 
 
 # ---- the safety functions ------------------------------------------------------------
@@ -161,7 +175,10 @@ def predecessor_step(v_p, a_p, dt, v_min, brake, worst):
         if tau < 0.0:
             tau = 0.0
         return v_p * tau - 0.5 * brake * tau * tau + v_min * (dt - tau), v_min
-    return v_p * dt + 0.5 * a_p * dt * dt, v_p + a_p * dt
+    v_end = v_p + a_p * dt
+    if v_end < 0.0:  # an announced braking that stops it inside the period: no reversing
+        return 0.5 * v_p * v_p / -a_p, 0.0
+    return v_p * dt + 0.5 * a_p * dt * dt, v_end
 
 
 @register_jitable  # (IR inlining of its conditional trips numba's inliner)
@@ -179,8 +196,10 @@ def sampled_safety_bound(v, gap, disp_p, v_p_end, v_min, brake, dt, delta):
     with ``K = gap + disp_p - dt v_min - dt (v - v_min)/2 - delta`` and
     ``psi(w) = dt w / 2 + max(0, w^2 - y^2)/(2|a_min|) + m(w)``, ``y = v_p_end - v_min``
     (docs/derivation.md, eq. S4). ``psi`` is increasing, piecewise quadratic; the root
-    is found piece by piece in closed form. For ``K < 0`` no ``w >= 0`` works and the
-    bound returned lies below the speed row's bound (the slope of ``psi`` at 0 is ``dt``).
+    is found piece by piece in closed form. For ``K < 0`` no ``w >= 0`` works; below
+    ``v_min`` the follower can never close in on an admissible predecessor, so
+    ``psi(w) = dt w / 2`` there and the bound is ``w = 2K/dt`` (the end gap is ``delta``
+    exactly), which lies below the speed row's bound for an in-model ``v >= v_min``.
     """
     x = v - v_min
     y = v_p_end - v_min
@@ -188,7 +207,7 @@ def sampled_safety_bound(v, gap, disp_p, v_p_end, v_min, brake, dt, delta):
         y = 0.0
     K = gap + disp_p - dt * v_min - 0.5 * dt * x - delta
     if K <= 0.0:
-        w = K / dt
+        w = 2.0 * K / dt
     else:
         c = 0.5 * brake * dt
         top = brake * dt * dt * 0.125  # m(w) for w >= c
@@ -256,14 +275,25 @@ def continuous_safety_bound(v, gap, v_p, a_p, v_min, a_min, delta, tol):
 
 
 @register_jitable
-def build_bounds(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps,
-                 v, has_ahead, gap, v_ahead, a_ahead, ratio,
-                 has_deadline, position, exit_position, deadline, t):
+def build_bounds_ext(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps,
+                     v, has_ahead, gap, v_ahead, a_ahead, ratio,
+                     has_deadline, position, exit_position, deadline, t):
     """All nine row bounds of Problem 1 for one vehicle, plus diagnostics.
 
     Parameters are floats/bools; ``a_ahead`` is NaN when not communicated (the worst
     case ``a_min`` is then used whatever ``pred_model`` says), ``ratio`` is the flow
     ratio ``|F_phat|/F_v`` [1/s] at ``(v, gap)``.
+
+    A physical state outside the model (docs/filter.md, §3) still gets rows, the safest
+    that can be kept: an own speed outside ``[v_min, v_max]`` gets speed rows that pull it
+    back as fast as the acceleration bounds allow (``recovery``; never reversing); a
+    vehicle ahead below ``v_min``, or announced to go there, makes the safety rows use a
+    standstill floor (both vehicles may brake to 0) instead of ``v_min``; an announced
+    ``a_ahead`` the model cannot trust (above ``a_max``, or beyond ``v_max``) is replaced by
+    the worst case, one harder than the worst case (below ``a_min``, or below ``v_min``)
+    is used as it is. Whenever the floor is not ``v_min`` (or the own speed is below it),
+    the ``speed_min`` row gives way to the safety rows: safety is never dropped. For an
+    in-model state every row is exactly the paper's / Theorem S's.
 
     Returns
     -------
@@ -275,14 +305,31 @@ def build_bounds(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety
         Deadline function ``(S - p) - (t_f - t) v`` [m] (``-inf`` without a deadline).
     passed : bool
         Whether the deadline has passed before the vehicle reached its exit.
+    oom : int
+        Bit mask over ``COND_NAMES`` of the out-of-model conditions found (0 in model).
     """
     brake = -a_min
     sampled = form == FORM_SAMPLED
+    oom = 0
+    lo_accel = a_min
+    below = v < v_min - SPEED_TOL_K
+    above = v > v_max + SPEED_TOL_K
+    if below:
+        oom |= 1 << SPEED_BELOW_MIN
+        stop = -v / dt  # no reversing: v + a dt >= 0
+        if stop > lo_accel:
+            lo_accel = stop
+    if above:
+        oom |= 1 << SPEED_ABOVE_MAX
     lo_speed = -INF
     hi_speed = INF
-    if sampled:
+    if sampled or below or above:
         lo_speed = (v_min - v) / dt
         hi_speed = (v_max - v) / dt
+        if lo_speed > a_max:  # back to v_min as fast as a_max allows
+            lo_speed = a_max
+        if hi_speed < a_min:  # back to v_max as fast as a_min allows
+            hi_speed = a_min
     else:
         if v <= v_min + BOUNDARY_TOL:
             lo_speed = 0.0
@@ -294,11 +341,30 @@ def build_bounds(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety
     flow_leader = 0.0
     g = -INF
     if has_ahead:
+        floor = v_min
+        if v_ahead > v_max + SPEED_TOL_K:
+            oom |= 1 << AHEAD_ABOVE_MAX  # only makes the follower safer: accepted
+        if v_ahead < v_min - SPEED_TOL_K:
+            oom |= 1 << AHEAD_BELOW_MIN
+            floor = 0.0
         communicated = pred_model == PRED_COMMUNICATED and not math.isnan(a_ahead)
+        if communicated:
+            v_next = v_ahead + a_ahead * dt
+            if a_ahead > a_max + ANNOUNCE_TOL or (
+                    sampled and v_next > max(v_max, v_ahead) + SPEED_TOL_K + ANNOUNCE_TOL):
+                # more optimistic than the model allows: the worst case instead
+                oom |= 1 << ANNOUNCEMENT_OUT_OF_MODEL
+                communicated = False
+            elif a_ahead < a_min - ANNOUNCE_TOL or (
+                    sampled and v_next < v_min - SPEED_TOL_K - ANNOUNCE_TOL):
+                # harder than the worst case: used as announced
+                oom |= 1 << ANNOUNCEMENT_OUT_OF_MODEL
+                if sampled and v_next < v_min - SPEED_TOL_K - ANNOUNCE_TOL:
+                    floor = 0.0
         a_p = a_ahead if communicated else a_min
         flow = ratio * (v - v_ahead)
         if sampled:
-            g = rear_safety_sampled(v, gap, v_ahead, v_min, a_min, delta, dt)
+            g = rear_safety_sampled(v, gap, v_ahead, floor, a_min, delta, dt)
             # rounding margin, never more than the state's own slack (so the backup
             # action stays feasible: docs/derivation.md, Theorem S)
             eps = -g
@@ -306,17 +372,23 @@ def build_bounds(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety
                 eps = safety_eps
             if eps < 0.0:
                 eps = 0.0
-            disp, v_end = predecessor_step(v_ahead, a_p, dt, v_min, brake, not communicated)
-            safety = sampled_safety_bound(v, gap, disp, v_end, v_min, brake, dt,
+            disp, v_end = predecessor_step(v_ahead, a_p, dt, floor, brake, not communicated)
+            safety = sampled_safety_bound(v, gap, disp, v_end, floor, brake, dt,
                                           delta + eps)
             if communicated:
                 # exact in-period condition on gap >= delta itself: no rounding margin
                 # needed, and none wanted (it would cut the backup at G ~ 0)
                 in_step = in_step_bound(v - v_ahead, gap, a_p, dt, delta)
         else:
-            g = rear_safety_paper(v, gap, v_ahead, v_min, a_min, delta)
-            safety = continuous_safety_bound(v, gap, v_ahead, a_p, v_min, a_min, delta,
+            g = rear_safety_paper(v, gap, v_ahead, floor, a_min, delta)
+            safety = continuous_safety_bound(v, gap, v_ahead, a_p, floor, a_min, delta,
                                              BOUNDARY_TOL)
+        if below or floor < v_min:
+            # the speed floor gives way to the safety rows (safety is never dropped)
+            cap = safety if safety < in_step else in_step
+            if lo_speed > cap:
+                lo_speed = cap
+                oom |= 1 << SPEED_FLOOR_YIELDS
     lo_deadline = -INF
     h_d = -INF
     passed = False
@@ -336,8 +408,20 @@ def build_bounds(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety
                         lo_deadline = 0.0
                 else:
                     passed = True
-    bounds = (a_min, lo_speed, lo_deadline, a_max, hi_speed, safety, in_step, flow,
+    bounds = (lo_accel, lo_speed, lo_deadline, a_max, hi_speed, safety, in_step, flow,
               flow_leader)
+    return bounds, g, h_d, passed, oom
+
+
+@register_jitable
+def build_bounds(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps,
+                 v, has_ahead, gap, v_ahead, a_ahead, ratio,
+                 has_deadline, position, exit_position, deadline, t):
+    """:func:`build_bounds_ext` without its out-of-model conditions:
+    ``(bounds, g, h_d, passed)``."""
+    bounds, g, h_d, passed, _oom = build_bounds_ext(
+        form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps, v, has_ahead,
+        gap, v_ahead, a_ahead, ratio, has_deadline, position, exit_position, deadline, t)
     return bounds, g, h_d, passed
 
 
@@ -475,6 +559,13 @@ def active_rows_at(bounds, mask, a, lo, hi):
     return act
 
 
+@register_jitable(inline="always")
+def clip(x, lo, hi):
+    """The point of ``[lo, hi]`` closest to ``x`` (the filter's minimiser of
+    ``(a - x)^2/2``); ``hi`` when the interval is empty by rounding."""
+    return min(max(x, lo), hi)
+
+
 @register_jitable
 def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_policy):
     """The paper's policy on top of Problem 1 (paper §III and §IV; DESIGN.md §3).
@@ -501,18 +592,30 @@ def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_poli
         ``(a, status, role, active, dropped, cond, violated, lo, hi, relaxed_out)``;
         masks are bit masks over ``ROW_NAMES`` / ``COND_NAMES``.
     """
+    return decide_target(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed,
+                         leader_policy, math.nan)
+
+
+@register_jitable
+def decide_target(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_policy,
+                  nominal):
+    """:func:`decide` with the objective ``(a - nominal)^2/2`` instead of the paper's
+    when ``nominal`` is not NaN (the safety filter with the paper's policy,
+    ``tasks="paper"``): the same rows, drops, roles and conditions, and the action is the
+    final interval's point closest to ``nominal`` for every role."""
     # the common cases, a feasible follower and a leader on time, with constant row masks
     # (folded at compile time) instead of the general path's run-time ones: the same
     # comparisons in the same order (a row absent, +-inf, or NaN is never taken by
     # ``interval``, as there), so the same answer to the bit; an infinite answer
     # (impossible bounds) goes the general way. ``tests/test_closed_form.py`` checks it.
+    filt = not math.isnan(nominal)
     if not relaxed and not passed:
         if has_ahead:
             if not g > SAFE_TOL:
                 lo, hi = interval(bounds, HARD_MASK)
                 if not lo > hi + FEAS_TOL:  # hard rows consistent: no emergency
                     lo, hi = interval(bounds, FOLLOWER_MASK)
-                    a = closest_to_zero(lo, hi)
+                    a = clip(nominal, lo, hi) if filt else closest_to_zero(lo, hi)
                     if not lo > hi + FEAS_TOL and -INF < a < INF:
                         act = active_rows_at(bounds, FOLLOWER_MASK, a, lo, hi)
                         return (a, OPTIMAL, FOLLOWER, act, 0, 0, 0, lo, hi, False)
@@ -520,20 +623,60 @@ def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_poli
             lo, hi = interval(bounds, LEADER_HARD_MASK)
             if not lo > hi + FEAS_TOL:
                 lo, hi = interval(bounds, LEADER_ALONE_MASK)
-                a = lo if leader_policy == LEADER_BRAKE else closest_to_zero(lo, hi)
-                if a > hi:
-                    a = hi
+                if filt:
+                    a = clip(nominal, lo, hi)
+                else:
+                    a = lo if leader_policy == LEADER_BRAKE else closest_to_zero(lo, hi)
+                    if a > hi:
+                        a = hi
                 if not lo > hi + FEAS_TOL and -INF < a < INF:
                     act = active_rows_at(bounds, LEADER_ALONE_MASK, a, lo, hi)
                     return (a, OPTIMAL, LEADER, act, 0, 0, 0, lo, hi, False)
-    return decide_general(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed,
-                          leader_policy)
+    return decide_general_target(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed,
+                                 leader_policy, nominal)
 
 
 @register_jitable
 def decide_general(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed,
                    leader_policy):
     """:func:`decide` without its fast paths (same arguments and results)."""
+    return decide_general_target(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed,
+                                 leader_policy, math.nan)
+
+
+@register_jitable
+def emergency(bounds, g, present, has_ahead, cond, relaxed, lo_h, hi_h):
+    """The answer to a state outside the safe set or with conflicting hard rows: maximum
+    braking within what the speeds allow (``max(accel_min, speed_min)``; below
+    ``v_min``, or with the speed floor yielding, ``speed_min`` is already capped by the
+    safety rows and ``accel_min`` by standstill), with the violated rows named."""
+    if has_ahead and g > SAFE_TOL:
+        cond |= 1 << UNSAFE_STATE
+    if lo_h > hi_h + FEAS_TOL:
+        cond |= conflicts(bounds, present & HARD_MASK) | (1 << HARD_INFEASIBLE)
+    a, _ = interval(bounds, present & ((1 << ACCEL_MIN) | (1 << SPEED_MIN)))
+    violated = 0
+    for k in range(N_ROWS):
+        if (present >> k) & 1:
+            b = bounds[k]
+            if (LOWER_MASK >> k) & 1:
+                if b > a + FEAS_TOL:
+                    violated |= 1 << k
+            elif b < a - FEAS_TOL:
+                violated |= 1 << k
+    if (cond >> UNSAFE_STATE) & 1:
+        violated |= 1 << SAFETY
+    act = active_rows_at(bounds, present & ((1 << ACCEL_MIN) | (1 << SPEED_MIN)), a,
+                         a, INF)
+    return (a, EMERGENCY, FOLLOWER if has_ahead else LEADER, act,
+            violated & present & ~(1 << SAFETY), cond, violated, lo_h, hi_h, relaxed)
+
+
+@register_jitable
+def decide_general_target(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed,
+                          leader_policy, nominal):
+    """:func:`decide_target` without its fast paths (same arguments and results)."""
+    filt = not math.isnan(nominal)
     cond = 0
     dropped = 0
     if passed:
@@ -544,26 +687,7 @@ def decide_general(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed,
     hard = present & HARD_MASK
     lo_h, hi_h = interval(bounds, hard)
     if (has_ahead and g > SAFE_TOL) or lo_h > hi_h + FEAS_TOL:
-        if has_ahead and g > SAFE_TOL:
-            cond |= 1 << UNSAFE_STATE
-        if lo_h > hi_h + FEAS_TOL:
-            cond |= conflicts(bounds, hard) | (1 << HARD_INFEASIBLE)
-        a, _ = interval(bounds, present & ((1 << ACCEL_MIN) | (1 << SPEED_MIN)))
-        violated = 0
-        for k in range(N_ROWS):
-            if (present >> k) & 1:
-                b = bounds[k]
-                if (LOWER_MASK >> k) & 1:
-                    if b > a + FEAS_TOL:
-                        violated |= 1 << k
-                elif b < a - FEAS_TOL:
-                    violated |= 1 << k
-        if (cond >> UNSAFE_STATE) & 1:
-            violated |= 1 << SAFETY
-        act = active_rows_at(bounds, present & ((1 << ACCEL_MIN) | (1 << SPEED_MIN)), a,
-                             a, INF)
-        return (a, EMERGENCY, FOLLOWER if has_ahead else LEADER, act,
-                violated & present & ~(1 << SAFETY), cond, violated, lo_h, hi_h, relaxed)
+        return emergency(bounds, g, present, has_ahead, cond, relaxed, lo_h, hi_h)
 
     if relaxed:
         dropped |= 1 << DEADLINE
@@ -585,7 +709,7 @@ def decide_general(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed,
                 lo, hi = interval(bounds, mask)
         if lo <= hi + FEAS_TOL:
             role = FOLLOWER
-            a = closest_to_zero(lo, hi)
+            a = clip(nominal, lo, hi) if filt else closest_to_zero(lo, hi)
             act = active_rows_at(bounds, mask, a, lo, hi)
             status = RELAXED if dropped else OPTIMAL
             return (a, status, role, act, dropped & present, cond, 0, lo, hi, relaxed)
@@ -623,7 +747,9 @@ def decide_general(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed,
                 dropped |= 1 << FLOW_LEADER
                 mask &= ~(1 << FLOW_LEADER)
             lo, hi = interval(bounds, mask)
-    if late:
+    if filt:
+        a = clip(nominal, lo, hi)
+    elif late:
         a = hi
     elif leader_policy == LEADER_BRAKE:
         a = lo
@@ -634,6 +760,98 @@ def decide_general(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed,
     act = active_rows_at(bounds, mask, a, lo, hi)
     status = RELAXED if dropped & present else OPTIMAL
     return (a, status, LEADER, act, dropped & present, cond, 0, lo, hi, relaxed)
+
+
+@register_jitable
+def decide_filter(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, tasks,
+                  nominal):
+    r"""The safety filter: the point closest to ``nominal`` [m/s^2] of the hard rows and
+    the task rows selected by ``tasks`` (bits ``TASK_FLOW``, ``TASK_DEADLINE``,
+    ``TASK_PAPER``; docs/filter.md).
+
+    ``TASK_PAPER``: every task row with the paper's policy (:func:`decide_target`).
+    Otherwise only the task rows selected, without memory: a selected task row that
+    conflicts gives way for this period (``dropped``, status ``relaxed``, the
+    condition named) in the paper's order — a leader's ``flow_leader`` against its
+    deadline gives way first, then the deadline when the conflict involves it, then the
+    flow row (``flow`` with a vehicle ahead, ``flow_leader`` alone). ``relaxed`` is
+    carried through unchanged. The hard rows are never dropped: an unsafe state or
+    conflicting hard rows get the :func:`emergency` answer.
+    """
+    if tasks & TASK_PAPER:
+        return decide_target(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, 0,
+                             nominal)
+    keep = HARD_MASK
+    if tasks & TASK_FLOW:
+        keep |= (1 << FLOW) if has_ahead else (1 << FLOW_LEADER)
+    if tasks & TASK_DEADLINE:
+        keep |= 1 << DEADLINE
+    if not has_ahead:
+        keep &= ~((1 << SAFETY) | (1 << SAFETY_IN_STEP))
+    hard = keep & HARD_MASK
+    # fast path: constant-shaped masks (absent rows are +-inf and never taken)
+    if not (has_ahead and g > SAFE_TOL):
+        lo_h, hi_h = interval(bounds, hard)
+        if not lo_h > hi_h + FEAS_TOL:
+            lo, hi = interval(bounds, keep)
+            if not lo > hi + FEAS_TOL:
+                a = clip(nominal, lo, hi)
+                if -INF < a < INF:
+                    act = active_rows_at(bounds, keep, a, lo, hi)
+                    cond = (1 << DEADLINE_PASSED) if passed else 0
+                    return (a, OPTIMAL, FOLLOWER if has_ahead else LEADER, act, 0, cond,
+                            0, lo, hi, relaxed)
+    cond = (1 << DEADLINE_PASSED) if passed else 0
+    present = present_rows(bounds) & keep
+    lo_h, hi_h = interval(bounds, present & HARD_MASK)
+    if (has_ahead and g > SAFE_TOL) or lo_h > hi_h + FEAS_TOL:
+        return emergency(bounds, g, present, has_ahead, cond, relaxed, lo_h, hi_h)
+    mask = present
+    dropped = 0
+    lo, hi = interval(bounds, mask)
+    if lo > hi + FEAS_TOL:
+        c = conflicts(bounds, mask)
+        cond |= c
+        if not has_ahead and c & (1 << INFEASIBLE3):
+            # a leader's a <= 0 against its deadline: the flow row gives way (as the
+            # paper's policy does for a leader)
+            dropped |= mask & (1 << FLOW_LEADER)
+            mask &= ~(1 << FLOW_LEADER)
+            lo, hi = interval(bounds, mask)
+        if lo > hi + FEAS_TOL and c & ((1 << INFEASIBLE3) | (1 << INFEASIBLE4)
+                                       | (1 << DEADLINE_UNREACHABLE)):
+            dropped |= mask & (1 << DEADLINE)
+            mask &= ~(1 << DEADLINE)
+            lo, hi = interval(bounds, mask)
+        if lo > hi + FEAS_TOL:
+            dropped |= mask & ((1 << FLOW) | (1 << FLOW_LEADER))
+            mask &= ~((1 << FLOW) | (1 << FLOW_LEADER))
+            lo, hi = interval(bounds, mask)
+    a = clip(nominal, lo, hi)
+    act = active_rows_at(bounds, mask, a, lo, hi)
+    status = RELAXED if dropped else OPTIMAL
+    return (a, status, FOLLOWER if has_ahead else LEADER, act, dropped, cond, 0, lo, hi,
+            relaxed)
+
+
+@register_jitable(inline="always")
+def with_out_of_model(res, oom):
+    """Fold the out-of-model conditions ``oom`` of :func:`build_bounds_ext` into a
+    decision: the conditions named, and a decided action (``optimal``/``relaxed``)
+    made while an own speed is outside its bounds (or the speed floor yields to safety)
+    becomes ``recovery``, with the speed row the state or action violates named."""
+    a, status, role, act, dropped, cond, violated, lo, hi, rel = res
+    if oom == 0:
+        return res
+    cond |= oom
+    if oom & RECOVERY_MASK:
+        if oom & (1 << SPEED_ABOVE_MAX):
+            violated |= 1 << SPEED_MAX
+        if oom & ((1 << SPEED_BELOW_MIN) | (1 << SPEED_FLOOR_YIELDS)):
+            violated |= 1 << SPEED_MIN
+        if status == OPTIMAL or status == RELAXED:
+            status = RECOVERY
+    return (a, status, role, act, dropped, cond, violated, lo, hi, rel)
 
 
 #: the shipped drag models' compiled flow ratio (one source: :mod:`cdqp.drag`)
@@ -648,12 +866,12 @@ decide_nb = numba.njit(cache=True)(decide)
 #: codes of :func:`validate_batch` -> (field, rule)
 BATCH_ERRORS = (
     ("", ""),
-    ("v", "must be finite"),
+    ("v", "must be finite and >= 0 [m/s] (no reversing)"),
     ("v", "must be within [v_min, v_max] (eq. vConst)"),
     ("v_ahead", "must be NaN exactly where gap is NaN (nobody ahead)"),
     ("gap", "must be finite (NaN = nobody ahead)"),
     ("gap", "must be >= 0 [m]"),
-    ("v_ahead", "must be finite"),
+    ("v_ahead", "must be finite and >= 0 [m/s] (no reversing)"),
     ("v_ahead", "must be within [v_min, v_max]: the safe set assumes the vehicle ahead "
                 "obeys eq. vConst"),
     ("a_ahead", "given but there is no vehicle ahead"),
@@ -664,24 +882,29 @@ BATCH_ERRORS = (
     ("exit_position", "must be finite where a deadline is given"),
     ("t", "must be finite where a deadline is given"),
     ("deadline", "must be finite or NaN (no deadline)"),
+    ("a_nominal", "must be finite [m/s^2] (the acceleration the caller's planner wants)"),
 )
 
 
 @numba.njit(cache=True, nogil=True)
 def validate_batch(start, stop, v_lo, v_hi, a_lo, a_hi, dt, v, use_gap, gap, v_ahead,
                    use_a, a_ahead, use_dl, position, exit_position, deadline, t,
-                   sampled=True):
+                   sampled, strict, use_nom, nominal):
     """First malformed entry of the index range ``[start, stop)`` of a batch:
     ``(code, index)`` (``(0, -1)`` if none).
 
     ``code`` indexes :data:`BATCH_ERRORS`. One pass over the arrays, without the GIL (so
-    callers split N over threads and take the first chunk's error).
+    callers split N over threads and take the first chunk's error). ``strict=False``
+    accepts physical states outside the model (speeds outside their bounds, a negative
+    gap, an out-of-model announcement): only malformed numbers are refused.
     """
     for i in range(start, stop):
         vi = v[i]
-        if not math.isfinite(vi):
+        if not math.isfinite(vi) or vi < 0.0:
             return 1, i
-        if vi < v_lo or vi > v_hi:
+        if use_nom and not math.isfinite(nominal[i]):
+            return 16, i
+        if strict and (vi < v_lo or vi > v_hi):
             return 2, i
         ahead = False
         if use_gap:
@@ -693,11 +916,11 @@ def validate_batch(start, stop, v_lo, v_hi, a_lo, a_hi, dt, v, use_gap, gap, v_a
             if ahead:
                 if not math.isfinite(g):
                     return 4, i
-                if g < 0.0:
+                if strict and g < 0.0:
                     return 5, i
-                if not math.isfinite(va):
+                if not math.isfinite(va) or va < 0.0:
                     return 6, i
-                if va < v_lo or va > v_hi:
+                if strict and (va < v_lo or va > v_hi):
                     return 7, i
         if use_a:
             aa = a_ahead[i]
@@ -706,10 +929,10 @@ def validate_batch(start, stop, v_lo, v_hi, a_lo, a_hi, dt, v, use_gap, gap, v_a
                     return 8, i
                 if not math.isfinite(aa):
                     return 9, i
-                if aa < a_lo - 1e-9 or aa > a_hi + 1e-9:
+                if strict and (aa < a_lo - 1e-9 or aa > a_hi + 1e-9):
                     return 10, i
                 vn = v_ahead[i] + aa * dt
-                if sampled and (vn < v_lo - 1e-9 or vn > v_hi + 1e-9):
+                if strict and sampled and (vn < v_lo - 1e-9 or vn > v_hi + 1e-9):
                     return 11, i
         if use_dl:
             d = deadline[i]
@@ -730,7 +953,7 @@ def solve_batch_kernel(start, stop, form, pred_model, leader_policy, v_min, v_ma
                        a_max, delta, dt, safety_eps, model_code, mp0, mp1, mp2, mp3,
                        v, use_gap, gap, v_ahead, use_a, a_ahead, chain, ratio_in,
                        use_dl, position, exit_position, deadline, t, use_relaxed,
-                       relaxed_in,
+                       relaxed_in, tasks, nominal,
                        out_a, out_status, out_role, out_active, out_dropped, out_cond,
                        out_violated, out_lo, out_hi, out_relaxed, out_g):
     """Vectorised Problem 1 + policy over N vehicles, from raw (validated) arrays.
@@ -743,6 +966,9 @@ def solve_batch_kernel(start, stop, form, pred_model, leader_policy, v_min, v_ma
     ``chain``: the vehicles are one lane, front to back, and vehicle ``i``'s
     ``a_ahead`` is the action just decided for vehicle ``i - 1`` (Assumption 3: decide
     front to back); the range must then be run in one piece.
+
+    ``tasks < 0``: the paper's controller (:func:`decide`); ``tasks >= 0``: the safety
+    filter of ``nominal[i]`` with those task bits (:func:`decide_filter`).
     """
     for i in range(start, stop):
         has_ahead = False
@@ -764,8 +990,9 @@ def solve_batch_kernel(start, stop, form, pred_model, leader_policy, v_min, v_ma
         if has_ahead:
             if model_code == 0:
                 r = ratio_in[i]
-            else:
-                r = flow_ratio_builtin(model_code, mp0, mp1, mp2, mp3, v[i], g_i)
+            else:  # (the drag of an overlap is that of touching: no NaN from a model)
+                r = flow_ratio_builtin(model_code, mp0, mp1, mp2, mp3, v[i],
+                                       g_i if g_i > 0.0 else 0.0)
         has_dl = False
         p_i = 0.0
         s_i = 0.0
@@ -781,11 +1008,16 @@ def solve_batch_kernel(start, stop, form, pred_model, leader_policy, v_min, v_ma
         rel = False
         if use_relaxed:
             rel = relaxed_in[i]
-        bounds, g, h_d, passed = build_bounds(
+        bounds, g, h_d, passed, oom = build_bounds_ext(
             form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps,
             v[i], has_ahead, g_i, va_i, aa_i, r, has_dl, p_i, s_i, d_i, t_i)
-        a, status, role, act, dropped, cond, violated, lo, hi, rel_out = decide(
-            bounds, g, h_d, passed, has_ahead, has_dl, rel, leader_policy)
+        if tasks < 0:
+            res = decide(bounds, g, h_d, passed, has_ahead, has_dl, rel, leader_policy)
+        else:
+            res = decide_filter(bounds, g, h_d, passed, has_ahead, has_dl, rel, tasks,
+                                nominal[i])
+        a, status, role, act, dropped, cond, violated, lo, hi, rel_out = \
+            with_out_of_model(res, oom)
         out_a[i] = a
         out_status[i] = status
         out_role[i] = role

@@ -4,6 +4,7 @@ Example::
 
     cdqp solve --v 28 --gap 35 --v-ahead 24 --a-ahead -1
     cdqp solve --v 25 --position 0 --exit-position 1000 --deadline 40 --t 0 --json
+    cdqp solve --v 28 --gap 12 --v-ahead 24 --nominal 1.5        # the safety filter
 """
 
 from __future__ import annotations
@@ -34,6 +35,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backend", default="closed_form", help="QP backend name")
     parser.add_argument("--set", dest="overrides", action="append", default=[],
                         metavar="NAME=VALUE", help="a Params field, e.g. --set dt=0.05")
+    parser.add_argument("--nominal", type=float, default=None, metavar="A",
+                        help="filter this nominal acceleration [m/s^2] "
+                             "(Controller.filter) instead of solving Problem 1")
+    parser.add_argument("--tasks", default="", metavar="LIST",
+                        help="with --nominal: task rows to keep, comma-separated "
+                             "(flow, deadline) or 'paper'; default none")
+    parser.add_argument("--strict", action="store_true",
+                        help="refuse states outside the model (speed outside its bounds, "
+                             "negative gap, out-of-model a_ahead) instead of answering")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
 
 
@@ -61,13 +71,20 @@ def run(args: argparse.Namespace) -> int:
     except TypeError as exc:
         raise ConfigError("--set", sorted(changes), str(exc)) from None
     ctl = Controller(params, form=args.form, predecessor=args.predecessor,
-                     backend=args.backend)
+                     backend=args.backend, strict=args.strict)
+    tasks: str | tuple[str, ...] = tuple(x.strip() for x in args.tasks.split(",")
+                                         if x.strip())
+    if tasks == ("paper",):
+        tasks = "paper"
+    if tasks and args.nominal is None:
+        raise ConfigError("--tasks", args.tasks, "is only used with --nominal")
     state = {name: getattr(args, name) for name, _ in _FIELDS
              if getattr(args, name) is not None}
     state["deadline_relaxed"] = args.deadline_relaxed
     printed: Counter = Counter()
     with captured_solver_output(printed):  # OSQP would print into the JSON otherwise
-        r = ctl.solve(state)
+        r = ctl.solve(state) if args.nominal is None else ctl.filter(state, args.nominal,
+                                                                     tasks=tasks)
     if args.json:
         data = r._asdict() if hasattr(r, "_asdict") else {k: getattr(r, k)
                                                            for k in r.__slots__}
@@ -79,4 +96,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"accel    {r.accel:+.6f} m/s^2\nstatus   {r.status}\nrole     {r.role}\n"
               f"active   {', '.join(r.active) or '-'}\ndropped  {', '.join(r.dropped) or '-'}\n"
               f"found    {', '.join(r.conditions) or '-'}\ninterval [{r.lo:.6g}, {r.hi:.6g}]")
+        if r.a_nominal is not None:
+            print(f"nominal  {r.a_nominal:+.6f} m/s^2 ({'modified' if r.modified else 'kept'})")
     return 3 if r.status == "emergency" else 0

@@ -8,7 +8,10 @@ Conventions (stated once, used everywhere)
 * ``gap`` [m] is the **bumper-to-bumper** distance from vehicle ``i``'s front bumper to
   the rear bumper of the vehicle ahead:
   ``gap = position_{i-1} - vehicle_length - position_i``; it is what a range sensor
-  measures. ``gap >= 0`` for a well-formed state; ``gap >= delta`` is safe distance.
+  measures. ``gap >= delta`` is safe distance; a gap below ``delta``, even a negative one
+  (an overlap reported after a cut-in or a collision), is a physical state outside the
+  safe set that the controller answers with ``emergency`` (``strict=True`` refuses
+  ``gap < 0``).
 * The paper's relative coordinates (eq. phat, eq. vhat) follow from it:
   :math:`\hat p_i = -\mathrm{gap} < 0` (the vehicle length is absorbed, so that
   ``vehicle_length = 0`` reproduces the paper's point vehicles exactly) and
@@ -47,10 +50,12 @@ class VehicleState:
     Parameters
     ----------
     v : float
-        Own speed [m/s], within ``[v_min, v_max]``.
+        Own speed [m/s], ``>= 0``; outside ``[v_min, v_max]`` the controller answers with
+        ``recovery`` (a strict controller refuses it).
     gap : float or None
-        Bumper-to-bumper distance to the vehicle ahead [m], ``>= 0``; ``None`` if nobody
-        is ahead.
+        Bumper-to-bumper distance to the vehicle ahead [m]; ``None`` if nobody is ahead.
+        Negative: an overlap (answered with ``emergency``; refused by a strict
+        controller).
     v_ahead : float or None
         Speed of the vehicle ahead [m/s]; required with ``gap``.
     a_ahead : float or None
@@ -89,13 +94,13 @@ class VehicleState:
             if value is not None:
                 object.__setattr__(self, name, check_finite(name, value, StateError))
         if self.v < 0:
-            raise StateError("v", self.v, "must be >= 0 [m/s]")
+            raise StateError("v", self.v, "must be >= 0 [m/s] (no reversing)")
         if (self.gap is None) != (self.v_ahead is None):
             present = "gap" if self.v_ahead is None else "v_ahead"
             missing = "v_ahead" if self.v_ahead is None else "gap"
             raise StateError(missing, None, f"is required when {present} is given")
-        if self.gap is not None and self.gap < 0:
-            raise StateError("gap", self.gap, "must be >= 0 [m] (bumper-to-bumper distance)")
+        if self.v_ahead is not None and self.v_ahead < 0:
+            raise StateError("v_ahead", self.v_ahead, "must be >= 0 [m/s] (no reversing)")
         if self.a_ahead is not None and self.gap is None:
             raise StateError("a_ahead", self.a_ahead, "given but there is no vehicle ahead")
         given = [name for name in _DEADLINE_FIELDS if getattr(self, name) is not None]
@@ -147,10 +152,14 @@ class VehicleState:
         Raises
         ------
         StateError
-            If ``v`` or ``v_ahead`` is outside ``[v_min, v_max]``, or ``a_ahead`` is
-            outside ``[a_min, a_max]`` or (sampled) would take the vehicle ahead out of
-            its speed bounds within one period.
+            If the gap is negative, ``v`` or ``v_ahead`` is outside ``[v_min, v_max]``,
+            or ``a_ahead`` is outside ``[a_min, a_max]`` or (sampled) would take the
+            vehicle ahead out of its speed bounds within one period. A strict
+            controller calls this; the default one answers such a state instead
+            (docs/filter.md, §3).
         """
+        if self.gap is not None and self.gap < 0:
+            raise StateError("gap", self.gap, "must be >= 0 [m] (bumper-to-bumper distance)")
         lo, hi = params.v_min - SPEED_TOL, params.v_max + SPEED_TOL
         if not lo <= self.v <= hi:
             raise StateError("v", self.v,

@@ -161,6 +161,6 @@ def test_bad_input_is_rejected():
 def test_controller_rejection_surfaces_as_state_error():
     from cdqp import StateError
 
-    # a speed outside [v_min, v_max] is rejected by the controller, not silently held
+    # a speed outside [v_min, v_max] is rejected by a strict controller, not silently held
     with pytest.raises(StateError, match="v"):
-        simulate_platoon(Controller(), [60.0, 30.0], [24.0, 40.0], 1.0)
+        simulate_platoon(Controller(strict=True), [60.0, 30.0], [24.0, 40.0], 1.0)

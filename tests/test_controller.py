@@ -138,14 +138,26 @@ def test_unsafe_state_is_an_emergency_not_an_error(form):
     {"v": 25.0, "deadline": 10.0, "t": 0.0, "position": 0.0, "exit_position": math.nan},
 ])
 def test_malformed_states_raise_named_errors(state):
-    ctl = Controller(P)
+    """A strict controller refuses what it refused before the safety filter; the default
+    one refuses only malformed numbers and answers the physical states outside the model
+    (tests/test_filter.py)."""
+    ctl = Controller(P, strict=True)
     with pytest.raises(StateError) as info:
         ctl.solve(state)
     assert info.value.field in str(info.value)
+    malformed = any(isinstance(x, float) and not math.isfinite(x) for x in state.values())
+    if malformed:
+        with pytest.raises(StateError):
+            Controller(P).solve(state)
+    else:
+        r = Controller(P).solve(state)
+        assert math.isfinite(r.accel) and P.a_min <= r.accel <= P.a_max
+        assert set(r.conditions) & {"unsafe_state", "speed_above_max", "speed_below_min",
+                                    "announcement_out_of_model"}
 
 
 def test_batch_errors_name_field_and_index():
-    ctl = Controller(P)
+    ctl = Controller(P, strict=True)
     v = np.full(4, 25.0)
     gap = np.array([10.0, 20.0, -1.0, np.nan])
     va = np.array([25.0, 25.0, 25.0, np.nan])
@@ -166,7 +178,7 @@ def test_large_batch_error_is_the_first_and_a_reused_out_is_kept():
     named is still the first bad index, and nothing is written before all are valid."""
     from cdqp.controller import PARALLEL_MIN
 
-    ctl = Controller(P)
+    ctl = Controller(P, strict=True)
     n = 3 * PARALLEL_MIN
     rng = np.random.default_rng(2)
     v = rng.uniform(P.v_min, P.v_max, n)
@@ -285,15 +297,21 @@ def test_solve_lane_rejects_unordered_vehicles():
     ctl = Controller(P)
     with pytest.raises(StateError, match=r"position\[2\].*front to back"):
         ctl.solve_lane(np.array([100.0, 50.0, 60.0]), np.full(3, 25.0))
-    with pytest.raises(StateError, match="gap"):  # overlapping vehicles
-        Controller(P.replace(vehicle_length=5.0)).solve_lane(np.array([100.0, 97.0]),
-                                                             np.full(2, 25.0))
+    with pytest.raises(StateError, match="gap"):  # overlapping vehicles, strict
+        Controller(P.replace(vehicle_length=5.0), strict=True).solve_lane(
+            np.array([100.0, 97.0]), np.full(2, 25.0))
+    # by default an overlap is a physical state: an emergency, maximum braking
+    lane = Controller(P.replace(vehicle_length=5.0)).solve_lane(np.array([100.0, 97.0]),
+                                                                np.full(2, 25.0))
+    assert lane[1].status == "emergency" and lane.accel[1] == P.a_min
 
 
 def test_a_ahead_period_rule_applies_to_the_sampled_form_only():
     state = {"v": 25.0, "gap": 40.0, "v_ahead": 20.1, "a_ahead": -3.0}
     with pytest.raises(StateError, match="within dt"):
-        Controller(P).solve(state)  # the vehicle ahead cannot hold -3 for 0.1 s
+        Controller(P, strict=True).solve(state)  # it cannot hold -3 for 0.1 s
+    # by default: the announcement is harder than the worst case and used as announced
+    assert "announcement_out_of_model" in Controller(P).solve(state).conditions
     assert Controller(P, form="continuous").solve(state).status == "optimal"
     cont = Controller(P, form="continuous").solve_batch(
         np.array([25.0]), np.array([40.0]), np.array([20.1]), np.array([-3.0]))

@@ -71,7 +71,7 @@ def test_state_conventions():
 @pytest.mark.parametrize(("kwargs", "field"), [
     ({"v": math.nan}, "v"),
     ({"v": math.inf}, "v"),
-    ({"v": 25.0, "gap": -1.0, "v_ahead": 25.0}, "gap"),
+    ({"v": 25.0, "gap": 10.0, "v_ahead": -1.0}, "v_ahead"),
     ({"v": 25.0, "gap": 10.0}, "v_ahead"),
     ({"v": 25.0, "v_ahead": 25.0}, "gap"),
     ({"v": 25.0, "gap": math.nan, "v_ahead": 25.0}, "gap"),

@@ -413,3 +413,41 @@ def test_cvxpy_solver_option_and_dpp():
     model = next(iter(ctl.backend._models.values()))
     assert model.problem.is_dcp(dpp=True)
     assert isinstance(model.q, cp.Parameter)
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_filter_agrees_with_the_closed_form(name):
+    """Every backend solves the filter's QP (q = -a_nominal) and agrees with the
+    projection to 1e-6 (scalar and batch, tasks=() and "paper"); a backend may fail
+    explicitly at its table rate, never answer wrongly."""
+    rng = np.random.default_rng(19)
+    ctl = Controller(PARAMS, backend=name)
+    failures = total = 0
+    for tasks in ((), "paper"):
+        for _ in range(60):
+            s = random_state(rng)
+            nominal = float(rng.uniform(-6.0, 6.0))
+            ref = CTL.filter(s, nominal, tasks=tasks)
+            r = ctl.filter(s, nominal, tasks=tasks)
+            if ref.status == "emergency":
+                assert r.status == "emergency" and r.accel == ref.accel
+                continue
+            total += 1
+            if r.status == "solver_failed":
+                failures += 1
+                assert r.message and PARAMS.a_min <= r.accel <= PARAMS.a_max
+                continue
+            assert r.status == ref.status, (s, r.message)
+            assert abs(r.accel - ref.accel) <= tol(name, "agree"), (s, r, ref)
+    assert failures <= tol(name, "fail_rate") * total + 1
+    states = [random_state(rng) for _ in range(80)]
+    v = np.array([s["v"] for s in states])
+    gap = np.array([s.get("gap", np.nan) for s in states])
+    va = np.array([s.get("v_ahead", np.nan) for s in states])
+    aa = np.array([s.get("a_ahead", np.nan) for s in states])
+    nominal = rng.uniform(-6.0, 6.0, v.size)
+    b = ctl.filter_batch(nominal, v, gap, va, aa)
+    ref_b = CTL.filter_batch(nominal, v, gap, va, aa)
+    ok = b.status != K.SOLVER_FAILED
+    assert np.mean(~ok) <= tol(name, "fail_rate") + 1 / v.size
+    assert np.max(np.abs(b.accel[ok] - ref_b.accel[ok])) <= tol(name, "agree")

@@ -548,7 +548,7 @@ class Backend:
 
     def solve_batch_problems(self, controller, result, v, has_ahead, gap, v_ahead,
                              a_ahead, has_dl, position, exit_position, deadline, t,
-                             relaxed):
+                             relaxed, tasks=-1, nominal=None):
         """Re-solve N vehicles' final problems as one block-diagonal QP.
 
         See :func:`cdqp.solvers.batch.solve_batch_with_backend`.
@@ -557,7 +557,7 @@ class Backend:
 
         return solve_batch_with_backend(self, controller, result, v, has_ahead, gap,
                                         v_ahead, a_ahead, has_dl, position, exit_position,
-                                        deadline, t, relaxed)
+                                        deadline, t, relaxed, tasks, nominal)
 
 
 def to_csc(M) -> sp.csc_matrix:

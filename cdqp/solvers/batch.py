@@ -48,7 +48,6 @@ __all__ = ["batch_bounds", "final_masks", "final_targets", "snap", "solve_batch_
 #: rows that become lines of ``G`` (accel_min/accel_max are the variable bounds)
 G_ROWS = np.array([k for k in range(K.N_ROWS) if k not in (K.ACCEL_MIN, K.ACCEL_MAX)])
 _SIGN = np.array([1.0 if up else -1.0 for up in K.ROW_IS_UPPER])
-SOLVER_FAILED = 3
 
 
 @numba.njit(cache=True)
@@ -57,8 +56,8 @@ def _bounds_kernel(form, pred, v_min, v_max, a_min, a_max, delta, dt, safety_eps
                    has_dl, position, exit_position, deadline, t, out):  # pragma: no cover
     for i in range(v.shape[0]):
         if has_ahead[i]:
-            r = ratio_in[i] if code == 0 else K.flow_ratio_builtin(code, p0, p1, p2, p3,
-                                                                   v[i], gap[i])
+            r = ratio_in[i] if code == 0 else K.flow_ratio_builtin(
+                code, p0, p1, p2, p3, v[i], gap[i] if gap[i] > 0.0 else 0.0)
         else:
             r = 0.0
         b, _, _, _ = K.build_bounds(form, pred, v_min, v_max, a_min, a_max, delta, dt,
@@ -81,8 +80,8 @@ def batch_bounds(controller, v, has_ahead, gap, v_ahead, a_ahead, has_dl, positi
     g = np.where(has_ahead, gap, 0.0)
     if code == 0:
         with np.errstate(invalid="ignore"):
-            ratio = np.where(has_ahead, controller.drag.flow_ratio(v, np.where(has_ahead, gap,
-                                                                               1.0)), 0.0)
+            ratio = np.where(has_ahead, controller.drag.flow_ratio(
+                v, np.where(has_ahead, np.maximum(gap, 0.0), 1.0)), 0.0)
     else:
         ratio = np.zeros(n)
     out = np.empty((n, K.N_ROWS))
@@ -101,14 +100,20 @@ def present_masks(bounds: np.ndarray) -> np.ndarray:
 
 
 def final_masks(bounds: np.ndarray, role: np.ndarray, dropped: np.ndarray,
-                has_ahead: np.ndarray) -> np.ndarray:
+                has_ahead: np.ndarray, tasks: int = -1) -> np.ndarray:
     """The rows of every vehicle's final problem, as bit masks, shape (N,).
 
-    The same rule as :meth:`cdqp.controller.Controller._final_problem`: every present
-    row, minus the dropped ones, minus ``flow_leader`` for a follower or ``flow`` for a
-    leader, minus the safety rows for a vehicle with nobody ahead.
+    The same rule as :meth:`cdqp.controller.Controller.final_problem_of`: every present
+    row the controller or filter keeps (``tasks``: see
+    :func:`cdqp.controller.task_rows`), minus the dropped ones, minus ``flow_leader`` for
+    a follower or ``flow`` for a leader, minus the safety rows for a vehicle with nobody
+    ahead.
     """
-    mask = np.int64(K.ALL_MASK) & ~dropped.astype(np.int64)
+    from ..controller import task_rows
+
+    allowed = np.where(role == K.FOLLOWER, task_rows(tasks, K.FOLLOWER),
+                       task_rows(tasks, K.LEADER)).astype(np.int64)
+    mask = allowed & ~dropped.astype(np.int64)
     mask &= ~np.where(role == K.FOLLOWER, 1 << K.FLOW_LEADER, 1 << K.FLOW)
     mask &= ~np.where(has_ahead, 0, (1 << K.SAFETY) | (1 << K.SAFETY_IN_STEP))
     return mask & present_masks(bounds)
@@ -188,7 +193,7 @@ def _vehicle_residuals(P, q, G, h, x, z, z_box, row_var, n) -> np.ndarray:
 
 def solve_batch_with_backend(backend, controller, result, v, has_ahead, gap, v_ahead,
                              a_ahead, has_dl, position, exit_position, deadline, t,
-                             relaxed):
+                             relaxed, tasks=-1, nominal=None):
     """Re-solve the final problems of a :class:`~cdqp.controller.BatchResult` with ``backend``.
 
     Parameters
@@ -200,6 +205,10 @@ def solve_batch_with_backend(backend, controller, result, v, has_ahead, gap, v_a
         The closed form's answers and the policy's choices (roles, dropped rows).
     v, has_ahead, gap, v_ahead, a_ahead, has_dl, position, exit_position, deadline, t, relaxed
         The arrays :meth:`cdqp.Controller.solve_batch` validated, shape (N,).
+    tasks : int
+        ``< 0`` for the paper's controller, else the filter's task bits.
+    nominal : ndarray, shape (N,), optional
+        The filter's nominal accelerations (the objective's targets).
 
     Returns
     -------
@@ -211,14 +220,16 @@ def solve_batch_with_backend(backend, controller, result, v, has_ahead, gap, v_a
     n = v.shape[0]
     bounds = batch_bounds(controller, v, has_ahead, gap, v_ahead, a_ahead, has_dl,
                           position, exit_position, deadline, t)
-    masks = final_masks(bounds, result.role, result.dropped, has_ahead)
+    masks = final_masks(bounds, result.role, result.dropped, has_ahead, tasks)
     # an interval empty by less than FEAS_TOL (accepted by the policy) is sent as the
     # point [hi, hi], as in Controller._final_problem
-    thin = ((result.lo > result.hi)
-            & (result.lo <= result.hi + K.FEAS_TOL * (1 + np.abs(result.hi))))
+    with np.errstate(invalid="ignore"):  # (an emergency's hi may be -inf: not thin)
+        thin = ((result.lo > result.hi)
+                & (result.lo <= result.hi + K.FEAS_TOL * (1 + np.abs(result.hi))))
     thin = thin[:, None] & ~np.array(K.ROW_IS_UPPER)[None, :]
     bounds = np.where(thin, np.minimum(bounds, result.hi[:, None]), bounds)
-    targets = final_targets(bounds, result.role, result.conditions, controller._leader)
+    targets = (final_targets(bounds, result.role, result.conditions, controller._leader)
+               if nominal is None else nominal)
     solve_idx = np.flatnonzero(result.status != K.EMERGENCY)
     accel = result.accel.copy()
     failed = np.zeros(n, dtype=bool)
@@ -252,7 +263,7 @@ def solve_batch_with_backend(backend, controller, result, v, has_ahead, gap, v_a
     act = (act_rows.astype(np.int64) << np.arange(K.N_ROWS)).sum(axis=1) & masks
     active = np.where(result.status == K.EMERGENCY, result.active, act).astype(
         result.active.dtype)
-    status = np.where(failed, SOLVER_FAILED, result.status).astype(result.status.dtype)
+    status = np.where(failed, K.SOLVER_FAILED, result.status).astype(result.status.dtype)
     return dataclasses.replace(result, accel=accel, active=active, status=status,
                                backend=backend.name, messages=messages)
 
