@@ -335,3 +335,36 @@ def test_filter_lane_hands_on_the_filtered_action():
     # the same with a QP backend, vehicle by vehicle
     q = Controller(P, backend="osqp").filter_lane(nom, pos, v)
     assert np.max(np.abs(q.accel - lane.accel)) <= 1e-6
+
+
+@pytest.mark.parametrize("pred", ["communicated", "worst_case"])
+def test_standstill_floor_is_invariant_behind_a_slow_predecessor(pred):
+    """A vehicle ahead that stays below v_min (anything down to standstill): from the
+    standstill-floor safe set, the filter keeps gap >= delta between samples for any
+    nominal, never empties the rows, and never reverses (docs/filter.md, §3)."""
+    ctl = Controller(P, predecessor=pred)
+    rng = np.random.default_rng(23)
+    n, dt = 2000, P.dt
+    v = rng.uniform(0.0, P.v_max, n)
+    va = rng.uniform(0.0, P.v_min, n)
+    g0 = np.array([K.rear_safety_sampled(v[i], 0.0, va[i], 0.0, P.a_min, P.delta, dt)
+                   for i in range(n)])
+    gap = g0 + rng.uniform(0.0, 3.0, n)
+    worst = np.inf
+    for k in range(60):
+        lo = np.maximum(P.a_min, -va / dt)
+        hi = np.maximum(lo, np.minimum(P.a_max, (P.v_min - 0.01 - va) / dt))
+        ch = rng.random(n)
+        aa = np.where(ch < 0.4, lo, np.where(ch < 0.5, hi, rng.uniform(lo, hi)))
+        nom = rng.uniform(2 * P.a_min, 2 * P.a_max, n) if k % 2 else np.full(n, P.a_max)
+        r = ctl.filter_batch(nom, v, gap, va, aa if pred == "communicated" else None)
+        assert not np.any(r.status == K.EMERGENCY)
+        assert np.all(r.condition("ahead_below_min"))
+        a = r.accel
+        worst = min(worst, float(np.min(_min_gap(gap, v, va, a, aa, dt))))
+        gap = gap + (va - v) * dt + 0.5 * (aa - a) * dt * dt
+        v = v + a * dt
+        assert np.all(v >= -1e-12)
+        v = np.maximum(v, 0.0)
+        va = np.maximum(va + aa * dt, 0.0)
+    assert worst >= P.delta - 1e-9
