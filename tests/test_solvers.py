@@ -451,3 +451,27 @@ def test_filter_agrees_with_the_closed_form(name):
     ok = b.status != K.SOLVER_FAILED
     assert np.mean(~ok) <= tol(name, "fail_rate") + 1 / v.size
     assert np.max(np.abs(b.accel[ok] - ref_b.accel[ok])) <= tol(name, "agree")
+
+
+def test_import_cdqp_imports_no_solver_package():
+    """The registry lists backends from what is installed, importing none of them."""
+    import subprocess
+    import sys
+
+    code = ("import sys, cdqp; names = cdqp.available_backends(); "
+            "print(','.join(m for m in ('cvxpy', 'osqp', 'clarabel', 'qpsolvers', 'daqp', "
+            "'proxsuite', 'highspy') if m in sys.modules)); print(len(names))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.split("\n")
+    assert out[0] == "" and int(out[1]) == len(available_backends())
+
+
+def test_a_backend_that_fails_to_import_is_an_unknown_backend(monkeypatch):
+    import cdqp.solvers as S
+
+    monkeypatch.setitem(S._MODULES, "osqp", ("no_such_module_", "X", "osqp"))
+    monkeypatch.setitem(S._FACTORIES, "osqp", S._lazy("osqp"))
+    monkeypatch.setattr(S, "IMPORT_ERRORS", {})
+    with pytest.raises(UnknownBackendError, match=r'pip install "cdqp\[osqp\]"'):
+        get_backend("osqp")
+    assert "osqp" not in available_backends() and "osqp" in S.IMPORT_ERRORS

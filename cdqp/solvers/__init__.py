@@ -2,7 +2,8 @@
 
 The closed form (:mod:`cdqp.solvers.closed_form`) is always available and is the
 oracle the others are checked against. The others are detected at import, one module
-per backend (the trailing underscore keeps a module from shadowing its package):
+per backend (the trailing underscore keeps a module from shadowing its package), and
+listed without being imported: a backend's package is imported on first use.
 
 ==================  ========================  ===========  ==========================
 name                module                    extra        algorithm
@@ -20,7 +21,9 @@ through :func:`get_backend`.
 
 from __future__ import annotations
 
+import functools
 import importlib
+import importlib.util
 from collections.abc import Callable
 from typing import Any
 
@@ -38,34 +41,93 @@ __all__ = [
     "solver_options",
 ]
 
-_FACTORIES: dict[str, Callable[..., Backend]] = {"closed_form": ClosedFormBackend}
 #: backend name (or prefix) -> the pip extra that brings it
 _EXTRAS: dict[str, str] = {"osqp": "osqp", "clarabel": "clarabel", "cvxpy": "cvxpy",
                            "qpsolvers": "qpsolvers"}
 #: why a backend could not be imported (name -> ImportError text)
 IMPORT_ERRORS: dict[str, str] = {}
+#: backend name -> (cdqp module, class, the package it needs)
+_MODULES = {"osqp": ("osqp_", "OSQPBackend", "osqp"),
+            "clarabel": ("clarabel_", "ClarabelBackend", "clarabel"),
+            "cvxpy": ("cvxpy_", "CvxpyBackend", "cvxpy")}
+#: qpsolvers' solver names -> the module each needs (qpsolvers' own table); a backend
+#: is listed when its module is installed, and imported only when first used
+_QPSOLVERS_MODULES = {"clarabel": "clarabel", "cvxopt": "cvxopt", "daqp": "daqp",
+                      "ecos": "ecos", "gurobi": "gurobipy", "highs": "highspy",
+                      "hpipm": "hpipm_python", "mosek": "mosek", "osqp": "osqp",
+                      "piqp": "piqp", "proxqp": "proxsuite", "qpalm": "qpalm",
+                      "qpoases": "qpoases", "qpswift": "qpSWIFT", "quadprog": "quadprog",
+                      "scs": "scs"}
+_FACTORIES: dict[str, Callable[..., Backend]] = {"closed_form": ClosedFormBackend}
 
-# one module per backend; a missing package only removes that backend
-for _name, _module, _cls in (("osqp", "osqp_", "OSQPBackend"),
-                             ("clarabel", "clarabel_", "ClarabelBackend"),
-                             ("cvxpy", "cvxpy_", "CvxpyBackend")):
+
+def _installed(module: str) -> bool:
+    """Whether ``module`` can be imported, without importing it."""
     try:
-        _FACTORIES[_name] = getattr(importlib.import_module(f".{_module}", __name__), _cls)
-    except ImportError as exc:  # pragma: no cover - depends on the environment
-        IMPORT_ERRORS[_name] = str(exc)
+        return importlib.util.find_spec(module) is not None
+    except (ImportError, ValueError):  # pragma: no cover - a broken installation
+        return False
 
-try:
-    from .qpsolvers_ import QpsolversBackend, installed_solvers
-except ImportError as exc:  # pragma: no cover
-    IMPORT_ERRORS["qpsolvers"] = str(exc)
-else:
-    for _solver in installed_solvers():
-        _FACTORIES[f"qpsolvers:{_solver}"] = (
-            lambda _s=_solver, **opts: QpsolversBackend(_s, **opts))
+
+def _lazy(name: str) -> Callable[..., Backend]:
+    """A factory that imports backend ``name``'s module on first use."""
+    def factory(**options: Any) -> Backend:
+        return _load(name)(**options)
+    return factory
+
+
+def _load(name: str) -> Callable[..., Backend]:
+    """Import backend ``name`` (once) and return its real factory.
+
+    Raises
+    ------
+    UnknownBackendError
+        If its package turns out not to import; the error is kept in
+        :data:`IMPORT_ERRORS` and the backend is no longer listed.
+    """
+    try:
+        if name in _MODULES:
+            module, cls, _ = _MODULES[name]
+            real = getattr(importlib.import_module(f".{module}", __name__), cls)
+        else:
+            from .qpsolvers_ import QpsolversBackend, installed_solvers
+
+            solver = name.split(":", 1)[1]
+            if solver not in installed_solvers():
+                raise ImportError(f"qpsolvers does not find {solver!r} "
+                                  f"(it finds {installed_solvers()})")
+            real = functools.partial(QpsolversBackend, solver)
+    except ImportError as exc:
+        IMPORT_ERRORS[name.split(":", 1)[0]] = str(exc)
+        _FACTORIES.pop(name, None)
+        raise UnknownBackendError(
+            f"backend {name!r} could not be imported ({exc}); install it with: "
+            f'pip install "cdqp[{_EXTRAS[name.split(":", 1)[0]]}]"; installed: '
+            f"{available_backends()}") from None
+    _FACTORIES[name] = real
+    return real
+
+
+# listed without importing (qpsolvers' own registry imports every solver: seconds)
+for _name, (_module, _cls, _package) in _MODULES.items():
+    if _installed(_package):
+        _FACTORIES[_name] = _lazy(_name)
+    else:  # pragma: no cover - depends on the environment
+        IMPORT_ERRORS[_name] = f"No module named {_package!r}"
+if _installed("qpsolvers"):
+    for _solver, _needs in sorted(_QPSOLVERS_MODULES.items()):
+        if _installed(_needs):
+            _FACTORIES[f"qpsolvers:{_solver}"] = _lazy(f"qpsolvers:{_solver}")
+else:  # pragma: no cover
+    IMPORT_ERRORS["qpsolvers"] = "No module named 'qpsolvers'"
 
 
 def available_backends() -> list[str]:
-    """Names of the backends usable on this machine (``closed_form`` first)."""
+    """Names of the backends installed on this machine (``closed_form`` first).
+
+    Listed from what is installed, without importing any solver: a backend's module is
+    imported the first time :func:`get_backend` asks for it.
+    """
     return list(_FACTORIES)
 
 
