@@ -4,7 +4,9 @@
   traffic and the discard rule, shared with other engines (``docs/simulator.md``);
 * :func:`load_scenario` — built-ins (``"paper"``), TOML files, ``key=value`` overrides;
 * :func:`simulate` — the compiled fleet step; :func:`summarize` and :func:`write_run`
-  turn a :class:`SimResult` into ``summary.json``, Parquet files and figures.
+  turn a :class:`SimResult` into ``summary.json``, Parquet files and figures;
+* :class:`IDMParams` — the Intelligent Driver Model of ``nominal="idm"``, whose
+  acceleration cdqp's safety filter projects (compared with the paper's controller).
 
 Heavy optional parts (plots, Parquet) are imported only when used.
 """
@@ -13,11 +15,19 @@ from __future__ import annotations
 
 from .config import load_scenario
 from .engine import SimResult, simulate
-from .scenario import Candidates, EntryDecision, Scenario, draw_candidates, entry_feasible
+from .scenario import (
+    Candidates,
+    EntryDecision,
+    IDMParams,
+    Scenario,
+    draw_candidates,
+    entry_feasible,
+)
 
 __all__ = [
     "Candidates",
     "EntryDecision",
+    "IDMParams",
     "Scenario",
     "SimResult",
     "draw_candidates",

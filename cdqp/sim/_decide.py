@@ -1,4 +1,5 @@
-"""One vehicle's decision (Problem 1 rows + the paper's policy), compiled once.
+"""One vehicle's decision (Problem 1 rows + the paper's policy, or the IDM's nominal
+through cdqp's safety filter), compiled once.
 
 Kept in its own module so that its (slow) compilation is cached independently of the
 fleet kernel in :mod:`cdqp.sim._kernel`: numba invalidates a cache per source file.
@@ -40,6 +41,64 @@ def decide_vehicle(form, pred, lpol, v_min, v_max, a_min, a_max, delta, dt, eps,
         v_ahead, a_comm, ratio, True, p, s_exit, t_f, t)
     a, status, role, act, dropped, cond, _viol, _lo, _hi, rel = K.decide(
         bounds, g, h_d, passed, has_ahead, True, relaxed, lpol)
+    return a, status, role, act, dropped, cond, rel, g
+
+
+#: smallest gap [m] the IDM's interaction term divides by (a guard: the filter keeps
+#: ``gap >= delta > 0``, so it is never reached in a run)
+IDM_MIN_GAP = 1e-3
+
+
+@numba.njit(cache=True)
+def idm_accel(v, has_ahead, gap, v_ahead, v0, T, a, b, s0, exponent):
+    r"""The Intelligent Driver Model's acceleration [m/s^2] (Treiber et al. 2000).
+
+    ``a [1 - (v/v0)^exponent - (s*/s)^2]`` with ``s = gap`` [m] (bumper to bumper) and
+    ``s* = s0 + max(0, v T + v (v - v_ahead) / (2 sqrt(a b)))`` [m]; free road
+    (``a [1 - (v/v0)^exponent]``) without a vehicle ahead. The ``max(0, .)`` is the
+    usual regularisation (Treiber & Kesting 2013): without it a fast-receding vehicle
+    ahead would make ``s*`` negative and its square a spurious braking term.
+    """
+    x = v / v0
+    if exponent == 4.0:  # the usual exponent: two products instead of a pow call
+        x2 = x * x
+        free = 1.0 - x2 * x2
+    else:
+        free = 1.0 - x ** exponent
+    if not has_ahead:
+        return a * free
+    s = gap if gap > IDM_MIN_GAP else IDM_MIN_GAP
+    dyn = v * T + v * (v - v_ahead) / (2.0 * math.sqrt(a * b))
+    if dyn < 0.0:
+        dyn = 0.0
+    r = (s0 + dyn) / s
+    return a * (free - r * r)
+
+
+@numba.njit(cache=True)
+def filter_vehicle(form, pred, v_min, v_max, a_min, a_max, delta, dt, eps, code,
+                   mp0, mp1, mp2, mp3, v, has_ahead, gap, v_ahead, a_comm, p, s_exit,
+                   t_f, t, relaxed, tasks, nominal):
+    """:func:`cdqp.kernel.build_bounds_ext` then :func:`cdqp.kernel.decide_filter` of
+    ``nominal`` [m/s^2] with task bits ``tasks`` for one vehicle, out-of-model
+    conditions folded in (:func:`cdqp.kernel.with_out_of_model`).
+
+    Arguments as :func:`decide_vehicle`; returns the same
+    ``(a, status, role, active, dropped, cond, relaxed_out, g)``.
+    """
+    ratio = 0.0
+    if has_ahead:
+        ratio = K.flow_ratio_builtin(code, mp0, mp1, mp2, mp3, v, gap)
+    else:
+        gap = 0.0
+        v_ahead = 0.0
+    bounds, g, h_d, passed, oom = K.build_bounds_ext(
+        form, pred, v_min, v_max, a_min, a_max, delta, dt, eps, v, has_ahead, gap,
+        v_ahead, a_comm, ratio, True, p, s_exit, t_f, t)
+    res = K.decide_filter(bounds, g, h_d, passed, has_ahead, True, relaxed, tasks,
+                          nominal)
+    a, status, role, act, dropped, cond, _viol, _lo, _hi, rel = K.with_out_of_model(res,
+                                                                                    oom)
     return a, status, role, act, dropped, cond, rel, g
 
 

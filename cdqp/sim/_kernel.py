@@ -16,11 +16,12 @@ One control period ``[t_k, t_k + dt)`` with ``t_k = k dt``:
    vehicle arrays are re-sequenced (binary search + shift);
 3. **one pass, front to back** — vehicle ``i`` decides from the snapshot at ``t_k`` and,
    with the communicated predecessor model, the action ``a_{i-1}`` just decided
-   (Assumption 3): Problem 1 + the paper's policy (:func:`cdqp.kernel.decide`). Then the
-   bookkeeping (roles, platoon ids, events, counters, energy, between-sample gap
-   minimum) and the exact ZOH update ``p += v dt + a dt^2/2``, ``v += a dt``. The
-   snapshot values of vehicle ``i`` are kept in scalars, so vehicle ``i + 1`` still sees
-   the state at ``t_k``.
+   (Assumption 3): Problem 1 + the paper's policy (:func:`cdqp.kernel.decide`) or, with
+   the IDM nominal driver, the IDM's acceleration projected by cdqp's safety filter
+   (:func:`cdqp.kernel.decide_filter`). Then the bookkeeping (roles, platoon ids,
+   events, counters, energy, between-sample gap minimum) and the exact ZOH update
+   ``p += v dt + a dt^2/2``, ``v += a dt``. The snapshot values of vehicle ``i`` are
+   kept in scalars, so vehicle ``i + 1`` still sees the state at ``t_k``.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from .. import kernel as K
 from .._numba_cache import invalidate_stale_cache
 from ..drag import compiled_coefficient
 from . import _decide
-from ._decide import decide_vehicle, entry_code
+from ._decide import decide_vehicle, entry_code, filter_vehicle, idm_accel
 
 invalidate_stale_cache(__file__, *K.SOURCES, _decide.__file__)
 
@@ -51,40 +52,48 @@ ENTRY_T, EXIT_T, DEADLINE_T, ENERGY, ENERGY_BASE, PLATOON_T, MIN_GAP, TIME_ON, D
 NSF = 9
 SF_NAMES = ("entry_time", "exit_time", "deadline", "energy", "energy_baseline",
             "platoon_time", "min_gap", "time_on_road", "distance")
-# candidate stats, ints
-STATE, MISSED, REASON = range(3)
-NSI = 3
+# candidate stats, ints (NOM_MOD: vehicle-steps whose IDM nominal the filter changed)
+STATE, MISSED, REASON, NOM_MOD = range(4)
+NSI = 4
 PENDING, ON_ROAD, EXITED, DISCARDED = range(4)
 STATE_NAMES = ("pending", "on_road", "exited", "discarded")
 # counters
 (C_N, C_STEPS, C_VSTEPS, C_ENTERED, C_DISCARDED, C_EXITED, C_SPLITS, C_MERGES, C_RELAX,
  C_RESTORE, C_LATE, C_EMERG_EP, C_EMERG_STEPS, C_COLL_SAMPLE, C_COLL_BETWEEN, C_INPL_STEPS,
- C_LEADER_STEPS, C_NEXT_PID, C_NEXT_CAND, C_MISSED, C_EXITING) = range(21)
+ C_LEADER_STEPS, C_NEXT_PID, C_NEXT_CAND, C_MISSED, C_EXITING, C_NOM_MOD, C_NOM_DOWN,
+ C_NOM_UP) = range(24)
 COUNTER_NAMES = ("n_on_road", "steps", "vehicle_steps", "entered", "discarded", "exited",
                  "splits", "merges", "deadline_relaxations", "deadline_restorations",
                  "late_leader_episodes", "emergency_episodes", "emergency_steps",
                  "collisions_at_samples", "collisions_between_samples",
                  "platoon_vehicle_steps", "leader_vehicle_steps", "platoons_started",
-                 "candidates_processed", "deadline_misses", "exiting")
+                 "candidates_processed", "deadline_misses", "exiting",
+                 "nominal_modified", "nominal_lowered", "nominal_raised")
 # histograms of the bit masks (expanded to per-row counts in Python: O(1) per vehicle)
-N_MASKS = 1 << 9
+N_MASKS = 1 << K.N_ROWS
+N_COND_MASKS = 1 << len(K.COND_NAMES)
 O_ACTM = 24
 O_DROPM = O_ACTM + N_MASKS
 O_CONDM = O_DROPM + N_MASKS
-O_STATUS = O_CONDM + N_MASKS
+O_STATUS = O_CONDM + N_COND_MASKS
 O_PHIST = O_STATUS + len(K.STATUS_NAMES)
 MAX_PLATOON = 64
-N_CNT = O_PHIST + MAX_PLATOON + 1
+# active-row masks of the vehicle-steps whose IDM nominal the filter changed
+O_MODM = O_PHIST + MAX_PLATOON + 1
+N_CNT = O_MODM + N_MASKS
 # run-wide float accumulators
 G_MIN_GAP, G_MIN_GAP_BETWEEN, G_V_OVER, G_V_UNDER, G_A_OVER, G_A_UNDER, G_ENERGY, \
-    G_ENERGY_BASE, G_VTIME, G_PTIME = range(10)
-NG = 10
+    G_ENERGY_BASE, G_VTIME, G_PTIME, G_NOM_ABS, G_NOM_MAX = range(12)
+NG = 12
 # config floats / ints
 (F_VMIN, F_VMAX, F_AMIN, F_AMAX, F_DELTA, F_DT, F_EPS, F_LEN, F_MP0, F_MP1, F_MP2, F_MP3,
- F_KDRAG, F_PGAP, F_PVTOL) = range(15)
-NCF = 15
-I_FORM, I_PRED, I_LEADER, I_CODE, I_REC_EVERY, I_NSTEPS = range(6)
-NCI = 6
+ F_KDRAG, F_PGAP, F_PVTOL, F_IDM_V0, F_IDM_T, F_IDM_A, F_IDM_B, F_IDM_S0,
+ F_IDM_EXP) = range(21)
+NCF = 21
+I_FORM, I_PRED, I_LEADER, I_CODE, I_REC_EVERY, I_NSTEPS, I_NOMINAL, I_TASKS = range(8)
+NCI = 8
+# nominal drivers (index into cdqp.sim.scenario.NOMINALS)
+NOMINAL_PAPER, NOMINAL_IDM = 0, 1
 # events
 EV_ENTRY, EV_EXIT, EV_DISCARD, EV_SPLIT, EV_MERGE, EV_RELAX, EV_RESTORE, EV_LATE_START, \
     EV_LATE_END, EV_EMERGENCY, EV_COLLISION, EV_DEADLINE_MISS = range(12)
@@ -93,13 +102,13 @@ EVENT_NAMES = ("entry", "exit", "discard", "split", "merge", "deadline_relaxed",
                "collision", "deadline_miss")
 EVENTS_PER_VEHICLE_STEP = 7
 # records
-R_T, R_P, R_V, R_A, R_AAPP, R_GAP, R_G = range(7)
-NRF = 7
+R_T, R_P, R_V, R_A, R_AAPP, R_GAP, R_G, R_ANOM = range(8)
+NRF = 8
 RI_VID, RI_ROLE, RI_PID, RI_STATUS, RI_ACT, RI_DROP, RI_COND, RI_INPL = range(8)
 NRI = 8
 # external decisions (Python backends)
-X_A, X_G = 0, 1
-NXF = 2
+X_A, X_G, X_NOM = 0, 1, 2
+NXF = 3
 XI_STATUS, XI_ROLE, XI_ACT, XI_DROP, XI_COND, XI_REL = range(6)
 NXI = 6
 # reasons run_chunk returns early
@@ -107,6 +116,9 @@ OK, NEED_VEHICLES, NEED_RECORDS, NEED_EVENTS = range(4)
 
 #: gaps below delta by more than this [m] count as collisions (float rounding allowance)
 COLLISION_TOL = 1e-9
+#: an IDM nominal counts as modified when the filter moved it by more than this [m/s^2]
+#: (the closed form returns a safe nominal exactly; a QP backend within its tolerance)
+NOMINAL_TOL = 1e-6
 
 
 @numba.njit(cache=True)
@@ -304,7 +316,14 @@ def _flush_platoon(cnt, size):
 @numba.njit(cache=True)
 def step_pass(k, vf, vi, sf, si, cnt, gl, cf, ci, ev_f, ev_i, rec_f, rec_i, bufn,
               xf, xi, use_external):
-    """Decide (or take ``xf``/``xi`` decisions), book-keep and move every vehicle."""
+    """Decide (or take ``xf``/``xi`` decisions), book-keep and move every vehicle.
+
+    With the IDM nominal driver (``ci[I_NOMINAL] == NOMINAL_IDM``) each vehicle's IDM
+    acceleration is filtered (tasks ``ci[I_TASKS]``); unless the tasks are the
+    paper's, the role is then gap-based: a *follower* is a vehicle in a platoon
+    (``gap <= delta + platoon_gap`` and ``|v_hat| <= platoon_speed_tol``), every other
+    vehicle leads its own platoon. The filter's changes to the nominals are counted.
+    """
     dt = cf[F_DT]
     t = k * dt
     v_min = cf[F_VMIN]
@@ -328,6 +347,9 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, cf, ci, ev_f, ev_i, rec_f, rec_i, bufn
     every = ci[I_REC_EVERY]
     record = every > 0 and k % every == 0
     communicated = pred == K.PRED_COMMUNICATED
+    idm = ci[I_NOMINAL] == NOMINAL_IDM
+    tasks = ci[I_TASKS]
+    gap_roles = idm and (tasks & K.TASK_PAPER) == 0
     n = cnt[C_N]
     prev_p = 0.0
     prev_v = 0.0
@@ -345,6 +367,7 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, cf, ci, ev_f, ev_i, rec_f, rec_i, bufn
             gap = prev_p - L - p
             v_a = prev_v
             a_a = vf[A, i - 1]  # decided earlier in this pass
+        a_nom = math.nan
         if use_external:
             a = xf[X_A, i]
             gval = xf[X_G, i]
@@ -354,12 +377,39 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, cf, ci, ev_f, ev_i, rec_f, rec_i, bufn
             dropped = xi[XI_DROP, i]
             cond = xi[XI_COND, i]
             rel = xi[XI_REL, i] != 0
+            if idm:
+                a_nom = xf[X_NOM, i]
+        elif idm:
+            a_comm = a_a if communicated else math.nan
+            a_nom = idm_accel(v, has_ahead, gap, v_a, cf[F_IDM_V0], cf[F_IDM_T],
+                              cf[F_IDM_A], cf[F_IDM_B], cf[F_IDM_S0], cf[F_IDM_EXP])
+            a, status, role, act, dropped, cond, rel, gval = filter_vehicle(
+                form, pred, v_min, v_max, a_min, a_max, delta, dt, eps, code, mp0, mp1,
+                mp2, mp3, v, has_ahead, gap, v_a, a_comm, p, vf[S, i], vf[TF, i], t,
+                vi[RELAXED, i] != 0, tasks, a_nom)
         else:
             a_comm = a_a if communicated else math.nan
             a, status, role, act, dropped, cond, rel, gval = decide_vehicle(
                 form, pred, lpol, v_min, v_max, a_min, a_max, delta, dt, eps, code, mp0,
                 mp1, mp2, mp3, v, has_ahead, gap, v_a, a_comm, p, vf[S, i], vf[TF, i], t,
                 vi[RELAXED, i] != 0)
+        if idm:
+            if gap_roles:  # the filter has no roles: the platoon definition gives them
+                role = K.LEADER
+                if has_ahead and gap <= pgap and abs(v - v_a) <= pvtol:
+                    role = K.FOLLOWER
+            change = a - a_nom
+            if abs(change) > NOMINAL_TOL:
+                cnt[C_NOM_MOD] += 1
+                cnt[O_MODM + act] += 1
+                si[NOM_MOD, vid] += 1
+                if change < 0.0:
+                    cnt[C_NOM_DOWN] += 1
+                else:
+                    cnt[C_NOM_UP] += 1
+                gl[G_NOM_ABS] += abs(change)
+                if abs(change) > gl[G_NOM_MAX]:
+                    gl[G_NOM_MAX] = abs(change)
         vf[A, i] = a
         # ---- roles, platoons, events --------------------------------------------------
         prev_role = vi[ROLE, i]
@@ -444,6 +494,7 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, cf, ci, ev_f, ev_i, rec_f, rec_i, bufn
             rec_f[R_AAPP, j] = a  # applied = commanded (no actuator model, no clipping)
             rec_f[R_GAP, j] = gap if has_ahead else math.nan
             rec_f[R_G, j] = gval
+            rec_f[R_ANOM, j] = a_nom
             rec_i[RI_VID, j] = vid
             rec_i[RI_ROLE, j] = role
             rec_i[RI_PID, j] = vi[PID, i]

@@ -3,7 +3,10 @@
 :func:`run_simulator_benchmark` is what ``benchmarks/bench_simulator.py`` (and a later
 ``cdqp bench simulator``) call. It reports the *simulation-only* time (the compiled
 steps, excluding compilation/cache loading, drawing the traffic and writing outputs) as
-medians over repeats with their spread, and vehicle-steps per second.
+medians over repeats with their spread, and vehicle-steps per second. The paper run
+and the scale run are also timed with the IDM nominal driver filtered by cdqp
+(``nominal="idm"``; scenario names ``paper+idm``, ``scale100km+idm``), without the
+paper controller's comparison run.
 """
 
 from __future__ import annotations
@@ -43,14 +46,15 @@ def _time_runs(scenario: Scenario, repeats: int, record_every: int) -> dict[str,
     on_road = 0
     for _ in range(repeats):
         t0 = time.perf_counter()
-        r = simulate(scenario, 0, record_every=record_every)
+        r = simulate(scenario, 0, record_every=record_every, compare=False)
         walls.append(time.perf_counter() - t0)
         sims.append(r.sim_time)
         cpus.append(r.info["sim_cpu_time"])
         steps = r.vehicle_steps
         on_road = max(on_road, int(r.counters["entered"] - r.counters["exited"]))
     s = np.asarray(sims)
-    return {"scenario": scenario.name, "predecessor": scenario.predecessor,
+    return {"scenario": scenario.name, "nominal": scenario.nominal,
+            "predecessor": scenario.predecessor,
             "record_every": record_every, "repeats": repeats,
             "vehicle_steps": steps, "vehicles_on_road_max": on_road,
             "sim_time_median_s": float(np.median(s)), "sim_time_min_s": float(s.min()),
@@ -82,12 +86,18 @@ def run_simulator_benchmark(quick: bool = False, out_dir: str | Path | None = No
     dur = 5.0 if quick else 20.0
     paper = Scenario()
     simulate(paper.replace(duration=1.0), 0)  # compile or load the cache once
+    paper_idm = paper.replace(name="paper+idm", nominal="idm")
+    scale = scale_scenario(duration=dur)
+    scale_idm = scale.replace(name=f"{scale.name}+idm", nominal="idm")
     cases = [
         _time_runs(paper, repeats, 1),
         _time_runs(paper, repeats, 0),
-        _time_runs(scale_scenario(duration=dur), scale_reps, 0),
+        _time_runs(paper_idm, repeats, 1),
+        _time_runs(paper_idm, repeats, 0),
+        _time_runs(scale, scale_reps, 0),
         _time_runs(scale_scenario(duration=dur, predecessor="worst_case"), scale_reps, 0),
-        _time_runs(scale_scenario(duration=dur), scale_reps, 10),
+        _time_runs(scale, scale_reps, 10),
+        _time_runs(scale_idm, scale_reps, 0),
     ]
     out = {"cases": cases, "machine": {"python": platform.python_version(),
                                        "platform": platform.platform(),

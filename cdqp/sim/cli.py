@@ -2,7 +2,8 @@
 
 Resolves the scenario (built-in or file, then overrides; any bad key or value is a
 :class:`~cdqp.errors.ConfigError` before anything runs), simulates it, writes the
-outputs atomically into ``--out`` and prints a summary table.
+outputs atomically into ``--out`` and prints a summary table (with ``--set
+nominal=idm`` also the comparison with the paper's controller on the same traffic).
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
     from ..errors import ConfigError
     from .config import load_scenario
     from .engine import simulate
-    from .metrics import summary_table
+    from .metrics import comparison_table, summary_table
     from .output import write_run
 
     overrides = list(args.overrides)
@@ -68,6 +69,10 @@ def run(args: argparse.Namespace) -> int:
                           and sys.stderr.isatty())
     summary = write_run(result, out, figures=not args.no_figures)
     print(summary_table(summary))
+    if "comparison" in summary:  # IDM runs: beside the paper's controller, same traffic
+        print()
+        print(comparison_table(summary))
+        print()
     for line in captured_report(printed):
         print(line)
     print(f"outputs: {out}/ (trajectories.parquet, events.parquet, vehicles.parquet, "

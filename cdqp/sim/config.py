@@ -3,8 +3,9 @@
 Layout of a config file (``cdqp/scenarios/paper.toml`` is the built-in ``paper``): the
 top-level keys are the fields of :class:`~cdqp.sim.scenario.Scenario`; ``[params]``
 holds :class:`~cdqp.Params` fields; ``[drag]`` has ``name`` (``zabat``,
-``hussein_rakha``, ``quadratic``) and the model's fields. A key left out keeps its
-default. Overrides use dotted keys and TOML values (``params.v_min=22``,
+``hussein_rakha``, ``quadratic``) and the model's fields; ``[idm]`` holds
+:class:`~cdqp.sim.IDMParams` fields (used with ``nominal = "idm"``). A key left out
+keeps its default. Overrides use dotted keys and TOML values (``params.v_min=22``,
 ``duration=60``, ``on_ramps=[100, 600]``); a value that is not valid TOML is taken as a
 string (``form=continuous``).
 """

@@ -8,10 +8,17 @@ fill and growing the vehicle arrays if the road holds more vehicles than foresee
 other backend routes each decision through :meth:`cdqp.Controller.solve` (Python, front
 to back so the communicated predecessor model holds) — slow but correct; the
 bookkeeping and motion stay compiled and identical.
+
+With ``scenario.nominal == "idm"`` every vehicle's nominal acceleration is the
+Intelligent Driver Model's, filtered by cdqp (:func:`cdqp.kernel.decide_filter`, or
+:meth:`cdqp.Controller.filter` on the Python path), and :func:`simulate` also runs the
+paper's controller on the same candidates (``SimResult.reference``) for the summary's
+comparison.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -22,7 +29,7 @@ import numpy as np
 from .. import kernel as K
 from ..params import FORMS, LEADER_POLICIES, PREDECESSOR_MODELS
 from . import _kernel as SK
-from .scenario import Candidates, Scenario, draw_candidates
+from .scenario import NOMINALS, Candidates, Scenario, draw_candidates
 
 __all__ = ["SimResult", "simulate"]
 
@@ -39,14 +46,16 @@ class SimResult:
     records : dict of str -> ndarray, or None
         Trajectory rows (``t, vehicle_id, position, speed, accel, accel_applied, gap,
         safety_value, role, platoon_id, status, active, dropped, conditions,
-        in_platoon``) when recording was on.
+        in_platoon``, and ``a_nominal`` [m/s^2] with the IDM nominal driver) when
+        recording was on.
     events : dict of str -> ndarray
         ``time, vehicle_id, kind, value, detail`` (codes; names in
         :data:`cdqp.sim._kernel.EVENT_NAMES`).
     vehicles : dict of str -> ndarray
         Per-candidate statistics (``state``, ``entry_time``, ``exit_time``,
         ``deadline``, ``energy``, ``energy_baseline``, ``platoon_time``, ``min_gap``,
-        ``time_on_road``, ``distance``, ``deadline_missed``, ``discard_reason``).
+        ``time_on_road``, ``distance``, ``deadline_missed``, ``discard_reason``; with
+        the IDM nominal driver also ``nominal_modified_steps``).
     counters : dict of str -> int
     activity : dict of str -> dict
         Counts of vehicle-steps per active row, dropped row, condition and status.
@@ -62,6 +71,9 @@ class SimResult:
     info : dict
         ``sim_cpu_time``: CPU time of the stepping [s] (less sensitive to a loaded
         machine than ``sim_time``).
+    reference : SimResult or None
+        With the IDM nominal driver: the paper's controller on the same candidates and
+        seed (recording off), for the comparison in the summary.
     """
 
     scenario: Scenario
@@ -79,6 +91,7 @@ class SimResult:
     sim_time: float
     vehicle_steps: int = 0
     info: dict[str, Any] = field(default_factory=dict)
+    reference: SimResult | None = None
 
 
 def _config_arrays(sc: Scenario, record_every: int) -> tuple[np.ndarray, np.ndarray]:
@@ -92,6 +105,9 @@ def _config_arrays(sc: Scenario, record_every: int) -> tuple[np.ndarray, np.ndar
     cf[SK.F_KDRAG] = sc.drag.k
     cf[SK.F_PGAP] = sc.platoon_gap
     cf[SK.F_PVTOL] = sc.platoon_speed_tol
+    idm = sc.idm
+    cf[SK.F_IDM_V0], cf[SK.F_IDM_T], cf[SK.F_IDM_A] = idm.v0, idm.T, idm.a
+    cf[SK.F_IDM_B], cf[SK.F_IDM_S0], cf[SK.F_IDM_EXP] = idm.b, idm.s0, idm.exponent
     ci = np.zeros(SK.NCI, np.int64)
     ci[SK.I_FORM] = FORMS.index(sc.form)
     ci[SK.I_PRED] = PREDECESSOR_MODELS.index(sc.predecessor)
@@ -99,7 +115,16 @@ def _config_arrays(sc: Scenario, record_every: int) -> tuple[np.ndarray, np.ndar
     ci[SK.I_CODE] = sc.drag.kernel_code
     ci[SK.I_REC_EVERY] = record_every
     ci[SK.I_NSTEPS] = sc.n_steps
+    ci[SK.I_NOMINAL] = NOMINALS.index(sc.nominal)
+    ci[SK.I_TASKS] = _task_bits(sc.filter_tasks)
     return cf, ci
+
+
+def _task_bits(tasks: str | tuple[str, ...]) -> int:
+    """The :func:`cdqp.kernel.decide_filter` task bits of ``Scenario.filter_tasks``."""
+    from ..controller import task_code
+
+    return task_code(tasks)
 
 
 class _Buffers:
@@ -148,7 +173,8 @@ class _Buffers:
 def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
              record_every: int = 1, progress: bool = False, chunk_steps: int = 100,
              candidates: Candidates | None = None,
-             python_decisions: bool | None = None) -> SimResult:
+             python_decisions: bool | None = None,
+             compare: bool | None = None) -> SimResult:
     """Simulate ``scenario`` (paper §IV) and return everything it produced.
 
     Parameters
@@ -168,6 +194,11 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
     python_decisions : bool, optional
         Force (True) or forbid (False) the Python decision path; default: used exactly
         when ``scenario.backend != "closed_form"``.
+    compare : bool, optional
+        Also run the paper's controller (``nominal="paper"``) on the same candidates,
+        recording off, into ``SimResult.reference``; default: exactly when
+        ``scenario.nominal != "paper"``. Its time is in neither ``wall_time`` nor
+        ``sim_time`` (``info["reference_wall_time"]``).
 
     Returns
     -------
@@ -258,15 +289,29 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
     SK.remove_exited(n_steps * p.dt, vf, vi, sf, si, cnt, buf.ev_f, buf.ev_i, buf.bufn)
     SK.flush_on_road(vf, vi, sf, cnt)
     final_t = n_steps * p.dt
-    return _assemble(scenario, seed, candidates, buf, sf, si, cnt, gl, record_every,
-                     final_t, wall0, sim_time, vf, vi, sim_cpu)
+    result = _assemble(scenario, seed, candidates, buf, sf, si, cnt, gl, record_every,
+                       final_t, wall0, sim_time, vf, vi, sim_cpu)
+    if compare is None:
+        compare = scenario.nominal != "paper"
+    if compare:
+        w0 = time.perf_counter()
+        ref = simulate(scenario.replace(nominal="paper"), seed, record_every=0,
+                       chunk_steps=chunk_steps, candidates=candidates,
+                       python_decisions=python_decisions, compare=False)
+        info = {**result.info, "reference_wall_time": time.perf_counter() - w0}
+        result = dataclasses.replace(result, reference=ref, info=info)
+    return result
 
 
 def _python_chunk(ctl, k0, k1, vf, vi, sf, si, cnt, gl, cf, ci, cand, buf, scenario):
     """The decision step in Python through ``ctl.solve`` (any backend)."""
     from ..state import VehicleState
+    from ._decide import idm_accel
 
     communicated = scenario.predecessor == "communicated"
+    idm = scenario.nominal == "idm"
+    tasks = scenario.filter_tasks
+    ip = scenario.idm
     row_bits = {name: 1 << j for j, name in enumerate(K.ROW_NAMES)}
     cond_bits = {name: 1 << j for j, name in enumerate(K.COND_NAMES)}
     L = scenario.params.vehicle_length
@@ -286,10 +331,18 @@ def _python_chunk(ctl, k0, k1, vf, vi, sf, si, cnt, gl, cf, ci, cand, buf, scena
                       "v_ahead": float(vf[SK.V, i - 1])}
                 if communicated:
                     kw["a_ahead"] = float(xf[SK.X_A, i - 1])
-            r = ctl.solve(VehicleState(
+            state = VehicleState(
                 v=float(vf[SK.V, i]), position=float(vf[SK.P, i]),
                 exit_position=float(vf[SK.S, i]), deadline=float(vf[SK.TF, i]), t=t,
-                deadline_relaxed=bool(vi[SK.RELAXED, i]), **kw))
+                deadline_relaxed=bool(vi[SK.RELAXED, i]), **kw)
+            if idm:
+                nominal = float(idm_accel(state.v, i > 0, kw.get("gap", 0.0),
+                                          kw.get("v_ahead", 0.0), ip.v0, ip.T, ip.a, ip.b,
+                                          ip.s0, ip.exponent))
+                xf[SK.X_NOM, i] = nominal
+                r = ctl.filter(state, nominal, tasks=tasks)
+            else:
+                r = ctl.solve(state)
             xf[SK.X_A, i] = r.accel
             xf[SK.X_G, i] = r.safety_value
             xi[SK.XI_STATUS, i] = K.STATUS_NAMES.index(r.status)
@@ -319,18 +372,23 @@ def _assemble(scenario, seed, candidates, buf, sf, si, cnt, gl, record_every, fi
                    "platoon_id": ri[SK.RI_PID], "status": ri[SK.RI_STATUS],
                    "active": ri[SK.RI_ACT], "dropped": ri[SK.RI_DROP],
                    "conditions": ri[SK.RI_COND], "in_platoon": ri[SK.RI_INPL] != 0}
+        if scenario.nominal != "paper":
+            records["a_nominal"] = rf[SK.R_ANOM]
     vehicles = {name: sf[j].copy() for j, name in enumerate(SK.SF_NAMES)}
     vehicles["state"] = si[SK.STATE].copy()
     vehicles["deadline_missed"] = si[SK.MISSED] != 0
     vehicles["discard_reason"] = si[SK.REASON].copy()
+    if scenario.nominal != "paper":
+        vehicles["nominal_modified_steps"] = si[SK.NOM_MOD].copy()
     on_road = vehicles["state"] == SK.ON_ROAD
     vehicles["late_on_road"] = on_road & (vehicles["deadline"] < final_t)
     counters = {name: int(cnt[j]) for j, name in enumerate(SK.COUNTER_NAMES)}
-    masks = np.arange(SK.N_MASKS)
 
     def per_bit(offset: int, names: tuple[str, ...]) -> dict[str, int]:
-        h = cnt[offset:offset + SK.N_MASKS]
-        return {nm: int(h[(masks >> j) & 1 == 1].sum()) for j, nm in enumerate(names)}
+        size = 1 << len(names)
+        h = cnt[offset:offset + size]
+        m = np.arange(size)
+        return {nm: int(h[(m >> j) & 1 == 1].sum()) for j, nm in enumerate(names)}
 
     activity = {
         "active": per_bit(SK.O_ACTM, K.ROW_NAMES),
@@ -338,6 +396,8 @@ def _assemble(scenario, seed, candidates, buf, sf, si, cnt, gl, record_every, fi
         "conditions": per_bit(SK.O_CONDM, K.COND_NAMES),
         "status": {nm: int(cnt[SK.O_STATUS + j]) for j, nm in enumerate(K.STATUS_NAMES)},
     }
+    if scenario.nominal != "paper":
+        activity["nominal_modified_active"] = per_bit(SK.O_MODM, K.ROW_NAMES)
     totals = {"min_gap_at_samples": float(gl[SK.G_MIN_GAP]),
               "min_gap_between_samples": float(gl[SK.G_MIN_GAP_BETWEEN]),
               "max_speed_above_v_max": float(gl[SK.G_V_OVER]),
@@ -345,7 +405,9 @@ def _assemble(scenario, seed, candidates, buf, sf, si, cnt, gl, record_every, fi
               "max_accel_above_a_max": float(gl[SK.G_A_OVER]),
               "max_accel_below_a_min": float(gl[SK.G_A_UNDER]),
               "energy": float(gl[SK.G_ENERGY]), "energy_baseline": float(gl[SK.G_ENERGY_BASE]),
-              "vehicle_time": float(gl[SK.G_VTIME]), "platoon_time": float(gl[SK.G_PTIME])}
+              "vehicle_time": float(gl[SK.G_VTIME]), "platoon_time": float(gl[SK.G_PTIME]),
+              "nominal_abs_change": float(gl[SK.G_NOM_ABS]),
+              "nominal_max_abs_change": float(gl[SK.G_NOM_MAX])}
     return SimResult(
         scenario=scenario, seed=seed if isinstance(seed, (int, np.integer)) else None,
         candidates=candidates, records=records, events=events, vehicles=vehicles,

@@ -14,6 +14,13 @@ Definitions (also in ``docs/simulator.md``):
   displacement of period ``k``; the **baseline** evaluates the *same* trajectories with
   no drafting benefit, ``F(v_k, inf)`` (i.e. :class:`~cdqp.drag.QuadraticDrag` with the
   same ``k``).
+
+With the IDM nominal driver (``nominal="idm"``) the role has no policy behind it
+(unless ``filter_tasks="paper"``): a *follower* is then exactly a vehicle in a platoon
+by the definition above, and everyone else leads. The summary adds a ``nominal`` block
+(how often and how much the filter changed the IDM's accelerations) and a
+``comparison`` block: the headline numbers of this run beside those of the paper's
+controller on the same candidates (:attr:`SimResult.reference`).
 """
 
 from __future__ import annotations
@@ -28,10 +35,38 @@ from ._decide import ENTRY_REASONS
 from .engine import SimResult
 from .scenario import scenario_to_dict
 
-__all__ = ["PLATOON_DEFINITION", "summarize", "summary_table"]
+__all__ = ["COMPARISON_KEYS", "PLATOON_DEFINITION", "comparison_table", "headline",
+           "summarize", "summary_table"]
 
 PLATOON_DEFINITION = ("follower with gap <= delta + platoon_gap and |v_hat| <= "
                       "platoon_speed_tol")
+#: the platoon definition of an IDM run with gap-based roles
+PLATOON_DEFINITION_GAP_ROLES = ("vehicle with a vehicle ahead at gap <= delta + "
+                                "platoon_gap and |v_hat| <= platoon_speed_tol (IDM "
+                                "nominal: the role is this test, there is no policy)")
+
+#: the numbers of :func:`headline`, with their labels and formats for the table
+COMPARISON_KEYS = (
+    ("entered", "entered", "{:d}"),
+    ("discarded", "discarded", "{:d}"),
+    ("exited", "exited", "{:d}"),
+    ("throughput_veh_per_h", "throughput (exits) [veh/h]", "{:.0f}"),
+    ("distance_km", "vehicle-km", "{:.2f}"),
+    ("mean_speed_mps", "mean speed [m/s]", "{:.3f}"),
+    ("energy_total_J", "drag energy [MJ]", "MJ"),
+    ("energy_baseline_J", "no-drafting baseline [MJ]", "MJ"),
+    ("energy_saving_fraction", "drag energy saving", "%"),
+    ("energy_per_km_J", "drag energy per vehicle-km [kJ]", "kJ"),
+    ("platoon_share", "platoon share of vehicle-time", "%"),
+    ("platoon_mean_size", "platoon size (mean)", "{:.2f}"),
+    ("platoon_max_size", "platoon size (max)", "{:d}"),
+    ("collisions", "collisions", "{:d}"),
+    ("min_gap_m", "min gap [m]", "{:.6f}"),
+    ("deadline_misses", "deadline misses", "{:d}"),
+    ("emergency_vehicle_steps", "emergency vehicle-steps", "{:d}"),
+    ("splits", "splits", "{:d}"),
+    ("merges", "merges", "{:d}"),
+)
 
 
 def _f(x: float) -> float | None:
@@ -68,6 +103,7 @@ def summarize(result: SimResult) -> dict[str, Any]:
     kinds = result.events["kind"]
     n_ev = {name: int(np.count_nonzero(kinds == j)) for j, name in enumerate(SK.EVENT_NAMES)}
     delta = sc.params.delta
+    gap_roles = sc.nominal != "paper" and sc.filter_tasks != "paper"
     summary: dict[str, Any] = {
         "scenario": sc.name,
         "seed": result.seed,
@@ -111,7 +147,8 @@ def summarize(result: SimResult) -> dict[str, Any]:
             "platoons_started": c["platoons_started"],
         },
         "platoons": {
-            "definition": PLATOON_DEFINITION,
+            "definition": (PLATOON_DEFINITION_GAP_ROLES if gap_roles
+                           else PLATOON_DEFINITION),
             "platoon_gap_m": sc.platoon_gap,
             "platoon_speed_tol_mps": sc.platoon_speed_tol,
             "share_of_vehicle_time": (tot["platoon_time"] / tot["vehicle_time"]
@@ -139,7 +176,8 @@ def summarize(result: SimResult) -> dict[str, Any]:
             "per_km_J": e / km if km > 0 else 0.0,
             "distance_km": km,
         },
-        "constraint_activity_vehicle_steps": result.activity,
+        "constraint_activity_vehicle_steps": {k: v for k, v in result.activity.items()
+                                              if k != "nominal_modified_active"},
         "vehicle_steps": result.vehicle_steps,
         "config": scenario_to_dict(sc),
         "timing": {
@@ -150,7 +188,123 @@ def summarize(result: SimResult) -> dict[str, Any]:
                                     if result.sim_time > 0 else None),
         },
     }
+    if sc.nominal != "paper":
+        _add_nominal(summary, result)
     return summary
+
+
+def _add_nominal(summary: dict[str, Any], result: SimResult) -> None:
+    """The ``nominal`` and ``comparison`` blocks of an IDM run (in place)."""
+    sc = result.scenario
+    c = result.counters
+    tot = result.totals
+    n = result.vehicle_steps
+    mod = c["nominal_modified"]
+    tasks = sc.filter_tasks
+    nominal = {
+        "model": sc.nominal,
+        "idm": sc.idm.as_dict(),
+        "filter_tasks": tasks if isinstance(tasks, str) else list(tasks),
+        "vehicle_steps": n,
+        "modified_vehicle_steps": mod,
+        "modified_share": mod / n if n else 0.0,
+        "lowered_vehicle_steps": c["nominal_lowered"],
+        "raised_vehicle_steps": c["nominal_raised"],
+        "mean_abs_change_when_modified_mps2": (tot["nominal_abs_change"] / mod if mod
+                                               else 0.0),
+        "max_abs_change_mps2": tot["nominal_max_abs_change"],
+        "modified_vehicle_steps_by_active_row": result.activity["nominal_modified_active"],
+    }
+    # (keep the block order readable: nominal and comparison before config and timing)
+    timing = summary.pop("timing")
+    config = summary.pop("config")
+    summary["nominal"] = nominal
+    ref = result.reference
+    if ref is not None:
+        ref_summary = summarize(ref)
+        summary["comparison"] = {
+            "traffic": f"the same candidates (seed {result.seed}); only the controller "
+                       "differs",
+            "idm_filtered": headline(summary),
+            "paper": headline(ref_summary),
+        }
+        timing["paper_reference_sim_time_s"] = ref.sim_time
+        timing["paper_reference_vehicle_steps_per_s"] = (
+            ref.vehicle_steps / ref.sim_time if ref.sim_time > 0 else None)
+    summary["config"] = config
+    summary["timing"] = timing
+
+
+def headline(summary: dict[str, Any]) -> dict[str, Any]:
+    """The numbers a comparison of two controllers shows (keys of :data:`COMPARISON_KEYS`).
+
+    ``throughput_veh_per_h``: vehicles that reached their exit, per hour of the run;
+    ``mean_speed_mps``: vehicle-km over vehicle-time; energies [J] over all entered
+    vehicles (compare ``energy_per_km_J`` and ``energy_saving_fraction`` when the
+    two runs admitted different vehicles).
+    """
+    s = summary
+    pl = s["platoons"]
+    en = s["energy"]
+    vt = pl["vehicle_time_s"]
+    return {
+        "entered": s["entered"],
+        "discarded": s["discarded"],
+        "exited": s["exited"],
+        "throughput_veh_per_h": s["exited"] / s["duration_s"] * 3600.0,
+        "distance_km": en["distance_km"],
+        "mean_speed_mps": en["distance_km"] * 1000.0 / vt if vt > 0 else 0.0,
+        "energy_total_J": en["total_J"],
+        "energy_baseline_J": en["baseline_no_drafting_J"],
+        "energy_saving_fraction": en["saving_fraction"],
+        "energy_per_km_J": en["per_km_J"],
+        "platoon_share": pl["share_of_vehicle_time"],
+        "platoon_mean_size": pl["mean_size"],
+        "platoon_max_size": pl["max_size"],
+        "collisions": s["safety"]["collisions"],
+        "min_gap_m": s["safety"]["min_gap_m"],
+        "deadline_misses": s["deadlines"]["misses"],
+        "emergency_vehicle_steps": s["events"]["emergency_vehicle_steps"],
+        "splits": s["events"]["splits"],
+        "merges": s["events"]["merges"],
+    }
+
+
+def _fmt(value: Any, how: str) -> str:
+    if value is None:
+        return "n/a"
+    if how == "MJ":
+        return f"{value / 1e6:.3f}"
+    if how == "kJ":
+        return f"{value / 1e3:.2f}"
+    if how == "%":
+        return f"{100 * value:.2f} %"
+    return how.format(value)
+
+
+def comparison_table(summary: dict[str, Any]) -> str:
+    """The ``comparison`` block of an IDM run as a text table ("" if there is none)."""
+    comp = summary.get("comparison")
+    if not comp:
+        return ""
+    nom = summary["nominal"]
+    a, b = comp["idm_filtered"], comp["paper"]
+    head = ("", "IDM + cdqp filter", "paper controller")
+    rows = [(label, _fmt(a[key], how), _fmt(b[key], how)) for key, label, how in
+            COMPARISON_KEYS]
+    w0 = max(len(r[0]) for r in rows)
+    w1 = max(len(head[1]), *(len(r[1]) for r in rows))
+    w2 = max(len(head[2]), *(len(r[2]) for r in rows))
+    lines = [f"comparison on {comp['traffic']}:",
+             f"{head[0]:<{w0}}  {head[1]:>{w1}}  {head[2]:>{w2}}",
+             "-" * (w0 + w1 + w2 + 4)]
+    lines += [f"{r[0]:<{w0}}  {r[1]:>{w1}}  {r[2]:>{w2}}" for r in rows]
+    lines.append(f"IDM nominals modified by the filter: {nom['modified_vehicle_steps']} of "
+                 f"{nom['vehicle_steps']} vehicle-steps "
+                 f"({100 * nom['modified_share']:.1f} %; lowered "
+                 f"{nom['lowered_vehicle_steps']}, raised {nom['raised_vehicle_steps']}; "
+                 f"mean |change| {nom['mean_abs_change_when_modified_mps2']:.3f} m/s^2)")
+    return "\n".join(lines)
 
 
 def summary_table(summary: dict[str, Any]) -> str:
@@ -184,5 +338,12 @@ def summary_table(summary: dict[str, Any]) -> str:
         ("sim time / wall time",
          f"{s['timing']['sim_time_s'] * 1e3:.1f} ms / {s['timing']['wall_time_s']:.2f} s"),
     ]
+    nom = s.get("nominal")
+    if nom is not None:  # IDM runs
+        rows.insert(1, ("controller", f"{nom['model'].upper()} nominal + cdqp filter "
+                                      f"(filter_tasks {nom['filter_tasks']})"))
+        rows.insert(-2, ("nominals modified by the filter",
+                         f"{nom['modified_vehicle_steps']} "
+                         f"({100 * nom['modified_share']:.1f} % of vehicle-steps)"))
     w = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)

@@ -58,9 +58,11 @@ def trajectories_table(result: SimResult):
     r = result.records
     if r is None:
         return None
+    nominal = {"a_nominal": r["a_nominal"]} if "a_nominal" in r else {}  # IDM runs only
     return pa.table({
         "t": r["t"], "vehicle_id": r["vehicle_id"], "position": r["position"],
-        "speed": r["speed"], "accel": r["accel"], "accel_applied": r["accel_applied"],
+        "speed": r["speed"], "accel": r["accel"], **nominal,
+        "accel_applied": r["accel_applied"],
         "gap": r["gap"], "safety_value": r["safety_value"],
         "role": _dict_column(r["role"], K.ROLE_NAMES),
         "platoon_id": r["platoon_id"].astype(np.int64),
@@ -121,6 +123,8 @@ def vehicles_table(result: SimResult):
     for name in SK.SF_NAMES:
         cols[name] = v[name]
     cols["deadline_missed"] = v["deadline_missed"]
+    if "nominal_modified_steps" in v:  # IDM runs only
+        cols["nominal_modified_steps"] = v["nominal_modified_steps"].astype(np.int64)
     return pa.table(cols)
 
 

@@ -11,11 +11,16 @@ Three public pieces, shared with every engine that must inject the *same* traffi
   deadline is computed when (and if) the vehicle enters (:meth:`Candidates.deadline`).
 * :func:`entry_feasible` — the paper's discard rule (§IV), applied at run time.
 
+:class:`IDMParams` configures the optional nominal driver (``nominal="idm"``): the
+Intelligent Driver Model, whose acceleration the cdqp safety filter then projects onto
+the safe interval (``docs/simulator.md``, "A nominal driver filtered by cdqp").
+
 The contract is written out in ``docs/simulator.md``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
@@ -30,13 +35,21 @@ from ..params import FORMS, LEADER_POLICIES, PREDECESSOR_MODELS, Params
 from ._decide import ENTRY_REASONS, entry_code
 
 __all__ = [
+    "FILTER_TASKS",
+    "NOMINALS",
     "Candidates",
     "EntryDecision",
+    "IDMParams",
     "Scenario",
     "draw_candidates",
     "entry_feasible",
 ]
 
+
+#: nominal drivers: the paper's controller itself, or the IDM filtered by cdqp
+NOMINALS = ("paper", "idm")
+#: task rows the filter may keep besides the hard rows (or the string ``"paper"``)
+FILTER_TASKS = ("flow", "deadline")
 
 
 def _as_float(key: str, value: Any) -> float:
@@ -68,6 +81,90 @@ def _as_choice(key: str, value: Any, allowed: tuple[str, ...]) -> str:
     if not isinstance(value, str) or value not in allowed:
         raise ConfigError(key, value, f"must be one of {list(allowed)}")
     return value
+
+
+def _as_tasks(key: str, value: Any) -> str | tuple[str, ...]:
+    """``"paper"`` or a canonical tuple of :data:`FILTER_TASKS` (a bare task name is
+    a one-element list)."""
+    rule = f"must be \"paper\" or a list of distinct names from {list(FILTER_TASKS)}"
+    if isinstance(value, str):
+        if value == "paper":
+            return value
+        if value in FILTER_TASKS:
+            return (value,)
+        raise ConfigError(key, value, rule)
+    if isinstance(value, (bytes, Mapping)) or not hasattr(value, "__iter__"):
+        raise ConfigError(key, value, rule)
+    items = list(value)
+    for i, name in enumerate(items):
+        if not isinstance(name, str) or name not in FILTER_TASKS:
+            raise ConfigError(f"{key}[{i}]", name, rule)
+    if len(set(items)) != len(items):
+        raise ConfigError(key, items, rule)
+    return tuple(name for name in FILTER_TASKS if name in items)
+
+
+@dataclass(frozen=True)
+class IDMParams:
+    r"""Parameters of the Intelligent Driver Model (Treiber, Hennecke & Helbing 2000).
+
+    The nominal acceleration of a vehicle at speed ``v`` with a gap ``s`` (bumper to
+    bumper) to a vehicle ahead at speed ``v - dv`` is
+
+    .. math::
+
+        a_{\mathrm{nom}} = a\,[1 - (v/v_0)^{\mathrm{exponent}} - (s^*/s)^2],\qquad
+        s^* = s_0 + \max(0,\ v T + v\,dv / (2\sqrt{a b}));
+
+    with nobody ahead (free road) the interaction term ``(s^*/s)^2`` is absent.
+
+    Parameters
+    ----------
+    v0 : float, optional
+        Desired speed [m/s], > 0. Default (None): the scenario's ``params.v_max``
+        (resolved by :class:`Scenario`, and following ``params.v_max`` until set).
+        A value above ``v_max`` is allowed: the filter's ``speed_max`` row caps it.
+    T : float
+        Desired time headway [s], >= 0 (default 1.0 s, the highway value of Treiber &
+        Kesting, *Traffic Flow Dynamics*, 2013; the 2000 paper uses 1.6 s).
+    a : float
+        Maximum acceleration of the model [m/s^2], > 0 (default 1.5).
+    b : float
+        Comfortable deceleration [m/s^2], > 0 (default 2.0).
+    s0 : float
+        Jam distance [m], >= 0 (default 2.0).
+    exponent : float
+        Acceleration exponent (the model's ``delta``), > 0 (default 4.0).
+
+    Raises
+    ------
+    ConfigError
+        Naming the key (``idm.T``, ...), the value and the rule.
+    """
+
+    v0: float | None = None
+    T: float = 1.0
+    a: float = 1.5
+    b: float = 2.0
+    s0: float = 2.0
+    exponent: float = 4.0
+
+    def __post_init__(self) -> None:
+        rules = {"v0": ("> 0 [m/s]", False), "T": (">= 0 [s]", True),
+                 "a": ("> 0 [m/s^2]", False), "b": ("> 0 [m/s^2]", False),
+                 "s0": (">= 0 [m]", True), "exponent": ("> 0", False)}
+        for name, (rule, zero_ok) in rules.items():
+            value = getattr(self, name)
+            if name == "v0" and value is None:
+                continue
+            x = _as_float(f"idm.{name}", value)
+            if x < 0.0 or (x == 0.0 and not zero_ok):
+                raise ConfigError(f"idm.{name}", x, f"must be {rule}")
+            object.__setattr__(self, name, x)
+
+    def as_dict(self) -> dict[str, float | None]:
+        """The fields by name (``v0`` None while it follows ``params.v_max``)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
 @dataclass(frozen=True)
@@ -112,6 +209,19 @@ class Scenario:
         ``|v_hat| <= platoon_speed_tol`` [m/s].
     platoon_speed_tol : float
         See ``platoon_gap`` [m/s].
+    nominal : {"paper", "idm"}
+        Who decides: ``"paper"`` (default) the paper's controller (Problem 1 and its
+        policy); ``"idm"`` every vehicle drives the Intelligent Driver Model
+        (:class:`IDMParams`; free road for the lane's front vehicle) and cdqp's safety
+        filter (:func:`cdqp.kernel.decide_filter`) projects that nominal acceleration
+        onto the safe interval.
+    idm : IDMParams
+        The IDM's parameters (used with ``nominal="idm"``).
+    filter_tasks : "paper" or tuple of {"flow", "deadline"}
+        Task rows the filter keeps besides the hard rows (``nominal="idm"``): ``()``
+        (default) none — a pure safety filter; ``"flow"`` / ``"deadline"`` those rows
+        (giving way for a period when they conflict); ``"paper"`` all of them with the
+        paper's policy (splits, deadline relaxation, late leaders).
 
     Raises
     ------
@@ -137,6 +247,9 @@ class Scenario:
     backend: str = "closed_form"
     platoon_gap: float = 1.0
     platoon_speed_tol: float = 0.5
+    nominal: str = "paper"
+    idm: IDMParams = field(default_factory=IDMParams)
+    filter_tasks: str | tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         def put(name: str, value: Any) -> None:
@@ -237,6 +350,12 @@ class Scenario:
         if pv < 0:
             raise ConfigError("platoon_speed_tol", pv, "must be >= 0 [m/s]")
         put("platoon_speed_tol", pv)
+        put("nominal", _as_choice("nominal", self.nominal, NOMINALS))
+        if not isinstance(self.idm, IDMParams):
+            raise ConfigError("idm", self.idm, "must be a cdqp.sim.IDMParams")
+        if self.idm.v0 is None:
+            put("idm", dataclasses.replace(self.idm, v0=p.v_max))
+        put("filter_tasks", _as_tasks("filter_tasks", self.filter_tasks))
 
     # ---- derived ----------------------------------------------------------------
     @property
@@ -271,6 +390,9 @@ class Scenario:
         if ("params" in changes and "initial_speed" not in changes
                 and self.initial_speed == default_speed):
             values["initial_speed"] = None  # the default follows the new speed bounds
+        if ("params" in changes and "idm" not in changes
+                and self.idm.v0 == self.params.v_max):
+            values["idm"] = dataclasses.replace(self.idm, v0=None)  # follows v_max too
         values.update(changes)
         return Scenario(**values)
 
@@ -498,15 +620,15 @@ MAX_STEPS = 1e7
 _FLOAT_KEYS = ("road_length", "duration", "initial_gap_extra", "platoon_gap",
                "platoon_speed_tol")
 _LIST_KEYS = ("on_ramps", "off_ramps", "interarrival", "initial_speed")
-_STR_KEYS = ("name", "form", "predecessor", "leader_policy", "backend")
+_STR_KEYS = ("name", "form", "predecessor", "leader_policy", "backend", "nominal")
 
 
 def scenario_from_dict(data: Mapping[str, Any], base: Scenario | None = None) -> Scenario:
     """Build a Scenario from a nested mapping (the TOML layout), validating every key.
 
     Keys missing from ``data`` keep ``base``'s values (default: ``Scenario()``);
-    ``params`` and ``drag`` are tables (``drag.name`` picks the model, other keys are
-    its fields).
+    ``params``, ``drag`` and ``idm`` are tables (``drag.name`` picks the model, other
+    keys are its fields; ``idm`` holds :class:`IDMParams` fields).
 
     Raises
     ------
@@ -535,6 +657,10 @@ def scenario_from_dict(data: Mapping[str, Any], base: Scenario | None = None) ->
             value = _as_int(key, value)
         if key == "params":
             value = _params_from(value, base.params)
+        if key == "idm":
+            value = _idm_from(value, base)
+        if key == "filter_tasks":
+            value = _as_tasks(key, value)
         if key == "drag":
             if not isinstance(value, Mapping):
                 raise ConfigError("drag", value, "must be a table with a 'name' key")
@@ -575,19 +701,50 @@ def _params_from(value: Any, base: Params) -> Params:
         raise ConfigError(f"params.{exc.field}", exc.value, exc.rule) from None
 
 
+def _idm_from(value: Any, base: Scenario) -> IDMParams:
+    """An ``[idm]`` table on top of ``base.idm`` (a ``v0`` left out keeps following
+    ``params.v_max`` if it did)."""
+    if not isinstance(value, Mapping):
+        raise ConfigError("idm", value, "must be a table")
+    names = [f.name for f in fields(IDMParams)]
+    changes: dict[str, Any] = {}
+    for k, v in value.items():
+        if k not in names:
+            raise ConfigError(f"idm.{k}", v, f"unknown IDM parameter; known: {names}")
+        changes[k] = _as_float(f"idm.{k}", v)
+    if "v0" not in changes and base.idm.v0 == base.params.v_max:
+        changes["v0"] = None
+    return dataclasses.replace(base.idm, **changes)
+
+
 def _drag_fields(model: DragModel) -> dict[str, float]:
     return {f.name: getattr(model, f.name) for f in fields(model)}  # type: ignore[arg-type]
 
 
 def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
-    """The fully resolved scenario as a nested dict (TOML layout, JSON-able)."""
+    """The fully resolved scenario as a nested dict (TOML layout, JSON-able).
+
+    The nominal-driver keys (``nominal``, ``filter_tasks``, ``idm``) are written when
+    ``nominal`` is not ``"paper"`` or they differ from their defaults: the paper
+    controller's resolved config (and so its ``config.toml`` and ``summary.json``) is
+    the one it was before the nominal driver existed.
+    """
     out: dict[str, Any] = {}
+    paper = scenario.nominal == "paper"
     for f in fields(scenario):
         value = getattr(scenario, f.name)
+        if f.name == "nominal" and paper:
+            continue
+        if f.name == "filter_tasks" and paper and value == ():
+            continue
+        if f.name == "idm" and paper and value == IDMParams(v0=scenario.params.v_max):
+            continue
         if f.name == "params":
             value = value.as_dict()
         elif f.name == "drag":
             value = {"name": value.name, **_drag_fields(value)}
+        elif f.name == "idm":
+            value = value.as_dict()
         elif isinstance(value, tuple):
             value = list(value)
         out[f.name] = value
