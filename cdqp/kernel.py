@@ -777,6 +777,10 @@ def decide_filter(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, task
     flow row (``flow`` with a vehicle ahead, ``flow_leader`` alone). ``relaxed`` is
     carried through unchanged. The hard rows are never dropped: an unsafe state or
     conflicting hard rows get the :func:`emergency` answer.
+
+    The role returned says only whether there is a vehicle ahead (``follower``) or not
+    (``leader``); without ``TASK_PAPER`` there are no platoon roles. With it, the
+    leader policy does not matter (the nominal is the objective of every role).
     """
     if tasks & TASK_PAPER:
         return decide_target(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, 0,

@@ -195,3 +195,181 @@ def test_traci_backend_gives_the_libsumo_run(tmp_path):
     assert b.backend == "traci" and b.n_collisions == 0
     assert a.counters["entered"] == b.counters["entered"] > 0
     np.testing.assert_allclose(a.records["position"], b.records["position"], atol=1e-9)
+
+
+# ---- SUMO's car-following model filtered by cdqp (--mode filter / sumo) ---------------
+
+FILTER_DURATION = 30.0
+#: SUMO's leader distance across a junction differs from the straight main-line
+#: distance by up to ~1e-6 m (netconvert geometry written with 6 decimals) and lane
+#: positions restart at each edge (~1e-12 m): the filter keeps the gap it is shown
+#: >= delta (+ safety_eps), so the gap SUMO shows next may be below delta by that much.
+GAP_TOL = 1e-5
+
+
+@pytest.fixture(scope="module")
+def filter_runs(tmp_path_factory):
+    """The same seed with SUMO's (aggressive) Krauss model filtered and unfiltered."""
+    sc = load_scenario("paper", [f"duration={FILTER_DURATION}"])
+    out = tmp_path_factory.mktemp("sumo_filter")
+    cf = S.CarFollowing()
+    filtered = S.cosimulate(sc, 0, out_dir=out / "f", mode="filter", car_following=cf)
+    unfiltered = S.cosimulate(sc, 0, out_dir=out / "u", mode="sumo", car_following=cf)
+    return sc, filtered, unfiltered
+
+
+def _vehicle_ahead(r):
+    """Index of each row's vehicle ahead at the same time (-1: none), from positions."""
+    order = np.lexsort((-r["position"], r["t"]))
+    ahead = np.full(r["t"].size, -1)
+    same_t = np.r_[False, r["t"][order][1:] == r["t"][order][:-1]]
+    ahead[order[same_t]] = order[np.flatnonzero(same_t) - 1]
+    return ahead
+
+
+def test_filter_mode_gives_no_collision_and_keeps_delta(filter_runs):
+    sc, run, _ = filter_runs
+    delta = sc.params.delta
+    assert run.mode == "filter" and run.n_collisions == 0 and run.collision_elements == 0
+    gap = run.records["gap"]
+    assert np.nanmin(gap) >= delta - GAP_TOL
+    assert run.min_sumo_gap >= delta - GAP_TOL
+    m = S.filter_metrics(run)
+    assert m["samples_below_delta"] == 0 and m["emergency_steps"] == 0
+    assert m["modified"] > 0 and m["modified_by_row"].get("safety", 0) > 0
+    # SUMO applied exactly what the filter returned (speed mode 32, ballistic update)
+    r = run.records
+    ok = np.isfinite(r["accel_applied"])
+    assert np.max(np.abs(r["accel_applied"][ok] - r["accel"][ok])) < 1e-9
+
+
+def test_unfiltered_sumo_collides_on_the_same_seed(filter_runs):
+    """The experiment can fail: the same model and traffic without the filter crash."""
+    sc, filtered, run = filter_runs
+    assert run.mode == "sumo" and run.seed == filtered.seed
+    assert run.n_collisions > 0 and run.collision_elements > 0
+    assert np.nanmin(run.records["gap"]) < sc.params.delta
+    m = S.filter_metrics(run)
+    assert m["samples_below_delta"] > 0
+    assert m["emergency_steps"] > 0  # the shadow filter saw states outside the safe set
+
+
+def test_nominal_passes_unchanged_where_it_was_safe(filter_runs):
+    """``modified`` False <=> filtered == nominal, and an independent scalar
+    ``Controller.filter`` on the recorded states agrees with every recorded answer."""
+    from cdqp import Controller
+
+    sc, run, _ = filter_runs
+    r = run.records
+    mod = r["modified"]
+    assert np.array_equal(r["accel"][~mod], r["a_nominal"][~mod])
+    assert np.all(r["accel"][mod] != r["a_nominal"][mod])
+    assert 0 < mod.sum() < mod.size
+    ctl = Controller(sc.params, sc.drag, form=sc.form, predecessor=sc.predecessor)
+    ahead = _vehicle_ahead(r)
+    rows = np.flatnonzero(ahead >= 0)
+    rng = np.random.default_rng(0)
+    pick = np.concatenate([rng.choice(rows[mod[rows]], 150, replace=False),
+                           rng.choice(rows[~mod[rows]], 150, replace=False)])
+    for i in pick:
+        j = ahead[i]
+        state = {"v": r["speed"][i], "gap": r["gap"][i], "v_ahead": r["speed"][j],
+                 "a_ahead": r["accel"][j]}
+        res = ctl.filter(state, float(r["a_nominal"][i]))
+        assert res.accel == pytest.approx(r["accel"][i], abs=1e-9), (i, state)
+        assert res.modified == bool(mod[i]), (i, state)
+
+
+def test_the_proposal_is_sumos_own_step(filter_runs, tmp_path):
+    """In sumo mode SUMO's model drives: the proposal recorded as the nominal is what
+    SUMO then did (Krauss here, IDM below), to rounding."""
+    _sc, _, run = filter_runs
+    m = S.filter_metrics(run)
+    assert m["applied"]["mismatches"] == 0 and m["applied"]["max_abs"] < 1e-9
+    assert m["applied"]["samples"] > 3000
+    idm = S.cosimulate(load_scenario("paper", ["duration=15"]), 0, out_dir=tmp_path,
+                       mode="sumo", car_following=S.CarFollowing(model="idm"))
+    mi = S.filter_metrics(idm)
+    assert mi["applied"]["mismatches"] == 0 and mi["applied"]["samples"] > 1000
+
+
+def test_filter_comparison_report(filter_runs, tmp_path):
+    import pyarrow.parquet as pq
+
+    _sc, filtered, unfiltered = filter_runs
+    comp = S.compare_filter_runs(filtered, unfiltered)
+    assert comp["filtered"]["collisions"] == 0 < comp["unfiltered"]["collisions"]
+    from cdqp.sim.output import trajectories_table
+
+    paths = S.write_sumo_run(filtered, tmp_path, comp, figures=False)
+    table = pq.read_table(paths["trajectories"])
+    control = trajectories_table(S.RunView(filtered.scenario, {
+        k: v for k, v in filtered.records.items() if k not in ("a_nominal", "modified")},
+        filtered.vehicles, None, 0)).schema.names
+    assert sorted(table.schema.names) == sorted([*control, "a_nominal", "modified"])
+    assert np.array_equal(table.column("modified").to_numpy(), filtered.records["modified"])
+    md = paths["comparison_md"].read_text()
+    assert "| **0** | **" in md
+    with pytest.raises(S.ConfigError, match="modes"):
+        S.compare_filter_runs(unfiltered, filtered)
+
+
+def test_filter_settings_are_checked(tmp_path):
+    sc = load_scenario("paper", ["duration=1"])
+    with pytest.raises(S.ConfigError, match=r"sumo\.sigma"):
+        S.cosimulate(sc, 0, out_dir=tmp_path, mode="filter",
+                     car_following=S.CarFollowing(sigma=0.5))
+    with pytest.raises(S.ConfigError, match="car_following"):
+        S.cosimulate(sc, 0, out_dir=tmp_path, car_following=S.CarFollowing())
+    with pytest.raises(S.ConfigError, match="mode"):
+        S.cosimulate(sc, 0, out_dir=tmp_path, mode="idm")
+    with pytest.raises(S.ConfigError, match=r"sumo\.tasks"):
+        S.cosimulate(sc, 0, out_dir=tmp_path, mode="filter", filter_tasks=("speed",))
+    for bad in ({"tau": -1.0}, {"min_gap": 0.0}, {"sigma": 2.0}, {"model": "wiedemann"},
+                {"emergency_decel": 1.0}, {"desired_speed": "fast"}, {"accel": True}):
+        with pytest.raises(S.ConfigError, match="sumo\\."):
+            S.CarFollowing(**bad)
+    with pytest.raises(S.ConfigError, match="unknown key"):
+        S.CarFollowing.from_config({"taus": 1.0})
+
+
+def test_sumo_config_table_and_overrides(tmp_path):
+    from cdqp.integrations.sumo_cli import split_sumo_config
+
+    cfg = tmp_path / "s.toml"
+    cfg.write_text('duration = 5.0\n[sumo]\ncar_following = "idm"\ntau = 0.5\n')
+    source, rest, items = split_sumo_config(str(cfg), ["sumo.tau=0.2", "duration=3"])
+    assert source == {"duration": 5.0} and rest == ["duration=3"]
+    cf = S.CarFollowing.from_config(items)
+    assert cf.model == "idm" and cf.tau == 0.2
+
+
+def test_cli_filter_mode_end_to_end(tmp_path, capsys):
+    import pyarrow.parquet as pq
+
+    from cdqp.cli import main
+
+    out = tmp_path / "f"
+    assert main(["sumo", "paper", "--mode", "filter", "--seed", "0", "--out", str(out),
+                 "--set", "duration=8", "--set", "sumo.tau=0.05", "--no-figures"]) == 0
+    text = capsys.readouterr().out
+    assert "mode filter (krauss)" in text and "collisions reported by SUMO: 0" in text
+    for name in ("trajectories.parquet", "sumo_summary.json", "comparison.md",
+                 "comparison.json", "unfiltered/trajectories.parquet",
+                 "unfiltered/sumo/sumo_collisions.xml", "sumo/sumo_collisions.xml"):
+        assert (out / name).is_file(), name
+    assert "a_nominal" in pq.read_table(out / "trajectories.parquet").schema.names
+    # unfiltered, it collides: exit status 1
+    assert main(["sumo", "paper", "--mode", "sumo", "--out", str(tmp_path / "u"),
+                 "--set", f"duration={FILTER_DURATION}", "--no-figures",
+                 "--no-compare"]) == 1
+    # filter settings are refused in control mode, and bad ones anywhere (status 2)
+    for extra in (["--set", "sumo.tau=0.1"], ["--car-following", "idm"],
+                  ["--mode", "filter", "--set", "sumo.sigma=0.3"],
+                  ["--mode", "sumo", "--set", "sumo.sigma=0.3"],
+                  ["--mode", "filter", "--set", "sumo.bogus=1"]):
+        assert main(["sumo", "paper", "--out", str(tmp_path / "x"), "--set",
+                     "duration=1", *extra]) == 2, extra
+    err = capsys.readouterr().err
+    assert "sumo.tau" in err and "--car-following" in err and "sumo.bogus" in err
+    assert not (tmp_path / "x").exists()

@@ -1,4 +1,4 @@
-r"""Co-simulation in Eclipse SUMO: SUMO moves the cars, cdqp decides their accelerations.
+r"""Co-simulation in Eclipse SUMO: SUMO moves the cars, cdqp decides or filters accelerations.
 
 Needs ``pip install "cdqp[sumo]"`` (``eclipse-sumo``, ``libsumo``, ``sumolib``,
 ``traci``; tested with SUMO 1.28). SUMO is imported when a run starts, so importing this
@@ -60,14 +60,62 @@ SUMO needs a positive vehicle length; with the paper's point vehicles
 ``delta/2``) and ``minGap`` is shortened by as much, which keeps
 ``cdqp gap = SUMO leader distance + delta`` exact.
 
+Filter and sumo modes (``mode="filter"`` / ``"sumo"``)
+-------------------------------------------------------
+SUMO's own car-following model (:class:`CarFollowing`: Krauss or IDM, aggressive by
+default) proposes every vehicle's speed; in ``filter`` mode cdqp filters it, in
+``sumo`` mode SUMO drives unfiltered (the baseline). Steps 1, 2 and 5 are as above.
+
+3. **Proposal.** The nominal acceleration is ``(v_prop - v) / dt``, where ``v_prop``
+   is the speed SUMO's model would take at the end of this step without TraCI.
+   ``vehicle.getSpeedWithoutTraCI`` cannot give it: it returns a value SUMO caches in
+   ``MSVehicle::processTraCISpeedControl`` *during* a step — the previous step's, from
+   the previous state — and while a speed command is in force ``planMoveInternal``
+   starts from the command (``Influencer::influenceSpeed``), so the cached value is the
+   smaller of the command and the model's speed. ``v_prop`` is therefore built from
+   SUMO's primitives on the current state, in the order of SUMO's step
+   (``MSVehicle::planMoveInternal``, ``MSCFModel::finalizeSpeed``): ``maxNextSpeed``
+   (``v + accel dt``, capped by the vehicle's ``maxSpeed``), the lane's allowed speed
+   (``vehicle.getAllowedSpeed``), the model's ``followSpeed``
+   (``vehicle.getFollowSpeed``, SUMO's own function) behind the vehicle ahead on the
+   own lane and behind the rearmost vehicle of every lane ahead within SUMO's look-ahead
+   distance (internal junction lanes included), IDM's free-road speed, and
+   ``finalizeSpeed``'s bounds (``minNextSpeed``, ``emergencyDecel``). In ``sumo`` mode
+   SUMO's model really drives and the trajectories record the proposal as ``accel``:
+   ``accel_applied - accel`` measures how exactly ``v_prop`` is SUMO's step (0
+   mismatches above 1e-9 m/s, max 1e-12 m/s^2 in the paper run, Krauss and IDM).
+   Krauss's random dawdling (``sigma > 0``) is drawn inside SUMO's step and cannot be
+   known before it, so ``filter`` mode requires ``sigma = 0``. A newcomer's first
+   period (SUMO has not inserted it yet) has nominal 0 (keep the entry speed).
+4. **Filter, then actuation.** :meth:`cdqp.Controller.filter_lane` filters the whole
+   lane once per step, front to back (each vehicle gets the filtered action of the
+   one ahead as ``a_ahead``), with ``tasks`` as given (default: hard rows only).
+   ``filter_lane`` takes positions, not gaps, so it is given positions rebuilt from
+   SUMO's gaps (``x_i = x_{i-1} - vehicle_length - gap_i``): the filter sees exactly
+   the gaps the control mode's controller sees; a gap ``<= 0`` (touching or overlapping
+   point vehicles, which ``filter_lane`` refuses) becomes a gap of one ulp, answered
+   with ``emergency`` (counted in ``overlaps``). ``filter``: the filtered acceleration
+   is commanded exactly as in control mode (``setSpeed``, speed mode 32). ``sumo``: no
+   speed command at all; the filter runs in shadow on every state and its answers are
+   recorded (``status``, ``modified``) but not applied.
+
+Each vehicle's desired speed is its SUMO ``maxSpeed``: its entry speed (default) or
+``v_max``. SUMO's collision check keeps the control mode's meaning: the vehicle type's
+``minGap`` is the model's own (``min_gap``), so ``--collision.mingap-factor`` is set to
+``(delta - (length - vehicle_length)) / min_gap``, which again flags any cdqp gap below
+``delta``; the cdqp gap is SUMO's leader distance ``+ min_gap + length -
+vehicle_length``.
+
 Outputs
 -------
 :func:`cosimulate` returns a :class:`SumoRun` whose ``records`` have the trajectory
 schema of :class:`cdqp.sim.SimResult` (``t, vehicle_id, position, speed, accel,
 accel_applied, gap, safety_value, role, platoon_id, status, active, dropped,
 conditions, in_platoon``; ``accel_applied`` is what SUMO actually did,
-``(v_{k+1} - v_k)/dt``). :func:`compare_runs` compares it with cdqp's own simulator on
-the same seed and :func:`write_sumo_run` writes the files.
+``(v_{k+1} - v_k)/dt``), plus ``a_nominal`` and ``modified`` in the filter and sumo
+modes. :func:`compare_runs` compares a control run with cdqp's own simulator on the
+same seed, :func:`compare_filter_runs` a filter run with a sumo run, and
+:func:`write_sumo_run` writes the files.
 """
 
 from __future__ import annotations
@@ -93,16 +141,23 @@ from ..controller import Controller
 from ..errors import CdqpError, ConfigError
 
 __all__ = [
+    "CAR_FOLLOWING_MODELS",
+    "MODES",
     "POINT_LENGTH",
     "SUMO_INSTALL_HINT",
+    "CarFollowing",
     "Highway",
     "RunView",
     "SumoError",
     "SumoNetwork",
     "SumoRun",
     "build_network",
+    "check_filter_tasks",
+    "compare_filter_runs",
     "compare_runs",
     "cosimulate",
+    "filter_comparison_markdown",
+    "filter_metrics",
     "import_sumo",
     "trajectory_metrics",
     "write_sumo_run",
@@ -403,6 +458,193 @@ def _dist_version(name: str) -> str:
         return "unknown"
 
 
+# ---- SUMO's car-following model (filter and sumo modes) ------------------------------
+
+#: Who decides the accelerations in :func:`cosimulate`.
+MODES = ("control", "filter", "sumo")
+#: SUMO car-following models of the ``filter`` and ``sumo`` modes (cdqp name -> SUMO's).
+CAR_FOLLOWING_MODELS = {"krauss": "Krauss", "idm": "IDM"}
+#: Choices of :attr:`CarFollowing.desired_speed`.
+DESIRED_SPEEDS = ("entry", "v_max")
+#: |SUMO's realised speed - the proposal| above which a proposal counts as a mismatch
+#: [m/s] (the proposal repeats SUMO's arithmetic in another order: ~1e-14 m/s)
+PROPOSAL_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class CarFollowing:
+    """SUMO's car-following model for the ``filter`` and ``sumo`` modes.
+
+    The defaults are aggressive on purpose, so that the model driving *unfiltered*
+    (``mode="sumo"``) produces collisions in the paper's scenario: a headway ``tau``
+    below the step length (SUMO warns that ``tau`` < step length can cause collisions),
+    a standstill gap ``min_gap`` of 10 cm, an acceleration above cdqp's ``a_max``, hard
+    braking, and every vehicle wanting its own entry speed (drawn uniformly in
+    ``[v_min, v_max]``), so that faster vehicles close up on slower ones.
+
+    Parameters
+    ----------
+    model : {"krauss", "idm"}
+        SUMO's ``Krauss`` (default) or ``IDM``.
+    tau : float
+        Desired time headway [s] (SUMO ``tau``), > 0.
+    sigma : float
+        Krauss driver imperfection (``sigma``) in ``[0, 1]``; must be 0 with
+        ``mode="filter"`` (SUMO draws the dawdling inside its step, after the nominal
+        must be known). Ignored by IDM.
+    min_gap : float
+        Standstill gap [m] (``minGap``), > 0 (SUMO's collision check is scaled by it).
+    accel, decel, emergency_decel : float
+        Maximum acceleration, comfortable and emergency deceleration [m/s^2] (SUMO
+        ``accel``, ``decel``, ``emergencyDecel``), > 0, ``emergency_decel >= decel``.
+    idm_delta : float
+        IDM's acceleration exponent (SUMO's IDM ``delta``), > 0.
+    idm_stepping : float
+        IDM's internal integration step [s] (SUMO ``stepping``), > 0.
+    desired_speed : {"entry", "v_max"}
+        Each vehicle's desired speed (its SUMO ``maxSpeed``): its entry speed from
+        :func:`cdqp.sim.draw_candidates` (default) or ``v_max`` for every vehicle (then
+        SUMO's vehicles hardly interact in the paper's scenario).
+
+    Raises
+    ------
+    ConfigError
+        On a value outside its range, naming the ``sumo.*`` key.
+    """
+
+    model: str = "krauss"
+    tau: float = 0.05
+    sigma: float = 0.0
+    min_gap: float = 0.1
+    accel: float = 3.0
+    decel: float = 6.0
+    emergency_decel: float = 9.0
+    idm_delta: float = 4.0
+    idm_stepping: float = 0.25
+    desired_speed: str = "entry"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.model, str) or self.model not in CAR_FOLLOWING_MODELS:
+            raise ConfigError("sumo.car_following", self.model,
+                              f"must be one of {list(CAR_FOLLOWING_MODELS)}")
+        if not isinstance(self.desired_speed, str) or self.desired_speed not in DESIRED_SPEEDS:
+            raise ConfigError("sumo.desired_speed", self.desired_speed,
+                              f"must be one of {list(DESIRED_SPEEDS)}")
+        for name in ("tau", "sigma", "min_gap", "accel", "decel", "emergency_decel",
+                     "idm_delta", "idm_stepping"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise ConfigError(f"sumo.{name}", value, "must be a number")
+            if not math.isfinite(value):
+                raise ConfigError(f"sumo.{name}", value, "must be finite")
+            object.__setattr__(self, name, float(value))
+            if name == "sigma":
+                if not 0.0 <= value <= 1.0:
+                    raise ConfigError("sumo.sigma", value, "must be in [0, 1]")
+            elif value <= 0.0:
+                raise ConfigError(f"sumo.{name}", value, "must be > 0")
+        if self.emergency_decel < self.decel:
+            raise ConfigError("sumo.emergency_decel", self.emergency_decel,
+                              f"must be >= sumo.decel = {self.decel}")
+
+    @classmethod
+    def from_config(cls, items: dict[str, Any]) -> CarFollowing:
+        """Build from ``sumo.*`` config keys (``car_following`` names the model).
+
+        Raises
+        ------
+        ConfigError
+            On an unknown key or a bad value (``tasks`` belongs to the filter, not here).
+        """
+        known = {f for f in cls.__dataclass_fields__ if f != "model"} | {"car_following"}
+        kwargs: dict[str, Any] = {}
+        for key, value in items.items():
+            if key not in known:
+                raise ConfigError(f"sumo.{key}", value, "unknown key; known: "
+                                  f"{sorted(known | {'tasks'})}")
+            if key == "car_following":
+                if not isinstance(value, str):
+                    raise ConfigError("sumo.car_following", value, "must be a string")
+                kwargs["model"] = value.lower()
+            else:
+                kwargs[key] = value
+        return cls(**kwargs)
+
+    @property
+    def sumo_model(self) -> str:
+        """SUMO's name of the model (``carFollowModel``)."""
+        return CAR_FOLLOWING_MODELS[self.model]
+
+    def check_mode(self, mode: str) -> None:
+        """Refuse settings the ``mode`` cannot honour (``sigma > 0`` when filtering)."""
+        if mode == "filter" and self.model == "krauss" and self.sigma > 0.0:
+            raise ConfigError("sumo.sigma", self.sigma, "must be 0 with --mode filter: "
+                              "Krauss draws its dawdling inside SUMO's step, after the "
+                              "nominal must be known, so no proposal could be SUMO's speed")
+
+    def lengths(self, scenario: Any) -> tuple[float, float]:
+        """``(SUMO vehicle length, length - vehicle_length)`` [m] (see _types_xml)."""
+        p = scenario.params
+        length = p.vehicle_length if p.vehicle_length > 0 else min(POINT_LENGTH,
+                                                                   0.5 * p.delta)
+        return length, length - p.vehicle_length
+
+    def collision_mingap_factor(self, scenario: Any) -> float:
+        """``--collision.mingap-factor`` that makes SUMO flag any cdqp gap below
+        ``delta``: SUMO reports a collision when its bumper gap is below ``minGap *
+        factor``, and cdqp's gap is SUMO's plus ``length - vehicle_length``."""
+        _length, offset = self.lengths(scenario)
+        return (scenario.params.delta - offset) / self.min_gap
+
+    def types_xml(self, scenario: Any) -> str:
+        """The ``<vType id="cf">`` of the model."""
+        p = scenario.params
+        length, _offset = self.lengths(scenario)
+        model = (f'sigma="{self.sigma!r}"' if self.model == "krauss"
+                 else f'delta="{self.idm_delta!r}" stepping="{self.idm_stepping!r}"')
+        return (
+            "<routes>\n"
+            "  <!-- SUMO's car-following model (cdqp sumo, mode filter or sumo); maxSpeed\n"
+            "       is set per vehicle to its desired speed -->\n"
+            f'  <vType id="cf" length="{length:.6f}" minGap="{self.min_gap!r}" '
+            f'accel="{self.accel!r}" decel="{self.decel!r}" '
+            f'emergencyDecel="{self.emergency_decel!r}" maxSpeed="{p.v_max!r}" '
+            f'tau="{self.tau!r}" {model} speedFactor="1" speedDev="0" '
+            f'carFollowModel="{self.sumo_model}"/>\n'
+            "</routes>\n")
+
+    def as_dict(self) -> dict[str, Any]:
+        """The settings as ``sumo.*`` keys (``car_following`` = the model)."""
+        out: dict[str, Any] = {"car_following": self.model}
+        out.update({k: getattr(self, k) for k in self.__dataclass_fields__
+                    if k != "model"})
+        return out
+
+
+def check_filter_tasks(tasks: Any) -> str | tuple[str, ...]:
+    """The filter's ``tasks`` checked: ``"none"`` (or ``()``) gives ``()`` (hard rows
+    only), ``"paper"``, or a list/tuple of ``"flow"``, ``"deadline"``.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``sumo.tasks`` on anything else.
+    """
+    from ..controller import task_code
+    from ..errors import ParameterError
+
+    if tasks == "none":
+        return ()
+    if isinstance(tasks, list):
+        tasks = tuple(tasks)
+    try:
+        task_code(tasks)
+    except ParameterError as exc:
+        raise ConfigError("sumo.tasks", tasks, "must be 'none', 'paper' or a list of "
+                          f"'flow', 'deadline' ({exc.rule})") from None
+    return tasks
+
+
 # ---- the run -------------------------------------------------------------------------
 
 
@@ -440,6 +682,12 @@ class SumoRun:
         [s]
     files : dict of str -> str
         SUMO's own output files (collisions XML, network).
+    mode : {"control", "filter", "sumo"}
+        Who decided the accelerations (:func:`cosimulate`).
+    car_following : CarFollowing or None
+        SUMO's car-following model in the ``filter`` and ``sumo`` modes.
+    filter_tasks : str or tuple of str
+        The task rows the filter kept (``filter`` and ``sumo`` modes).
     """
 
     scenario: Any
@@ -455,6 +703,9 @@ class SumoRun:
     sumo_version: str
     wall_time: float
     files: dict[str, str] = field(default_factory=dict)
+    mode: str = "control"
+    car_following: CarFollowing | None = None
+    filter_tasks: str | tuple[str, ...] = ()
 
     @property
     def n_collisions(self) -> int:
@@ -487,8 +738,10 @@ def _crossing_time(dist: float, v: float, a: float) -> float:
 
 def cosimulate(scenario: Any, seed: int = 0, *, out_dir: str | Path,
                backend: str = "libsumo", gui: bool = False,
-               network_dir: str | Path | None = None, progress: bool = False) -> SumoRun:
-    """Run ``scenario`` in SUMO with cdqp deciding every vehicle's acceleration.
+               network_dir: str | Path | None = None, progress: bool = False,
+               mode: str = "control", car_following: CarFollowing | None = None,
+               filter_tasks: str | tuple[str, ...] = ()) -> SumoRun:
+    """Run ``scenario`` in SUMO with cdqp deciding (or filtering) every acceleration.
 
     Parameters
     ----------
@@ -505,6 +758,17 @@ def cosimulate(scenario: Any, seed: int = 0, *, out_dir: str | Path,
         Where to build/cache the network (default ``out_dir / "net"``).
     progress : bool
         Show a progress bar.
+    mode : {"control", "filter", "sumo"}
+        ``control`` (default): cdqp's controller decides every acceleration.
+        ``filter``: SUMO's car-following model ``car_following`` proposes each speed and
+        :meth:`cdqp.Controller.filter_lane` filters it (module docstring, *Filter
+        mode*). ``sumo``: SUMO's model drives unfiltered (the filter runs in shadow,
+        its answers are recorded but not applied) — the baseline.
+    car_following : CarFollowing, optional
+        SUMO's model in the ``filter`` and ``sumo`` modes (default ``CarFollowing()``,
+        aggressive on purpose).
+    filter_tasks : {(), "paper"} or tuple of {"flow", "deadline"}
+        Task rows the filter keeps besides the hard rows (:meth:`cdqp.Controller.filter`).
 
     Returns
     -------
@@ -515,9 +779,28 @@ def cosimulate(scenario: Any, seed: int = 0, *, out_dir: str | Path,
     SumoError
         SUMO missing, failing to start, no display for ``gui``, or a vehicle SUMO did
         not insert where it was told.
+    ConfigError
+        On an unknown mode, a car-following model given in ``control`` mode, a
+        ``sigma > 0`` in ``filter`` mode or unknown filter tasks.
     """
     from ..sim import draw_candidates, entry_feasible
 
+    if mode not in MODES:
+        raise ConfigError("mode", mode, f"must be one of {list(MODES)}")
+    if mode == "control":
+        if car_following is not None:
+            raise ConfigError("car_following", car_following.model, "is only used with "
+                              "mode 'filter' or 'sumo' (in 'control' cdqp decides)")
+        if filter_tasks not in ((), "none"):
+            raise ConfigError("filter_tasks", filter_tasks, "is only used with mode "
+                              "'filter' or 'sumo'")
+    else:
+        car_following = car_following if car_following is not None else CarFollowing()
+        if not isinstance(car_following, CarFollowing):
+            raise ConfigError("car_following", type(car_following).__name__,
+                              "must be a CarFollowing")
+        car_following.check_mode(mode)
+        filter_tasks = check_filter_tasks(filter_tasks)
     wall0 = time.perf_counter()
     if gui:
         if not _has_display():
@@ -530,13 +813,18 @@ def cosimulate(scenario: Any, seed: int = 0, *, out_dir: str | Path,
     net = build_network(Highway.from_scenario(scenario), network_dir or out_dir / "net",
                         sumolib=sumolib)
     types = out_dir / "cdqp_types.rou.xml"
-    types.write_text(_types_xml(scenario), encoding="utf-8")
-    coll_file = out_dir / "sumo_collisions.xml"
     p = scenario.params
+    if mode == "control":
+        types.write_text(_types_xml(scenario), encoding="utf-8")
+        mingap_factor = "1"
+    else:
+        types.write_text(car_following.types_xml(scenario), encoding="utf-8")
+        mingap_factor = repr(car_following.collision_mingap_factor(scenario))
+    coll_file = out_dir / "sumo_collisions.xml"
     cmd = [_binary(sumolib, "sumo-gui" if gui else "sumo"), "-n", str(net.net_file),
            "-r", str(types), "--step-length", repr(p.dt), "--step-method.ballistic",
            "--collision.action", "warn", "--collision.check-junctions",
-           "--collision.mingap-factor", "1", "--collision-output", str(coll_file),
+           "--collision.mingap-factor", mingap_factor, "--collision-output", str(coll_file),
            "--insertion-checks", "none", "--no-step-log", "true", "--no-warnings", "true",
            "--seed", "0", "--begin", "0"]
     if gui:
@@ -547,13 +835,18 @@ def cosimulate(scenario: Any, seed: int = 0, *, out_dir: str | Path,
         raise SumoError(f"SUMO failed to start ({type(exc).__name__}: {exc}); command: "
                         f"{' '.join(cmd)}. Reinstall with: {SUMO_INSTALL_HINT}") from exc
     try:
-        loop = _Loop(scenario, draw_candidates(scenario, seed), entry_feasible, T, tc, net)
+        cand = draw_candidates(scenario, seed)
+        if mode == "control":
+            loop: _Loop = _Loop(scenario, cand, entry_feasible, T, tc, net)
+        else:
+            loop = _FilterLoop(scenario, cand, entry_feasible, T, tc, net, mode=mode,
+                               car_following=car_following, tasks=filter_tasks)
         n_steps = scenario.n_steps
         bar = None
         if progress:
             from tqdm import tqdm
 
-            bar = tqdm(total=n_steps, unit="step", desc="sumo", leave=False)
+            bar = tqdm(total=n_steps, unit="step", desc=f"sumo {mode}", leave=False)
         for k in range(n_steps):
             loop.step(k)
             if bar is not None:
@@ -574,7 +867,8 @@ def cosimulate(scenario: Any, seed: int = 0, *, out_dir: str | Path,
         backend=backend, sumo_version=_sumo_version(sumolib),
         wall_time=time.perf_counter() - wall0,
         files={"collisions": str(coll_file), "network": str(net.net_file),
-               "types": str(types)})
+               "types": str(types)},
+        mode=mode, car_following=car_following, filter_tasks=filter_tasks)
 
 
 def _count_collision_elements(path: Path) -> int:
@@ -652,17 +946,19 @@ class _Loop:
                 out[vid] = (pos, vals[tc.VAR_SPEED], lead[0], float(lead[1]))
         return out
 
-    def step(self, k: int) -> None:
-        p = self.p
-        dt = p.dt
-        t = k * dt
+    #: SUMO variables subscribed for every vehicle
+    SUBSCRIBED = ("VAR_SPEED", "VAR_DISTANCE")
+    #: vehicle type of the vehicles this loop adds
+    TYPE_ID = "cdqp"
+
+    def _register_departed(self) -> None:
+        """Subscribe the vehicles SUMO inserted in the last step; calibrate odometers."""
         T = self.T
         tc = self.tc
-        # newly inserted vehicles: subscribe, calibrate the odometer
         for sid in T.simulation.getDepartedIDList():
             vid = int(sid)
             x_ins, v_ins = self.pending.pop(vid)
-            T.vehicle.subscribe(sid, (tc.VAR_SPEED, tc.VAR_DISTANCE))
+            T.vehicle.subscribe(sid, tuple(getattr(tc, name) for name in self.SUBSCRIBED))
             T.vehicle.subscribeLeader(sid, LEADER_LOOKAHEAD)
             odo = T.vehicle.getDistance(sid)
             x_sumo = T.vehicle.getPosition(sid)[0]
@@ -674,18 +970,15 @@ class _Loop:
         if self.pending:
             raise SumoError(f"SUMO did not insert vehicles {sorted(self.pending)} "
                             "(expected with --insertion-checks none)")
-        obs = self._read()
-        # complete last step's rows: what SUMO applied, exits
-        self._close_previous(obs, t)
-        # admissions, against SUMO's state at t_k
-        newcomers = self._admit(t, obs)
-        # order front to back, leaders, gaps
+
+    def _lane_state(self, obs, newcomers):
+        """Order front to back; leaders and gaps from SUMO (main-line coordinates for a
+        newcomer or a leader that just exited). ``None`` when the road is empty."""
         ids = sorted(list(obs) + list(newcomers),
                      key=lambda i: -(obs[i][0] if i in obs else newcomers[i][0]))
         n = len(ids)
         if n == 0:
-            self.prev_rows = None
-            return
+            return None
         index = {vid: j for j, vid in enumerate(ids)}
         pos = np.empty(n)
         v = np.empty(n)
@@ -722,14 +1015,12 @@ class _Loop:
         has = ahead >= 0
         if has.any():
             self.min_gap = min(self.min_gap, float(np.min(gap[has])))
-        gap_ctl = np.where(has, np.maximum(gap, 0.0), np.nan)  # overlap -> emergency
-        v_ahead = np.where(has, v[np.maximum(ahead, 0)], np.nan)
-        exit_pos = np.array([self.cand.exit_position[i] for i in ids])
-        deadline = self.deadline[ids]
-        relaxed = np.array([self.relaxed[i] for i in ids], dtype=bool)
-        res = self._decide(v, gap_ctl, v_ahead, ahead, pos, exit_pos, deadline, t, relaxed)
-        a = res.accel
-        # bookkeeping: roles, platoons
+        return ids, index, pos, v, gap, ahead, has
+
+    def _platoons(self, ids, res, has, gap, v, v_ahead, ahead):
+        """Roles, platoon ids and membership; counts splits and merges."""
+        p = self.p
+        n = len(ids)
         role = res.role.astype(np.int64)
         pid = np.empty(n, np.int64)
         in_pl = np.zeros(n, bool)
@@ -751,28 +1042,42 @@ class _Loop:
             if has[j]:
                 in_pl[j] = (role[j] == K.FOLLOWER and gap[j] <= p.delta + self.sc.platoon_gap
                             and abs(v[j] - v_ahead[j]) <= self.sc.platoon_speed_tol)
-        # actuation
+        return role, pid, in_pl
+
+    def _add_vehicle(self, vid: int, x1: float, v1: float) -> None:
+        """Add a newcomer with its state after its first period (SUMO inserts it at the
+        end of this step)."""
+        T = self.T
+        sid = str(vid)
+        e, lane_pos = self.net.locate(x1)
+        T.route.add(f"r{vid}", self.net.route_from(e))
+        T.vehicle.add(sid, f"r{vid}", typeID=self.TYPE_ID, depart="now", departLane="0",
+                      departPos=f"{float(lane_pos):.17g}", departSpeed=f"{float(v1):.17g}")
+        self.pending[vid] = (x1, v1)
+
+    def _command(self, ids, newcomers, pos, v, a) -> None:
+        """``setSpeed(v + a dt)`` under speed mode 32 (a newcomer is added with it)."""
+        dt = self.p.dt
+        T = self.T
         v_next = np.maximum(v + a * dt, 0.0)  # setSpeed(<0) would mean "release"
         for j, vid in enumerate(ids):
             sid = str(vid)
             if vid in newcomers:
                 ds = v[j] * dt + 0.5 * a[j] * dt * dt
                 x1 = pos[j] + ds
-                e, lane_pos = self.net.locate(x1)
-                T.route.add(f"r{vid}", self.net.route_from(e))
-                T.vehicle.add(sid, f"r{vid}", typeID="cdqp", depart="now", departLane="0",
-                              departPos=f"{float(lane_pos):.17g}",
-                              departSpeed=f"{float(v_next[j]):.17g}")
+                self._add_vehicle(vid, x1, float(v_next[j]))
                 T.vehicle.setSpeedMode(sid, SPEED_MODE_ALL_OFF)
                 T.vehicle.setLaneChangeMode(sid, 0)
                 T.vehicle.setSpeed(sid, float(v_next[j]))
                 self.commanded[vid] = float(v_next[j])
-                self.pending[vid] = (x1, float(v_next[j]))
             elif self.commanded.get(vid) != v_next[j]:
                 T.vehicle.setSpeed(sid, float(v_next[j]))
                 self.commanded[vid] = float(v_next[j])
             self.last[vid] = (float(pos[j]), float(v[j]), float(a[j]))
-        # rows at t_k (accel_applied filled in after the step)
+
+    def _rows(self, t, ids, pos, v, a, has, gap, res, role, pid, in_pl):
+        """The rows at ``t_k`` (``accel_applied`` is filled in after the step)."""
+        n = len(ids)
         rf = np.empty((len(RECORD_FLOATS), n))
         rf[0] = t
         rf[1], rf[2], rf[3] = pos, v, a
@@ -786,7 +1091,11 @@ class _Loop:
         ri[3] = res.status
         ri[4], ri[5], ri[6] = res.active, res.dropped, res.conditions
         ri[7] = in_pl
-        self.prev_rows = (rf, ri)
+        return rf, ri
+
+    def _advance(self) -> None:
+        """One SUMO step; records the colliding pairs SUMO reports."""
+        T = self.T
         T.simulationStep()
         for c in T.simulation.getCollisions():
             key = (c.collider, c.victim)
@@ -795,6 +1104,31 @@ class _Loop:
                     "time": T.simulation.getTime(), "collider": c.collider,
                     "victim": c.victim, "type": c.type, "lane": c.lane, "pos": c.pos,
                     "collider_speed": c.colliderSpeed, "victim_speed": c.victimSpeed}
+
+    def step(self, k: int) -> None:
+        t = k * self.p.dt
+        self._register_departed()
+        obs = self._read()
+        # complete last step's rows: what SUMO applied, exits
+        self._close_previous(obs, t)
+        # admissions, against SUMO's state at t_k
+        newcomers = self._admit(t, obs)
+        state = self._lane_state(obs, newcomers)
+        if state is None:
+            self.prev_rows = None
+            return
+        ids, _index, pos, v, gap, ahead, has = state
+        gap_ctl = np.where(has, np.maximum(gap, 0.0), np.nan)  # overlap -> emergency
+        v_ahead = np.where(has, v[np.maximum(ahead, 0)], np.nan)
+        exit_pos = np.array([self.cand.exit_position[i] for i in ids])
+        deadline = self.deadline[ids]
+        relaxed = np.array([self.relaxed[i] for i in ids], dtype=bool)
+        res = self._decide(v, gap_ctl, v_ahead, ahead, pos, exit_pos, deadline, t, relaxed)
+        a = res.accel
+        role, pid, in_pl = self._platoons(ids, res, has, gap, v, v_ahead, ahead)
+        self._command(ids, newcomers, pos, v, a)
+        self.prev_rows = self._rows(t, ids, pos, v, a, has, gap, res, role, pid, in_pl)
+        self._advance()
 
     def _decide(self, v, gap, v_ahead, ahead, pos, exit_pos, deadline, t, relaxed):
         """solve_batch iterated to the fixed point of the front-to-back chain."""
@@ -888,22 +1222,28 @@ class _Loop:
         for sid in self.T.simulation.getDepartedIDList():
             vid = int(sid)
             x_ins, _v = self.pending.pop(vid)
-            self.T.vehicle.subscribe(sid, (self.tc.VAR_SPEED, self.tc.VAR_DISTANCE))
+            self.T.vehicle.subscribe(sid, tuple(getattr(self.tc, name)
+                                                for name in self.SUBSCRIBED))
             self.T.vehicle.subscribeLeader(sid, LEADER_LOOKAHEAD)
             self.offset[vid] = x_ins - self.T.vehicle.getDistance(sid)
         return self._read()
 
-    def records(self) -> dict[str, np.ndarray]:
+    #: rows of floats / ints per record beyond RECORD_FLOATS / RECORD_INTS + in_platoon
+    EXTRA_FLOATS: tuple[str, ...] = ()
+    EXTRA_INTS: tuple[str, ...] = ()
+
+    def _stacked(self) -> tuple[np.ndarray, np.ndarray]:
         if self.rows_f:
-            rf = np.concatenate(self.rows_f, axis=1)
-            ri = np.concatenate(self.rows_i, axis=1)
-        else:
-            rf = np.zeros((len(RECORD_FLOATS), 0))
-            ri = np.zeros((len(RECORD_INTS) + 1, 0), np.int64)
+            return np.concatenate(self.rows_f, axis=1), np.concatenate(self.rows_i, axis=1)
+        return (np.zeros((len(RECORD_FLOATS) + len(self.EXTRA_FLOATS), 0)),
+                np.zeros((len(RECORD_INTS) + 1 + len(self.EXTRA_INTS), 0), np.int64))
+
+    def records(self) -> dict[str, np.ndarray]:
+        rf, ri = self._stacked()
         out: dict[str, np.ndarray] = {name: rf[j] for j, name in enumerate(RECORD_FLOATS)}
         for j, name in enumerate(RECORD_INTS):
             out[name] = ri[j].astype(np.int64)
-        out["in_platoon"] = ri[-1] != 0
+        out["in_platoon"] = ri[len(RECORD_INTS)] != 0
         order = ["t", "vehicle_id", "position", "speed", "accel", "accel_applied", "gap",
                  "safety_value", "role", "platoon_id", "status", "active", "dropped",
                  "conditions", "in_platoon"]
@@ -913,6 +1253,231 @@ class _Loop:
         return {"state": self.state.copy(), "entry_time": self.entry_t.copy(),
                 "exit_time": self.exit_t.copy(), "deadline": self.deadline.copy(),
                 "discard_reason": self.reason.copy()}
+
+
+class _FilterLoop(_Loop):
+    """The ``filter`` and ``sumo`` modes: SUMO's car-following model proposes every
+    speed; cdqp filters it (``filter``) or only watches (``sumo``)."""
+
+    SUBSCRIBED = ("VAR_SPEED", "VAR_DISTANCE", "VAR_LANE_ID", "VAR_LANEPOSITION")
+    TYPE_ID = "cf"
+    EXTRA_FLOATS = ("a_nominal",)
+    EXTRA_INTS = ("modified",)
+
+    def __init__(self, scenario: Any, cand: Any, entry_feasible: Any, T: Any, tc: Any,
+                 net: SumoNetwork, *, mode: str, car_following: CarFollowing,
+                 tasks: str | tuple[str, ...]) -> None:
+        from ..controller import task_code
+
+        super().__init__(scenario, cand, entry_feasible, T, tc, net)
+        self.mode = mode
+        self.cf = car_following
+        self.tasks = tasks
+        self.with_deadline = bool(task_code(tasks) & K.TASK_DEADLINE)
+        self.sumo_length, offset = car_following.lengths(scenario)
+        self.gap_offset = car_following.min_gap + offset  # cdqp gap = leader distance + this
+        self.lanes: dict[int, tuple[str, float]] = {}
+        self.apparent_decel: dict[str, float] = {}
+        self.chain = self._lane_chain()
+        self.chain_index = {lane: j for j, (lane, _, _) in enumerate(self.chain)}
+        self.counters.pop("decision_passes_max")
+        self.counters.update(modified=0, emergency=0, recovery=0, first_periods=0,
+                             overlaps=0)
+        cf = car_following
+        dt = self.p.dt
+        # SUMO's minNextSpeed: IDM permits at least 1.5 m/s^2 (MSCFModel_IDM.cpp)
+        comfort = max(cf.decel, min(cf.emergency_decel, 1.5)) if cf.model == "idm" \
+            else cf.decel
+        self.min_next = comfort * dt
+        self.max_next = cf.accel * dt
+
+    def _lane_chain(self) -> list[tuple[str, float, bool]]:
+        """The main line as SUMO's lanes, upstream to downstream: ``(lane id, length
+        [m], internal)``, the junctions' internal lanes included."""
+        T = self.T
+        edges = self.net.edges
+        chain = []
+        for i, (eid, _x0, _x1) in enumerate(edges):
+            lane = f"{eid}_0"
+            chain.append((lane, float(T.lane.getLength(lane)), False))
+            if i + 1 < len(edges):
+                nxt = f"{edges[i + 1][0]}_0"
+                via = [link[4] for link in T.lane.getLinks(lane) if link[0] == nxt]
+                if not via:
+                    raise SumoError(f"no connection from {lane} to {nxt} in the network")
+                if via[0]:
+                    chain.append((via[0], float(T.lane.getLength(via[0])), True))
+        return chain
+
+    def _read(self):
+        out = super()._read()
+        res = self.T.vehicle.getAllSubscriptionResults()
+        tc = self.tc
+        self.lanes = {vid: (res[str(vid)][tc.VAR_LANE_ID],
+                            float(res[str(vid)][tc.VAR_LANEPOSITION])) for vid in out}
+        return out
+
+    def _add_vehicle(self, vid: int, x1: float, v1: float) -> None:
+        super()._add_vehicle(vid, x1, v1)
+        if self.cf.desired_speed == "entry":
+            self.T.vehicle.setMaxSpeed(str(vid), float(self.cand.initial_speed[vid]))
+
+    def _leader_decel(self, sid: str) -> float:
+        d = self.apparent_decel.get(sid)
+        if d is None:
+            d = self.apparent_decel[sid] = float(self.T.vehicle.getApparentDecel(sid))
+        return d
+
+    def _propose(self, vid: int, v: float, bylane: dict[str, list[tuple[str, float]]],
+                 speeds: dict[str, float]) -> float:
+        """The speed [m/s] SUMO's model would take at the end of this step, without TraCI.
+
+        SUMO's own step, from its primitives on the current state: ``maxNextSpeed``
+        (``v + accel dt``, capped by the vehicle's ``maxSpeed``), the lane's allowed
+        speed, the model's ``followSpeed`` (``vehicle.getFollowSpeed``) for every leader
+        SUMO's ``MSVehicle::planMoveInternal`` adapts to (the one ahead on the own lane,
+        and the rearmost vehicle of each lane ahead within its look-ahead distance), for
+        IDM its free-road speed, then ``MSCFModel::finalizeSpeed``'s bounds. Why not
+        ``getSpeedWithoutTraCI``: see the module docstring.
+        """
+        T = self.T
+        cf = self.cf
+        dt = self.p.dt
+        sid = str(vid)
+        lane, lpos = self.lanes[vid]
+        c = self.chain_index.get(lane)
+        if c is None:
+            raise SumoError(f"vehicle {vid} is on lane {lane!r}, off the main line")
+        max_v = min(v + self.max_next, float(T.vehicle.getMaxSpeed(sid)))
+        v_comf = v - self.min_next
+        lane_max = max(float(T.vehicle.getAllowedSpeed(sid)), v_comf)
+        vp = min(max_v, lane_max)
+        minimum_gap = cf.min_gap
+        length = self.sumo_length
+
+        def follow(lead: str, gap: float) -> float:
+            return float(T.vehicle.getFollowSpeed(sid, v, gap, speeds[lead],
+                                                  self._leader_decel(lead), lead))
+
+        own = [(q, x) for q, x in bylane.get(lane, ()) if x > lpos]
+        if own:
+            q, x = min(own, key=lambda e: e[1])
+            vp = min(vp, follow(q, x - length - lpos - minimum_gap))
+        seen = self.chain[c][1] - lpos
+        seen_internal = seen if self.chain[c][2] else 0.0
+        seen_normal = 0.0
+        had_normal = False
+        dist = max_v * dt + (max_v * (cf.tau + 0.5 * max_v / cf.decel) if max_v > 0 else 0.0)
+        while c + 1 < len(self.chain):  # (SUMO stops at the route's last edge)
+            if not self.chain[c + 1][2]:
+                had_normal = True  # the link into a normal lane
+            if (seen > dist and had_normal
+                    and seen_normal > max(5 * length, length + seen_internal)):
+                break
+            c += 1
+            lane_c, len_c, internal = self.chain[c]
+            if internal:
+                seen_internal += len_c
+            else:
+                seen_normal += len_c
+            on = bylane.get(lane_c)
+            if on:
+                q, x = min(on, key=lambda e: e[1])
+                vp = min(vp, follow(q, x - length + seen - minimum_gap))
+            seen += len_c
+        if cf.model == "idm":  # IDM's freeSpeed: its free-road acceleration
+            vp = min(vp, max(float(T.vehicle.getFollowSpeed(sid, v, 1e6, lane_max,
+                                                            cf.decel, "")), v_comf))
+        v_min = min(v_comf, max(vp, v - cf.emergency_decel * dt))
+        return max(v_min, min(max_v, vp))
+
+    def _nominal(self, ids, newcomers, obs, v) -> np.ndarray:
+        """Nominal accelerations [m/s^2]: SUMO's proposal, 0 for a newcomer's first
+        period (SUMO has not inserted it yet)."""
+        dt = self.p.dt
+        bylane: dict[str, list[tuple[str, float]]] = {}
+        speeds: dict[str, float] = {}
+        for vid in obs:
+            lane, lpos = self.lanes[vid]
+            bylane.setdefault(lane, []).append((str(vid), lpos))
+            speeds[str(vid)] = float(obs[vid][1])
+        a_nom = np.zeros(len(ids))
+        for j, vid in enumerate(ids):
+            if vid in newcomers:
+                self.counters["first_periods"] += 1
+                continue
+            a_nom[j] = (self._propose(vid, float(v[j]), bylane, speeds) - v[j]) / dt
+        return a_nom
+
+    def _filter(self, ids, pos, v, gap, ahead, a_nom, t):
+        """``Controller.filter_lane`` once for the whole lane, front to back, on
+        positions rebuilt from SUMO's gaps (see the module docstring)."""
+        n = len(ids)
+        length = self.L
+        chain = pos.copy()
+        for j in range(1, n):
+            g = gap[j] if ahead[j] == j - 1 else pos[j - 1] - length - pos[j]
+            x = chain[j - 1] - length - g
+            if not x < chain[j - 1]:  # touching or overlapping: a gap of one ulp
+                x = np.nextafter(chain[j - 1], -np.inf)
+                self.counters["overlaps"] += 1
+            chain[j] = x
+        kwargs: dict[str, Any] = {}
+        if self.with_deadline:
+            exit_pos = np.array([self.cand.exit_position[i] for i in ids])
+            kwargs = {"exit_position": exit_pos + (chain - pos),
+                      "deadline": self.deadline[ids], "t": t,
+                      "deadline_relaxed": np.array([self.relaxed[i] for i in ids],
+                                                   dtype=bool)}
+        return self.ctl.filter_lane(a_nom, chain, v, tasks=self.tasks, **kwargs)
+
+    def _release(self, ids, newcomers, pos, v, a) -> None:
+        """``sumo`` mode: SUMO drives; only a newcomer is added (after its first period
+        at ``a``)."""
+        dt = self.p.dt
+        for j, vid in enumerate(ids):
+            if vid in newcomers:
+                x1 = pos[j] + v[j] * dt + 0.5 * a[j] * dt * dt
+                self._add_vehicle(vid, x1, float(max(v[j] + a[j] * dt, 0.0)))
+            self.last[vid] = (float(pos[j]), float(v[j]), float(a[j]))
+
+    def step(self, k: int) -> None:
+        t = k * self.p.dt
+        self._register_departed()
+        obs = self._read()
+        self._close_previous(obs, t)
+        newcomers = self._admit(t, obs)
+        state = self._lane_state(obs, newcomers)
+        if state is None:
+            self.prev_rows = None
+            return
+        ids, _index, pos, v, gap, ahead, has = state
+        a_nom = self._nominal(ids, newcomers, obs, v)
+        res = self._filter(ids, pos, v, gap, ahead, a_nom, t)
+        a = res.accel if self.mode == "filter" else a_nom
+        v_ahead = np.where(has, v[np.maximum(ahead, 0)], np.nan)
+        role, pid, in_pl = self._platoons(ids, res, has, gap, v, v_ahead, ahead)
+        if self.mode == "filter":
+            self._command(ids, newcomers, pos, v, a)
+        else:
+            self._release(ids, newcomers, pos, v, a)
+        rf, ri = self._rows(t, ids, pos, v, a, has, gap, res, role, pid, in_pl)
+        modified = res.modified
+        self.counters["modified"] += int(modified.sum())
+        self.counters["emergency"] += int(np.sum(res.status == K.STATUS_NAMES.index(
+            "emergency")))
+        self.counters["recovery"] += int(np.sum(res.status == K.STATUS_NAMES.index(
+            "recovery")))
+        self.prev_rows = (np.vstack([rf, a_nom[None, :]]),
+                          np.vstack([ri, modified.astype(np.int64)[None, :]]))
+        self._advance()
+
+    def records(self) -> dict[str, np.ndarray]:
+        out = super().records()
+        rf, ri = self._stacked()
+        out["a_nominal"] = rf[len(RECORD_FLOATS)]
+        out["modified"] = ri[len(RECORD_INTS) + 1] != 0
+        return out
 
 
 # ---- metrics and the comparison ------------------------------------------------------
@@ -1060,6 +1625,197 @@ def compare_runs(sumo: SumoRun, sim: Any) -> dict[str, Any]:
     }
 
 
+def filter_metrics(run: SumoRun) -> dict[str, Any]:
+    """Safety, intervention and throughput of a ``filter`` or ``sumo`` mode run.
+
+    Parameters
+    ----------
+    run : SumoRun
+        A run of :func:`cosimulate` with ``mode="filter"`` or ``"sumo"``.
+
+    Returns
+    -------
+    dict (JSON-able)
+        ``collisions`` (distinct colliding pairs SUMO reported; its check flags a gap
+        below ``delta``), ``collision_elements``, ``min_gap`` [m] (cdqp gaps from SUMO's
+        leader distances, every sample), ``samples_below_delta`` and
+        ``samples_overlapping`` (gap ``< 0``: bumpers in contact or overlapping);
+        ``vehicle_steps``, ``modified`` (the filter changed the nominal; in ``sumo``
+        mode: it *would have*), ``modified_share``, ``modified_by_row`` (the rows that
+        bound the modified answers), ``emergency_steps``, ``recovery_steps``;
+        ``entered``, ``discarded``, ``exited``; ``throughput`` (``exits_per_hour``,
+        ``distance_km`` travelled, ``mean_speed`` [m/s]); ``applied`` (``max_abs``
+        [m/s^2] of ``accel_applied - accel``: SUMO applied the command; in ``sumo`` mode
+        ``accel`` is the proposal, so this is how far SUMO's own step is from it;
+        ``mismatches`` above ``PROPOSAL_TOL / dt``; each vehicle's first period, before
+        SUMO has it, is left out).
+
+    Raises
+    ------
+    ConfigError
+        If ``run`` is a ``control`` mode run.
+    """
+    if run.mode not in ("filter", "sumo"):
+        raise ConfigError("run.mode", run.mode, "must be 'filter' or 'sumo'")
+    sc = run.scenario
+    p = sc.params
+    r = run.records
+    m = trajectory_metrics(r, sc)
+    gap = r["gap"]
+    has = ~np.isnan(gap)
+    n = int(r["t"].size)
+    modified = np.asarray(r["modified"], bool)
+    by_row: dict[str, int] = {}
+    for j, name in enumerate(K.ROW_NAMES):
+        hit = int(np.sum(modified & ((r["active"] >> j) & 1 == 1)))
+        if hit:
+            by_row[name] = hit
+    # each vehicle's first row is its first period, decided before SUMO has the vehicle
+    first = np.zeros(n, bool)
+    if n:
+        order = np.lexsort((r["t"], r["vehicle_id"]))
+        vid_sorted = r["vehicle_id"][order]
+        starts = np.r_[True, vid_sorted[1:] != vid_sorted[:-1]]
+        first[order[starts]] = True
+    ok = ~first & np.isfinite(r["accel_applied"])
+    err = np.abs(r["accel_applied"] - r["accel"])[ok]
+    ds = r["speed"] * p.dt + 0.5 * r["accel_applied"] * p.dt * p.dt
+    distance = float(np.sum(ds[np.isfinite(ds)]))
+    c = run.counters
+    duration = sc.n_steps * p.dt
+    return {
+        "mode": run.mode,
+        "collisions": run.n_collisions, "collision_elements": run.collision_elements,
+        "min_gap_seen_by_sumo": run.min_sumo_gap, "min_gap": m["min_gap"],
+        "samples_below_delta": int(np.sum(gap[has] < p.delta)),
+        "samples_overlapping": int(np.sum(gap[has] < 0.0)),
+        "vehicle_steps": n, "modified": int(modified.sum()),
+        "modified_share": float(modified.mean()) if n else 0.0,
+        "modified_by_row": by_row,
+        "emergency_steps": m["emergency_steps"],
+        "recovery_steps": int(np.sum(r["status"] == K.STATUS_NAMES.index("recovery"))),
+        "entered": c["entered"], "discarded": c["discarded"], "exited": c["exited"],
+        "throughput": {"exits_per_hour": c["exited"] / duration * 3600.0,
+                       "distance_km": distance / 1000.0,
+                       "mean_speed": distance / (n * p.dt) if n else 0.0},
+        "applied": {"max_abs": float(err.max()) if err.size else 0.0,
+                    "mismatches": int(np.sum(err > PROPOSAL_TOL / p.dt)),
+                    "samples": int(err.size)},
+    }
+
+
+def compare_filter_runs(filtered: SumoRun, unfiltered: SumoRun) -> dict[str, Any]:
+    """SUMO's car-following model filtered by cdqp vs the same model unfiltered.
+
+    Parameters
+    ----------
+    filtered, unfiltered : SumoRun
+        Runs of :func:`cosimulate` with ``mode="filter"`` and ``mode="sumo"``, same
+        scenario, seed and car-following model.
+
+    Returns
+    -------
+    dict (JSON-able)
+        ``kind`` = ``"filter_vs_sumo"``, the run settings and :func:`filter_metrics`
+        of each (``filtered``, ``unfiltered``).
+
+    Raises
+    ------
+    ConfigError
+        If the modes, the seeds, the scenario or the car-following model differ.
+    """
+    if filtered.mode != "filter" or unfiltered.mode != "sumo":
+        raise ConfigError("modes", (filtered.mode, unfiltered.mode),
+                          "must be ('filter', 'sumo')")
+    if filtered.seed != unfiltered.seed:
+        raise ConfigError("seed", (filtered.seed, unfiltered.seed), "must be the same")
+    if (filtered.scenario.n_steps != unfiltered.scenario.n_steps
+            or filtered.scenario.params != unfiltered.scenario.params
+            or filtered.scenario.name != unfiltered.scenario.name):
+        raise ConfigError("scenario", unfiltered.scenario.name,
+                          "must be the same scenario (duration, parameters) in both runs")
+    if filtered.car_following != unfiltered.car_following:
+        raise ConfigError("car_following", unfiltered.car_following,
+                          "must be the same model in both runs")
+    sc = filtered.scenario
+    return {
+        "kind": "filter_vs_sumo", "scenario": sc.name, "seed": filtered.seed,
+        "duration": sc.n_steps * sc.params.dt, "delta": sc.params.delta,
+        "sumo_version": filtered.sumo_version, "backend": filtered.backend,
+        "car_following": filtered.car_following.as_dict(),  # type: ignore[union-attr]
+        "filter_tasks": filtered.filter_tasks or "none",
+        "filtered": filter_metrics(filtered), "unfiltered": filter_metrics(unfiltered),
+    }
+
+
+def filter_comparison_markdown(c: dict[str, Any]) -> str:
+    """:func:`compare_filter_runs` as a short markdown report."""
+    f, u = c["filtered"], c["unfiltered"]
+    cf = c["car_following"]
+    settings = ", ".join(f"{k}={v}" for k, v in cf.items() if k != "car_following")
+
+    def rows_by(m: dict[str, Any]) -> str:
+        return ", ".join(f"{k} {v}" for k, v in m["modified_by_row"].items()) or "none"
+
+    lines = [
+        f"# SUMO's car-following model filtered by cdqp vs unfiltered — scenario "
+        f"`{c['scenario']}`, seed {c['seed']}",
+        "",
+        f"SUMO {c['sumo_version']} via {c['backend']}; {c['duration']:.1f} s simulated. "
+        f"Model: {cf['car_following']} ({settings}); filter tasks: {c['filter_tasks']}.",
+        "",
+        "| | filtered (`--mode filter`) | unfiltered (`--mode sumo`) |",
+        "|---|---|---|",
+        f"| collisions reported by SUMO (pairs; check: gap < delta = {c['delta']:g} m) | "
+        f"**{f['collisions']}** | **{u['collisions']}** |",
+        f"| collision-output elements | {f['collision_elements']} | "
+        f"{u['collision_elements']} |",
+        f"| min gap [m] | {f['min_gap']:.6f} | {u['min_gap']:.6f} |",
+        f"| samples with gap < delta | {f['samples_below_delta']} | "
+        f"{u['samples_below_delta']} |",
+        f"| samples with gap < 0 (contact) | {f['samples_overlapping']} | "
+        f"{u['samples_overlapping']} |",
+        f"| entered / discarded / exited | {f['entered']} / {f['discarded']} / "
+        f"{f['exited']} | {u['entered']} / {u['discarded']} / {u['exited']} |",
+        f"| throughput [exits/h] | {f['throughput']['exits_per_hour']:.1f} | "
+        f"{u['throughput']['exits_per_hour']:.1f} |",
+        f"| distance travelled [km] | {f['throughput']['distance_km']:.3f} | "
+        f"{u['throughput']['distance_km']:.3f} |",
+        f"| mean speed [m/s] | {f['throughput']['mean_speed']:.3f} | "
+        f"{u['throughput']['mean_speed']:.3f} |",
+        f"| vehicle-steps | {f['vehicle_steps']} | {u['vehicle_steps']} |",
+        f"| nominals modified by the filter | {f['modified']} "
+        f"({f['modified_share']:.2%}) | {u['modified']} ({u['modified_share']:.2%}) "
+        "would have been |",
+        f"| emergency / recovery steps | {f['emergency_steps']} / {f['recovery_steps']} "
+        f"| {u['emergency_steps']} / {u['recovery_steps']} |",
+        "",
+        f"Rows that bound the modified nominals — filtered: {rows_by(f)}; unfiltered "
+        f"(shadow filter): {rows_by(u)}.",
+        "",
+        "## How to read it",
+        "",
+        "- **Nominal.** Each step every vehicle's nominal acceleration is (SUMO's "
+        "proposed speed - speed)/dt, the proposal being the speed SUMO's model would "
+        "take at the end of the step without TraCI (its own functions on the current "
+        "state). In the unfiltered run SUMO's model drives and the same proposal is "
+        "recorded: `accel_applied - accel` there measures how exactly the proposal "
+        f"reproduces SUMO's step (max |difference| {u['applied']['max_abs']:.2e} m/s², "
+        f"{u['applied']['mismatches']} of {u['applied']['samples']} samples above "
+        f"{PROPOSAL_TOL:g} m/s in speed).",
+        "- **Filtered.** `Controller.filter_lane` projects the nominals of the whole "
+        "lane, front to back, onto cdqp's hard rows; SUMO applies the result exactly "
+        f"(max |accel_applied - accel| {f['applied']['max_abs']:.2e} m/s²). A nominal "
+        "that was safe is passed through unchanged (`modified` False).",
+        "- **Collisions** are SUMO's own check, with the minimum gap scaled so that any "
+        "bumper-to-bumper gap below delta counts; `gap < 0` counts bumpers in contact.",
+        "- **Shadow filter.** In the unfiltered run the filter still runs on each state; "
+        "its answers are recorded (status, `modified`) but not applied, so its "
+        "emergencies count the states outside cdqp's safe set.",
+    ]
+    return "\n".join(lines) + "\n"
+
+
 @dataclass(frozen=True)
 class RunView:
     """The parts of a run that :mod:`cdqp.sim`'s table and figure functions read
@@ -1082,7 +1838,11 @@ def write_sumo_run(run: SumoRun, out_dir: str | Path,
     ``trajectories.parquet`` (the columns of :func:`cdqp.sim.output.trajectories_table`),
     ``vehicles.parquet``, ``sumo_summary.json``, with ``figures`` the position-time
     figures of :func:`cdqp.sim.plots.draw_all` in ``figures/``, and with
-    ``comparison`` also ``comparison.json`` and ``comparison.md``.
+    ``comparison`` (:func:`compare_runs` or :func:`compare_filter_runs`) also
+    ``comparison.json`` and ``comparison.md``. A ``filter`` or ``sumo`` mode run adds
+    the columns ``a_nominal`` [m/s^2] and ``modified`` to the trajectories and
+    ``mode``, ``car_following``, ``filter_tasks`` and ``filter``
+    (:func:`filter_metrics`) to the summary.
 
     Returns
     -------
@@ -1100,7 +1860,12 @@ def write_sumo_run(run: SumoRun, out_dir: str | Path,
                    draw_candidates(run.scenario, run.seed), run.seed)
     paths: dict[str, Path] = {}
     paths["trajectories"] = out / "trajectories.parquet"
-    pq.write_table(trajectories_table(view), paths["trajectories"], compression="zstd")
+    table = trajectories_table(view)
+    if run.mode != "control":  # (trajectories_table may already write a_nominal)
+        for name in ("a_nominal", "modified"):
+            if name not in table.schema.names:
+                table = table.append_column(name, pa.array(run.records[name]))
+    pq.write_table(table, paths["trajectories"], compression="zstd")
     veh = {k: (v.astype(str) if v.dtype == object else v) for k, v in run.vehicles.items()}
     veh = {"vehicle_id": np.arange(len(run.vehicles["state"])), **veh}
     paths["vehicles"] = out / "vehicles.parquet"
@@ -1112,6 +1877,11 @@ def write_sumo_run(run: SumoRun, out_dir: str | Path,
         "collision_list": run.collisions, "min_gap_seen_by_sumo": run.min_sumo_gap,
         "counters": run.counters, "metrics": trajectory_metrics(run.records, run.scenario),
         "wall_time": run.wall_time, "files": run.files}
+    if run.mode != "control":
+        summary["mode"] = run.mode
+        summary["car_following"] = run.car_following.as_dict()  # type: ignore[union-attr]
+        summary["filter_tasks"] = run.filter_tasks or "none"
+        summary["filter"] = filter_metrics(run)
     if figures and run.records["t"].size:
         from ..sim.plots import draw_all
 
@@ -1124,7 +1894,9 @@ def write_sumo_run(run: SumoRun, out_dir: str | Path,
         paths["comparison_json"].write_text(json.dumps(_jsonable(comparison), indent=2)
                                             + "\n")
         paths["comparison_md"] = out / "comparison.md"
-        paths["comparison_md"].write_text(comparison_markdown(comparison))
+        paths["comparison_md"].write_text(
+            filter_comparison_markdown(comparison)
+            if comparison.get("kind") == "filter_vs_sumo" else comparison_markdown(comparison))
     return paths
 
 

@@ -1,56 +1,155 @@
-"""``cdqp sumo [paper | CONFIG.toml] --seed N --out DIR [--gui] [--traci] [--set k=v]``.
+"""``cdqp sumo [paper | CONFIG.toml] --seed N --out DIR [--mode M] [--gui] [--traci] [--set k=v]``.
 
-Co-simulates the scenario in Eclipse SUMO (SUMO moves the cars, cdqp decides their
-accelerations; :mod:`cdqp.integrations.sumo`), runs cdqp's own simulator on the same
-scenario and seed, and writes into ``--out``:
+Co-simulates the scenario in Eclipse SUMO (:mod:`cdqp.integrations.sumo`). ``--mode``
+says who decides the accelerations:
 
-* ``trajectories.parquet``, ``vehicles.parquet``, ``sumo_summary.json``, ``figures/`` —
-  the SUMO run, in the simulator's trajectory schema;
-* ``comparison.md`` / ``comparison.json`` — SUMO vs cdqp's simulator;
-* ``cdqp_sim/`` — the simulator's own run (``cdqp simulate``'s outputs);
-* ``sumo/`` — SUMO's files (network, vehicle types, collision output).
+* ``control`` (default): cdqp's controller decides every vehicle's acceleration; cdqp's
+  own simulator runs on the same scenario and seed for the comparison. Writes into
+  ``--out``: ``trajectories.parquet``, ``vehicles.parquet``, ``sumo_summary.json``,
+  ``figures/`` (the SUMO run, in the simulator's trajectory schema); ``comparison.md`` /
+  ``comparison.json`` (SUMO vs cdqp's simulator); ``cdqp_sim/`` (the simulator's own
+  run); ``sumo/`` (SUMO's files: network, vehicle types, collision output).
+* ``filter``: SUMO's car-following model (``--car-following krauss|idm``, its
+  parameters as ``--set sumo.KEY=VALUE`` or a ``[sumo]`` table of the config file; see
+  :class:`~cdqp.integrations.sumo.CarFollowing`) proposes every speed and
+  ``Controller.filter_lane`` filters it. The same files, the trajectories with the
+  columns ``a_nominal`` and ``modified`` added; the comparison is with the same model
+  driving unfiltered on the same seed, whose run is written into ``unfiltered/``.
+* ``sumo``: SUMO's model drives unfiltered (the baseline); the filtered run for the
+  comparison goes into ``filtered/``.
 
-Exit status: 0 when SUMO reported no collision, 1 otherwise, 2 on an error.
+``sumo.*`` keys: ``car_following``, ``tau``, ``sigma``, ``min_gap``, ``accel``,
+``decel``, ``emergency_decel``, ``idm_delta``, ``idm_stepping``, ``desired_speed``
+(``entry`` or ``v_max``) and ``tasks`` (the filter's task rows: ``none``, ``paper``,
+or a list of ``flow``, ``deadline``).
+
+Exit status: 0 when SUMO reported no collision in the run of ``--mode``, 1 otherwise,
+2 on an error.
 """
 
 from __future__ import annotations
 
 import argparse
+from typing import Any
 
-__all__ = ["add_arguments", "run"]
+__all__ = ["add_arguments", "run", "split_sumo_config"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the ``sumo`` options on ``parser``."""
     from ..sim.cli import add_scenario_arguments
+    from .sumo import CAR_FOLLOWING_MODELS, MODES
 
-    add_scenario_arguments(parser, "runs/sumo-<scenario>-seed<N>")
+    add_scenario_arguments(parser, "runs/sumo-<scenario>-seed<N>[-<mode>]")
+    parser.add_argument("--mode", choices=MODES, default="control",
+                        help="control: cdqp decides every acceleration (default); "
+                             "filter: SUMO's car-following model proposes, cdqp filters; "
+                             "sumo: SUMO's model drives unfiltered (the baseline)")
+    parser.add_argument("--car-following", choices=tuple(CAR_FOLLOWING_MODELS),
+                        default=None,
+                        help="SUMO's model in --mode filter/sumo (default krauss; its "
+                             "parameters: --set sumo.tau=0.05 ...)")
     parser.add_argument("--gui", action="store_true",
                         help="watch the run in sumo-gui (needs a display; implies --traci)")
     parser.add_argument("--traci", action="store_true",
                         help="talk to SUMO over TraCI instead of in-process libsumo "
                              "(slower)")
     parser.add_argument("--no-compare", action="store_true",
-                        help="skip cdqp's own simulator and the comparison")
+                        help="skip the comparison run (cdqp's simulator in control mode, "
+                             "the other of filter/sumo otherwise)")
     parser.add_argument("--no-figures", action="store_true", help="skip the figures")
+
+
+def split_sumo_config(source: str, overrides: list[str]) -> tuple[Any, list[str],
+                                                                  dict[str, Any]]:
+    """Take the ``[sumo]`` table of a config file and the ``sumo.*`` overrides apart
+    from the scenario's (the scenario itself rejects keys it does not know).
+
+    Parameters
+    ----------
+    source : str
+        ``paper`` or a TOML file (as for :func:`cdqp.sim.load_scenario`).
+    overrides : list of str
+        ``key=value`` items; ``sumo.KEY=VALUE`` ones are taken out (later wins).
+
+    Returns
+    -------
+    (scenario source, scenario overrides, sumo items)
+        The source is the file's table without ``[sumo]`` when it had one.
+
+    Raises
+    ------
+    ConfigError
+        If ``sumo`` in the file is not a table, or an override is malformed.
+    """
+    from pathlib import Path
+
+    from ..errors import ConfigError
+    from ..sim.config import BUILTIN_SCENARIOS, parse_override
+
+    items: dict[str, Any] = {}
+    scenario_source: Any = source
+    path = Path(source)
+    if source not in BUILTIN_SCENARIOS and path.is_file():
+        import tomllib
+
+        try:
+            data = tomllib.loads(path.read_text("utf-8"))
+        except (UnicodeDecodeError, tomllib.TOMLDecodeError):
+            data = {}  # load_scenario reports it, naming the file
+        if "sumo" in data:
+            table = data.pop("sumo")
+            if not isinstance(table, dict):
+                raise ConfigError("sumo", table, f"must be a table in {source}")
+            items.update(table)
+            scenario_source = data
+    rest = []
+    for item in overrides:
+        key = item.split("=", 1)[0].strip()
+        if key.startswith("sumo."):
+            keys, value = parse_override(item)
+            items[".".join(keys[1:])] = value
+        else:
+            rest.append(item)
+    return scenario_source, rest, items
 
 
 def run(args: argparse.Namespace) -> int:
     """Run ``cdqp sumo``; returns the exit status (0 ok, 1 SUMO reported collisions)."""
+    from ..errors import ConfigError
+    from ..sim import load_scenario
+
+    if args.seed < 0:
+        raise ConfigError("--seed", args.seed, "must be >= 0")
+    source, overrides, items = split_sumo_config(args.scenario, list(args.overrides))
+    if args.mode == "control":
+        given = [f"sumo.{k}" for k in items] + (["--car-following"] if args.car_following
+                                                  else [])
+        if given:
+            value = args.car_following if given[0] == "--car-following" else \
+                items[given[0][5:]]
+            raise ConfigError(given[0], value, "is only used with --mode filter or sumo "
+                              "(in control mode cdqp decides every acceleration)")
+        scenario = load_scenario(source, overrides)
+        return _run_control(args, scenario)
+    return _run_filter(args, load_scenario(source, overrides), items)
+
+
+def _backend(args: argparse.Namespace) -> str:
+    return "traci" if (args.traci or args.gui) else "libsumo"
+
+
+def _run_control(args: argparse.Namespace, scenario: Any) -> int:
     import sys
     from pathlib import Path
 
     from .._outdir import staged_output
-    from ..errors import ConfigError
-    from ..sim import load_scenario, simulate, write_run
+    from ..sim import simulate, write_run
     from .sumo import compare_runs, cosimulate, write_sumo_run
 
-    if args.seed < 0:
-        raise ConfigError("--seed", args.seed, "must be >= 0")
-    scenario = load_scenario(args.scenario, list(args.overrides))
     out = (Path(args.out) if args.out
            else Path("runs") / f"sumo-{scenario.name}-seed{args.seed}")
-    backend = "traci" if (args.traci or args.gui) else "libsumo"
+    backend = _backend(args)
     # everything is written beside --out and put in place at the end: a failed run
     # leaves nothing, and a re-run never mixes with an older one's files
     with staged_output(out) as tmp:
@@ -86,8 +185,82 @@ def run(args: argparse.Namespace) -> int:
     print(f"outputs: {out}/ (trajectories.parquet, vehicles.parquet, sumo_summary.json"
           + (", comparison.md, comparison.json, cdqp_sim/" if comparison else "")
           + (", figures/" if not args.no_figures else "") + ", sumo/)")
+    return 1 if _collided(sumo_run) else 0
+
+
+def _collided(sumo_run: Any) -> bool:
     # any of SUMO's signals counts: colliding pairs, collision-output elements, or a
     # gap below delta in what SUMO reported
-    collided = (sumo_run.n_collisions > 0 or sumo_run.collision_elements > 0
-                or sumo_run.min_sumo_gap < scenario.params.delta - 1e-9)
-    return 1 if collided else 0
+    return (sumo_run.n_collisions > 0 or sumo_run.collision_elements > 0
+            or sumo_run.min_sumo_gap < sumo_run.scenario.params.delta - 1e-9)
+
+
+def _run_filter(args: argparse.Namespace, scenario: Any, items: dict[str, Any]) -> int:
+    import sys
+    from pathlib import Path
+
+    from .._outdir import staged_output
+    from ..errors import ConfigError
+    from .sumo import (
+        CarFollowing,
+        check_filter_tasks,
+        compare_filter_runs,
+        cosimulate,
+        filter_metrics,
+        write_sumo_run,
+    )
+
+    items = dict(items)
+    tasks = check_filter_tasks(items.pop("tasks", "none"))
+    if args.car_following:
+        items["car_following"] = args.car_following  # the command line wins
+    cf = CarFollowing.from_config(items)
+    cf.check_mode(args.mode)
+    if not args.no_compare and args.mode == "sumo" and cf.model == "krauss" \
+            and cf.sigma > 0:
+        raise ConfigError("sumo.sigma", cf.sigma, "must be 0 for the comparison with the "
+                          "filtered run (the filter needs SUMO's proposal before the step, "
+                          "and Krauss draws its dawdling inside it); add --no-compare")
+    out = (Path(args.out) if args.out
+           else Path("runs") / f"sumo-{scenario.name}-seed{args.seed}-{args.mode}")
+    backend = _backend(args)
+    other_mode = "sumo" if args.mode == "filter" else "filter"
+    other_name = "unfiltered" if other_mode == "sumo" else "filtered"
+    progress = sys.stderr.isatty()
+    with staged_output(out) as tmp:
+        main = cosimulate(scenario, args.seed, out_dir=tmp / "sumo", backend=backend,
+                          gui=args.gui, progress=progress, mode=args.mode,
+                          car_following=cf, filter_tasks=tasks)
+        comparison = other = None
+        if not args.no_compare:
+            other = cosimulate(scenario, args.seed, out_dir=tmp / other_name / "sumo",
+                               backend=backend, network_dir=tmp / "sumo" / "net",
+                               progress=progress, mode=other_mode, car_following=cf,
+                               filter_tasks=tasks)
+            write_sumo_run(other, tmp / other_name, figures=not args.no_figures)
+            filtered, unfiltered = (main, other) if args.mode == "filter" else (other, main)
+            comparison = compare_filter_runs(filtered, unfiltered)
+        write_sumo_run(main, tmp, comparison, figures=not args.no_figures)
+    m = filter_metrics(main)
+    c = main.counters
+    print(f"SUMO {main.sumo_version} ({backend}), scenario {scenario.name}, seed "
+          f"{args.seed}, {scenario.duration:g} s, mode {args.mode} ({cf.model}), wall "
+          f"{main.wall_time:.1f} s")
+    print(f"  collisions reported by SUMO: {main.n_collisions} (check: gap < delta="
+          f"{scenario.params.delta:g} m, junctions included)")
+    print(f"  entered {c['entered']}, discarded {c['discarded']}, exited {c['exited']}; "
+          f"min gap {m['min_gap']:.6f} m; samples with gap < delta "
+          f"{m['samples_below_delta']}, with gap < 0 {m['samples_overlapping']}")
+    verb = "modified" if args.mode == "filter" else "the shadow filter would modify"
+    print(f"  nominals {verb}: {m['modified']} of {m['vehicle_steps']} "
+          f"({m['modified_share']:.2%}); emergency steps {m['emergency_steps']}")
+    if other is not None:
+        mo = filter_metrics(other)
+        print(f"  {other_name} ({other_mode} mode, same seed): collisions "
+              f"{other.n_collisions}, min gap {mo['min_gap']:.6f} m, samples with gap < "
+              f"delta {mo['samples_below_delta']}; exits/h {m['throughput']['exits_per_hour']:.0f}"
+              f" ({args.mode}) vs {mo['throughput']['exits_per_hour']:.0f} ({other_mode})")
+    print(f"outputs: {out}/ (trajectories.parquet, vehicles.parquet, sumo_summary.json"
+          + (f", comparison.md, comparison.json, {other_name}/" if comparison else "")
+          + (", figures/" if not args.no_figures else "") + ", sumo/)")
+    return 1 if _collided(main) else 0

@@ -159,8 +159,11 @@ def block_qp(bounds: np.ndarray, masks: np.ndarray, targets: np.ndarray):
 
 
 def snap(x, lo, hi, target, tol_x: float, tol_t: float):
-    """Clip an accepted 1-D answer to ``[lo, hi]`` and put it on a bound it has found.
+    """Clip an accepted 1-D answer to ``[lo, hi]`` and put it on the target or a bound it
+    has found.
 
+    An answer within ``tol_x`` of a target that lies inside ``[lo, hi]`` becomes the
+    target (the unconstrained minimiser is feasible: it is the answer).
     The answer goes on ``lo`` (``hi``) when it is within ``tol_x`` of it and the
     objective's target lies on or beyond it (within ``tol_t``, the closed form's own
     ``FEAS_TOL``): then the KKT conditions make that bound active, and ``active`` should
@@ -170,6 +173,12 @@ def snap(x, lo, hi, target, tol_x: float, tol_t: float):
     Works on floats and on arrays.
     """
     xs = np.minimum(np.maximum(x, lo), hi)
+    # an interior target found to the solver's accuracy is the answer itself (so a
+    # filter's safe nominal comes back unchanged, ``modified`` False, as in the closed
+    # form)
+    at_t = ((lo <= target) & (target <= hi)
+            & (np.abs(xs - target) <= tol_x * (1 + np.abs(target))))
+    xs = np.where(at_t, target, xs)
     at_lo = (np.abs(xs - lo) <= tol_x * (1 + np.abs(lo))) & \
         (target <= lo + tol_t * (1 + np.abs(lo)))
     at_hi = (np.abs(xs - hi) <= tol_x * (1 + np.abs(hi))) & \
