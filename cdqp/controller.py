@@ -685,8 +685,9 @@ class Controller:
         return res
 
     def filter_lane(self, a_nominal, position, v, *,
-                    tasks: str | tuple[str, ...] | list[str] = (), exit_position=None,
-                    deadline=None, t=None, deadline_relaxed=None) -> BatchResult:
+                    tasks: str | tuple[str, ...] | list[str] = (), gap=None,
+                    exit_position=None, deadline=None, t=None,
+                    deadline_relaxed=None) -> BatchResult:
         """:meth:`filter` for every vehicle of one lane, front to back (Assumption 3).
 
         As :meth:`solve_lane`, but each vehicle's ``a_nominal[i]`` is filtered; with the
@@ -697,7 +698,7 @@ class Controller:
         ----------
         a_nominal : array_like, shape (N,)
             The accelerations the vehicles' planners want [m/s^2], front to back.
-        position, v, exit_position, deadline, t, deadline_relaxed
+        position, v, gap, exit_position, deadline, t, deadline_relaxed
             As in :meth:`solve_lane`.
         tasks : {(), "paper"} or tuple of {"flow", "deadline"}
             As in :meth:`filter`.
@@ -710,11 +711,11 @@ class Controller:
         code = task_code(tasks)
         position = _as_1d("position", position)
         nominal = _as_1d("a_nominal", a_nominal, position.shape[0])
-        return self._lane(position, v, exit_position, deadline, t, deadline_relaxed, code,
-                          nominal)
+        return self._lane(position, v, gap, exit_position, deadline, t, deadline_relaxed,
+                          code, nominal)
 
-    def solve_lane(self, position, v, *, exit_position=None, deadline=None, t=None,
-                   deadline_relaxed=None) -> BatchResult:
+    def solve_lane(self, position, v, *, gap=None, exit_position=None, deadline=None,
+                   t=None, deadline_relaxed=None) -> BatchResult:
         """Decide every vehicle of one lane, front to back (Assumption 3).
 
         Gaps and speeds ahead follow from the positions (``gap = position[i-1] -
@@ -725,9 +726,14 @@ class Controller:
         Parameters
         ----------
         position : array_like, shape (N,)
-            Front-bumper positions [m], front to back (strictly decreasing).
+            Front-bumper positions [m], front to back (decreasing; equal positions are
+            touching vehicles, answered with ``emergency``; a strict controller wants
+            them strictly decreasing).
         v : array_like, shape (N,)
             Speeds [m/s].
+        gap : array_like, shape (N,), optional
+            Measured bumper-to-bumper gaps [m] (``gap[0]`` is ignored); default
+            ``position[i-1] - vehicle_length - position[i]``.
         exit_position, deadline, t, deadline_relaxed : array_like, optional
             As in :meth:`solve_batch` (``NaN`` deadline = none); ``t`` [s] may be one
             number for the whole lane.
@@ -740,14 +746,15 @@ class Controller:
         Raises
         ------
         StateError
-            If the positions are not strictly decreasing (naming the first offending
-            index), a gap is negative, or any value is malformed.
+            If the positions are not decreasing (naming the first offending index) or
+            any value is malformed; with ``strict=True`` also equal positions, a negative
+            gap and every other state outside the model.
         """
-        return self._lane(position, v, exit_position, deadline, t, deadline_relaxed, -1,
-                          None)
+        return self._lane(position, v, gap, exit_position, deadline, t, deadline_relaxed,
+                          -1, None)
 
-    def _lane(self, position, v, exit_position, deadline, t, deadline_relaxed, tasks,
-              nominal) -> BatchResult:
+    def _lane(self, position, v, gap_in, exit_position, deadline, t, deadline_relaxed,
+              tasks, nominal) -> BatchResult:
         """:meth:`solve_lane` (``tasks < 0``) or :meth:`filter_lane` of ``nominal``."""
         position = _as_1d("position", position)
         v = _as_1d("v", v, position.shape[0])
@@ -756,19 +763,27 @@ class Controller:
             i = int(np.argmax(~np.isfinite(position)))
             raise StateError(f"position[{i}]", float(position[i]), "must be finite")
         if n > 1:
+            # equal positions are touching vehicles (an overlap: emergency), a vehicle
+            # ahead of the one listed before it is an ordering mistake (strict: any)
             step = np.diff(position)
-            if np.any(step >= 0):
-                i = int(np.argmax(step >= 0)) + 1
+            wrong = step >= 0 if self.strict else step > 0
+            if np.any(wrong):
+                i = int(np.argmax(wrong)) + 1
                 raise StateError(f"position[{i}]", float(position[i]),
-                                 f"vehicles must be ordered front to back (strictly "
-                                 f"decreasing positions); position[{i - 1}]="
+                                 f"vehicles must be ordered front to back ("
+                                 f"{'strictly ' if self.strict else ''}decreasing "
+                                 f"positions); position[{i - 1}]="
                                  f"{float(position[i - 1])}")
         if t is not None and np.ndim(t) == 0:
             # one clock for the whole lane
             t = np.full(n, check_finite("t", t, StateError), dtype=float)
         gap = np.full(n, np.nan)
         v_ahead = np.full(n, np.nan)
-        gap[1:] = position[:-1] - self.params.vehicle_length - position[1:]
+        if gap_in is None:
+            gap[1:] = position[:-1] - self.params.vehicle_length - position[1:]
+        else:  # measured gaps (a sensor, a simulator's lane geometry)
+            gap_in = _as_1d("gap", gap_in, n)
+            gap[1:] = gap_in[1:]
         v_ahead[1:] = v[:-1]
         if self.backend.is_closed_form or n == 0:
             return self._batch(v, gap, v_ahead, None, position, exit_position, deadline, t,

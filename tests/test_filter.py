@@ -368,3 +368,19 @@ def test_standstill_floor_is_invariant_behind_a_slow_predecessor(pred):
         v = np.maximum(v, 0.0)
         va = np.maximum(va + aa * dt, 0.0)
     assert worst >= P.delta - 1e-9
+
+
+def test_lane_entries_take_measured_gaps_and_touching_vehicles():
+    pos = np.array([100.0, 80.0, 80.0])
+    v = np.full(3, 25.0)
+    lane = CTL.filter_lane(np.zeros(3), pos, v)  # touching: an emergency, no exception
+    assert lane[2].status == "emergency" and lane.accel[2] == P.a_min
+    with pytest.raises(StateError, match=r"position\[2\]"):
+        Controller(P, strict=True).filter_lane(np.zeros(3), pos, v)
+    with pytest.raises(StateError, match=r"position\[2\]"):
+        CTL.filter_lane(np.zeros(3), np.array([100.0, 80.0, 90.0]), v)
+    gaps = np.array([np.nan, 7.5, 3.0])  # e.g. measured along a curved lane
+    measured = CTL.filter_lane(np.full(3, 2.0), np.array([100.0, 90.0, 80.0]), v, gap=gaps)
+    for i in (1, 2):
+        s = {"v": 25.0, "gap": gaps[i], "v_ahead": 25.0, "a_ahead": float(measured.accel[i - 1])}
+        assert CTL.filter(s, 2.0).accel == measured.accel[i]
