@@ -113,8 +113,11 @@ FEAS_TOL = 1e-9
 SAFE_TOL = 1e-9
 #: "on the boundary" tolerance of the paper's continuous-time implications [m] or [m/s]
 BOUNDARY_TOL = 1e-9
-#: a speed within this of a bound [m/s] is on the bound (``cdqp.state.SPEED_TOL``)
-SPEED_TOL_K = 1e-9
+#: States within this distance [m/s] of a speed bound are taken as on the bound
+#: (floating-point rounding in ``v + a dt``); it never admits a state further out. The
+#: one speed tolerance of cdqp (``cdqp.state.SPEED_TOL`` is this).
+SPEED_TOL = 1e-9
+SPEED_TOL_K = SPEED_TOL
 #: tolerance on a communicated acceleration [m/s^2] and the speed it leads to [m/s]
 ANNOUNCE_TOL = 1e-9
 
@@ -1041,11 +1044,15 @@ _COND_NAME_TABLE: dict[int, tuple[str, ...]] = {}
 
 def bits_to_names(bits: int, names: tuple[str, ...]) -> tuple[str, ...]:
     """The names of the set bits of ``bits``, in table order (cached per mask)."""
-    table = _ROW_NAME_TABLE if names is ROW_NAMES else _COND_NAME_TABLE
+    if names is ROW_NAMES:
+        table = _ROW_NAME_TABLE
+    elif names is COND_NAMES:
+        table = _COND_NAME_TABLE
+    else:  # any other table: not cached (a cache per table would mix them up)
+        return tuple(name for k, name in enumerate(names) if (bits >> k) & 1)
     try:
         return table[bits]
     except KeyError:
         out = tuple(name for k, name in enumerate(names) if (bits >> k) & 1)
-        if names is ROW_NAMES or names is COND_NAMES:
-            table[bits] = out
+        table[bits] = out
         return out

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from . import kernel as _kernel
 from .errors import StateError
 from .params import Params, check_finite
 
@@ -37,7 +38,7 @@ __all__ = ["SPEED_TOL", "VehicleState", "as_state"]
 
 #: States within this distance [m/s] of a speed bound are taken as on the bound
 #: (floating-point rounding in ``v + a dt``); it never admits a state further out.
-SPEED_TOL = 1e-9
+SPEED_TOL = _kernel.SPEED_TOL
 
 _OPTIONAL_FLOATS = ("gap", "v_ahead", "a_ahead", "position", "exit_position", "deadline", "t")
 _DEADLINE_FIELDS = ("position", "exit_position", "deadline", "t")

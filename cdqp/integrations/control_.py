@@ -95,9 +95,11 @@ __all__ = [
     "vehicle_system",
 ]
 
-#: Trial speeds [m/s] within this distance of a bound are projected onto it
+#: Trial speeds [m/s] of the ODE integrator within this distance of a bound are projected
+#: onto it (not the controller's state tolerance :data:`cdqp.kernel.SPEED_TOL`: an
+#: adaptive integrator's trial points overshoot a bound by far more than rounding)
 #: (continuous time only; see the module notes).
-SPEED_TOL = 1e-3
+TRIAL_SPEED_TOL = 1e-3
 
 
 def _timebase(form: str, params: Params) -> float:
@@ -173,7 +175,7 @@ def gap_sensor_system(params: Params | None = None, *, form: str = "sampled",
 
 def controller_system(controller: Controller, *, leader: bool = False,
                       name: str = "controller",
-                      speed_tol: float = SPEED_TOL) -> ct.NonlinearIOSystem:
+                      speed_tol: float = TRIAL_SPEED_TOL) -> ct.NonlinearIOSystem:
     """:meth:`cdqp.Controller.solve` as a static I/O system.
 
     Parameters
@@ -384,9 +386,9 @@ def _check_actions(controller: Controller, resp: ct.TimeResponseData) -> None:
     for k in range(resp.time.size):
         x = resp.states[:, k]
         pos, vel = x[0::2], x[1::2]
-        if continuous:  # the projection of controller_system (within SPEED_TOL only)
+        if continuous:  # the projection of controller_system (within TRIAL_SPEED_TOL only)
             clipped = np.clip(vel, p.v_min, p.v_max)
-            vel = np.where(np.abs(vel - clipped) <= SPEED_TOL, clipped, vel)
+            vel = np.where(np.abs(vel - clipped) <= TRIAL_SPEED_TOL, clipped, vel)
         a_prev = 0.0
         for i in range(n):
             state: dict[str, Any] = {"v": float(vel[i])}
