@@ -1,8 +1,12 @@
-"""Benchmark of the closed-form controller: ``python benchmarks/bench_controller.py``.
+"""Benchmark of the closed-form controller and its safety filter:
+``python benchmarks/bench_controller.py`` (the same as ``cdqp bench controller``).
 
-Prints a table (median per-call time of ``controller.solve(state)``, ns per vehicle of
-the vectorised path at N = 10^3, 10^5, 10^6 beside a numpy copy of the same bytes) and
-writes ``runs/bench/controller.json``. ``--quick`` for a smoke run.
+Prints a table — median per-call time of ``controller.solve(state)`` and
+``controller.filter(state, a_nominal)`` and their ratio; ns per vehicle of
+``solve_batch`` and ``filter_batch`` at N = 10^3, 10^5, 10^6 and their ratio, beside a
+numpy copy of the same bytes; where the batch time goes — measured interleaved in one
+run on the same states, and writes ``runs/bench/controller.json`` and
+``controller.png``. ``--quick`` for a smoke run. ``docs/benchmarks.md`` explains it.
 """
 
 import argparse

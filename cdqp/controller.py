@@ -307,12 +307,14 @@ class Controller:
         """``(bounds, g, h_d, passed)`` of :func:`cdqp.kernel.build_bounds` for ``s``."""
         return self._bounds_ext(s)[:4]
 
-    def _bounds_ext(self, s: VehicleState):
+    def _bounds_ext(self, s: VehicleState, need_ratio: bool = True):
         """:func:`cdqp.kernel.build_bounds_ext` for ``s``: the bounds, ``g``, ``h_d``,
-        ``passed`` and the out-of-model conditions."""
+        ``passed`` and the out-of-model conditions. ``need_ratio=False``: the flow row's
+        drag ratio is not computed (its bound is then 0 and must not be used)."""
         has_ahead = s.gap is not None
         has_dl = s.deadline is not None
-        ratio = self._ratio(s.v, s.gap) if has_ahead else 0.0  # type: ignore[arg-type]
+        ratio = (self._ratio(s.v, s.gap)  # type: ignore[arg-type]
+                 if has_ahead and need_ratio else 0.0)
         return K.build_bounds_ext(
             self._form, self._pred, *self._pargs, s.v, has_ahead,
             s.gap if has_ahead else 0.0, s.v_ahead if has_ahead else 0.0,
@@ -419,15 +421,19 @@ class Controller:
         >>> r.modified, r.active
         (True, ('safety',))
         """
-        nominal = check_finite("a_nominal", a_nominal, StateError)
-        return self._decide_one(state, task_code(tasks), nominal)
+        if type(a_nominal) is float and math.isfinite(a_nominal):
+            nominal = a_nominal  # the common case, checked in one step
+        else:
+            nominal = check_finite("a_nominal", a_nominal, StateError)
+        return self._decide_one(state, 0 if tasks == () else task_code(tasks), nominal)
 
     def _decide_one(self, state, tasks: int, nominal: float | None) -> Result:
         """:meth:`solve` (``tasks < 0``) or :meth:`filter` of ``nominal``."""
         s = as_state(state)
         if self.strict:
             s.check(self.params, self._form == K.FORM_SAMPLED)
-        bounds, g, h_d, passed, oom = self._bounds_ext(s)
+        bounds, g, h_d, passed, oom = self._bounds_ext(
+            s, tasks < 0 or tasks & (K.TASK_FLOW | K.TASK_PAPER))
         has_ahead = s.gap is not None
         if tasks < 0:
             res = K.decide(bounds, g, h_d, passed, has_ahead, s.deadline is not None,
@@ -646,7 +652,8 @@ class Controller:
                              f"[{p.a_min}, {p.a_max}] m/s^2")
         ratio = dummy
         kcode = self.drag.kernel_code
-        if kcode == 0 and use_gap:
+        need_ratio = tasks < 0 or tasks & (K.TASK_FLOW | K.TASK_PAPER)
+        if kcode == 0 and use_gap and need_ratio:
             ahead = ~np.isnan(gap)
             with np.errstate(invalid="ignore"):  # (an overlap's drag is that of touching)
                 ratio = np.where(ahead, self.drag.flow_ratio(

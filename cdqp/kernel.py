@@ -788,6 +788,17 @@ def decide_filter(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, task
     if tasks & TASK_PAPER:
         return decide_target(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, 0,
                              nominal)
+    cond0 = (1 << DEADLINE_PASSED) if passed else 0
+    if tasks == 0:  # the common case, hard rows only: constant masks, one interval
+        mask0 = HARD_MASK if has_ahead else LEADER_HARD_MASK
+        if not (has_ahead and g > SAFE_TOL):
+            lo, hi = interval(bounds, mask0)
+            if not lo > hi + FEAS_TOL:
+                a = clip(nominal, lo, hi)
+                if -INF < a < INF:
+                    act = active_rows_at(bounds, mask0, a, lo, hi)
+                    return (a, OPTIMAL, FOLLOWER if has_ahead else LEADER, act, 0, cond0,
+                            0, lo, hi, relaxed)
     keep = HARD_MASK
     if tasks & TASK_FLOW:
         keep |= (1 << FLOW) if has_ahead else (1 << FLOW_LEADER)
@@ -977,6 +988,8 @@ def solve_batch_kernel(start, stop, form, pred_model, leader_policy, v_min, v_ma
     ``tasks < 0``: the paper's controller (:func:`decide`); ``tasks >= 0``: the safety
     filter of ``nominal[i]`` with those task bits (:func:`decide_filter`).
     """
+    # the flow ratio only where a flow row can be used (the filter without "flow" never)
+    need_ratio = tasks < 0 or (tasks & (TASK_FLOW | TASK_PAPER)) != 0
     for i in range(start, stop):
         has_ahead = False
         g_i = 0.0
@@ -994,7 +1007,7 @@ def solve_batch_kernel(start, stop, form, pred_model, leader_policy, v_min, v_ma
         elif chain and has_ahead and i > start:
             aa_i = out_a[i - 1]
         r = 0.0
-        if has_ahead:
+        if has_ahead and need_ratio:
             if model_code == 0:
                 r = ratio_in[i]
             else:  # (the drag of an overlap is that of touching: no NaN from a model)

@@ -36,10 +36,56 @@ def test_bench_controller_quick(tmp_path, capsys):
     assert [r["n"] for r in data["batch"]] == [10**3, 10**4]
     assert all(_positive(r["ns_per_vehicle_reuse"]) for r in data["batch"])
     parts = data["breakdown_ns_per_vehicle_one_thread"]
-    assert sorted(parts) == ["kernel, bench states", "kernel, followers only",
+    assert sorted(parts) == ["filter kernel, bench states", "filter kernel, followers only",
+                             "filter kernel, leaders only", "filter validation",
+                             "kernel, bench states", "kernel, followers only",
                              "kernel, leaders only", "validation"]
     assert all(_positive(x) for x in parts.values())
+    lows = data["breakdown_min_ns_per_vehicle_one_thread"]
+    assert sorted(lows) == sorted(parts) and all(0 < lows[k] <= parts[k] for k in parts)
     assert "batch ns/veh" in text
+    _check_filter_figures(data, text)
+
+
+def _check_filter_figures(data, text):
+    """filter and filter_batch are measured in the same run as solve and solve_batch,
+    with their ratios and the targets reported (never asserted: tests do not time)."""
+    for key in ("solve_state_s", "solve_mapping_s", "filter_state_s", "filter_mapping_s"):
+        s = data[key]
+        assert _positive(s["median"]) and s["min"] <= s["median"] <= s["max"]
+    assert data["filter_nominal"] == 1.0
+
+    def check_ratio(r, num, den, num_min=None, den_min=None):
+        assert r["of_medians"] == pytest.approx(num / den)
+        if num_min is not None:
+            assert r["of_mins"] == pytest.approx(num_min / den_min)
+        assert r["paired_min"] <= r["paired_median"] <= r["paired_max"]
+        assert all(_positive(x) for x in r.values())
+
+    for form in ("state", "mapping"):
+        f, s = data[f"filter_{form}_s"], data[f"solve_{form}_s"]
+        check_ratio(data["filter_over_solve"][form], f["median"], s["median"], f["min"],
+                    s["min"])
+    for r in data["batch"]:
+        for key in ("filter_ns_per_vehicle_reuse", "filter_ns_per_vehicle_alloc",
+                    "filter_ns_per_vehicle_copy", "ns_per_vehicle_alloc"):
+            assert _positive(r[key])
+        assert (r["filter_ns_per_vehicle_reuse_min"] <= r["filter_ns_per_vehicle_reuse"]
+                <= r["filter_ns_per_vehicle_reuse_max"])
+        check_ratio(r["filter_over_solve_reuse"], r["filter_ns_per_vehicle_reuse"],
+                    r["ns_per_vehicle_reuse"], r["filter_ns_per_vehicle_reuse_min"],
+                    r["ns_per_vehicle_reuse_min"])
+        check_ratio(r["filter_over_solve_alloc"], r["filter_ns_per_vehicle_alloc"],
+                    r["ns_per_vehicle_alloc"])
+    t = data["targets"]
+    assert t["ratio"] == 1.1 and t["filter_batch_n"] == 10**4
+    assert t["filter_per_call"] == data["filter_over_solve"]["state"]["of_medians"]
+    assert t["filter_batch_per_vehicle"] == (
+        data["batch"][-1]["filter_over_solve_reuse"]["of_medians"])
+    assert t["filter_per_call_met"] == (t["filter_per_call"] <= 1.1)
+    assert t["filter_batch_per_vehicle_met"] == (t["filter_batch_per_vehicle"] <= 1.1)
+    assert "filter(VehicleState, a_nom)" in text and "filter_batch" in text
+    assert "target filter/solve per call <= 1.10" in text
 
 
 def test_bench_simulator_quick(tmp_path, capsys):

@@ -46,3 +46,27 @@ def test_sumo_paper(tmp_path):
     out = _run("sumo_paper.py", "10", cwd=tmp_path)
     assert "0 collisions reported by SUMO" in out
     assert (tmp_path / "runs/example-sumo/comparison.md").is_file()
+
+
+@pytest.mark.parametrize("nominal", ["acc", "idm"])
+def test_acc_filter(tmp_path, nominal):
+    """The nominal ACC/IDM alone runs into the braking leader; filtered, the exact
+    in-period minimum of the gap never goes below delta and nothing is an emergency."""
+    args = ("--nominal", nominal) if nominal == "idm" else ()  # acc: the defaults
+    out = _run("acc_filter.py", *args, cwd=tmp_path)
+    folder = tmp_path / "runs/acc_filter"
+    res = json.loads((folder / "results.json").read_text())
+    assert res["nominal"] == nominal
+    delta = res["params"]["delta"]
+    raw, safe = res["unfiltered"], res["filtered"]
+    assert raw["collisions"] > 0 and raw["min_gap"] < 0.0 < raw["delta_violations"]
+    assert raw["steps_modified"] == 0 and raw["max_abs_correction"] == 0.0
+    assert safe["collisions"] == 0 and safe["delta_violations"] == 0
+    assert safe["min_gap"] >= delta and safe["min_gap"] <= safe["min_gap_sampled"]
+    assert 0 < safe["steps_modified"] < safe["steps"]
+    assert safe["max_abs_correction"] > 0.0
+    assert safe["status_counts"] == {"optimal": safe["steps"]}
+    assert sum(safe["modified_by"].values()) == safe["steps_modified"]
+    assert any("safety" in rows for rows in safe["modified_by"])
+    assert (folder / "acc_filter.png").stat().st_size > 10_000
+    assert "unfiltered" in out and f"{raw['min_gap']:.3f}" in out

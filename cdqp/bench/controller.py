@@ -1,27 +1,39 @@
-"""``cdqp bench controller``: the closed-form controller, scalar and vectorised.
+"""``cdqp bench controller``: the closed-form controller and its safety filter, scalar
+and vectorised.
 
-Measured in one run:
+Measured in one run, on the same states, the paper's controller (``solve``) and the
+safety filter (``filter``) interleaved — within every repeat each entry runs once, in an
+order that alternates between repeats, so a slow moment of a shared machine hits both:
 
-* median (and min-max) wall time of one ``Controller.solve(state)`` call with a
-  ``VehicleState`` and with a plain mapping, closed form;
-* ns per vehicle of ``Controller.solve_batch`` at N = 10^3, 10^5, 10^6 (both cores),
-  *including* validating the raw states and building all nine rows in the kernel, with
-  output buffers reused (``out=``) and freshly allocated;
+* median (and min-max) wall time of one ``Controller.solve(state)`` and one
+  ``Controller.filter(state, a_nominal)`` call, with a ``VehicleState`` and with a plain
+  mapping, closed form; the ratio filter/solve per call (ratio of the medians, and the
+  median and min-max of the per-repeat ratios);
+* ns per vehicle of ``Controller.solve_batch`` and ``Controller.filter_batch`` at
+  N = 10^3, 10^5, 10^6 (both cores), *including* validating the raw states and building
+  all nine rows in the kernel, with output buffers reused (``out=``) and freshly
+  allocated; the ratio filter_batch/solve_batch per vehicle (buffers reused);
 * beside it, a numpy copy of the same number of bytes the batch path reads and writes
-  (inputs ``v, gap, v_ahead, a_ahead``: 32 B; outputs: 43 B per vehicle) — the
-  memory-bandwidth reference;
+  (inputs ``v, gap, v_ahead, a_ahead``: 32 B, plus ``a_nominal`` for the filter: 8 B;
+  outputs: 43 B per vehicle) — the memory-bandwidth reference;
 * where the batch time goes: ns per vehicle on one thread at N = 10^4 (in cache) of
   the validation pass and of the compiled kernel on the same states, on leaders only
-  and on followers only.
+  and on followers only, for ``solve_batch`` and for ``filter_batch``.
 
-Benchmarks print and write JSON; tests do not time things.
+The targets reported against (not asserted anywhere): ``filter`` within 10% of
+``solve`` per call, ``filter_batch`` within 10% of ``solve_batch`` per vehicle at
+N = 10^6. Benchmarks print and write JSON; tests do not time things.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import time
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -31,17 +43,49 @@ from ..state import VehicleState
 
 __all__ = ["run_controller_benchmark"]
 
+#: bytes per vehicle the batch path reads and writes: inputs v, gap, v_ahead, a_ahead
+#: (4 x 8 B) and outputs (43 B)
 BYTES_PER_VEHICLE = 32 + 43
+#: the filter also reads a_nominal (8 B)
+BYTES_PER_VEHICLE_FILTER = BYTES_PER_VEHICLE + 8
+#: the targets: filter / solve per call, filter_batch / solve_batch per vehicle at 10^6
+TARGET_RATIO = 1.10
 
 
-def _median_time(fn, repeat: int, number: int) -> tuple[float, float, float]:
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        for _ in range(number):
-            fn()
-        times.append((time.perf_counter() - t0) / number)
+def _interleaved(fns: dict[str, Callable[[], object]], repeat: int,
+                 number: int) -> dict[str, list[float]]:
+    """Per-repeat mean time of one call [s] of each of ``fns``, interleaved.
+
+    Within every repeat each function runs ``number`` times in a row; the order of the
+    functions is reversed on every other repeat, so neither always runs first (warm
+    caches, turbo, a neighbour's burst are shared out).
+    """
+    names = list(fns)
+    times: dict[str, list[float]] = {k: [] for k in names}
+    for r in range(repeat):
+        for name in (names if r % 2 == 0 else names[::-1]):
+            fn = fns[name]
+            t0 = time.perf_counter()
+            for _ in range(number):
+                fn()
+            times[name].append((time.perf_counter() - t0) / number)
+    return times
+
+
+def _stats(times: list[float]) -> tuple[float, float, float]:
+    """``(median, min, max)`` of per-repeat times [s]."""
     return float(np.median(times)), float(np.min(times)), float(np.max(times))
+
+
+def _ratio(num: list[float], den: list[float]) -> dict[str, float]:
+    """``num``/``den``: the ratio of the medians, of the minima (the least disturbed
+    repeats: the better estimate on a busy machine), and the median and range of the
+    per-repeat (paired) ratios."""
+    paired = np.asarray(num) / np.asarray(den)
+    return {"of_medians": float(np.median(num) / np.median(den)),
+            "of_mins": float(np.min(num) / np.min(den)),
+            "paired_median": float(np.median(paired)), "paired_min": float(paired.min()),
+            "paired_max": float(paired.max())}
 
 
 def _states(p: Params, n: int, rng: np.random.Generator):
@@ -54,46 +98,69 @@ def _states(p: Params, n: int, rng: np.random.Generator):
     return v, gap, va, aa
 
 
-def _breakdown(ctl: Controller, rng: np.random.Generator, n: int = 10**4,
-               repeat: int = 9, number: int = 100) -> dict[str, float]:
-    """Single-thread ns per vehicle of the batch path's two compiled passes."""
+def _nominal(p: Params, n: int, rng: np.random.Generator) -> np.ndarray:
+    """Nominal accelerations for the filter [m/s^2]: uniform over ``[a_min, a_max]``."""
+    return rng.uniform(p.a_min, p.a_max, n)
+
+
+def _breakdown(ctl: Controller, rng: np.random.Generator, repeat: int = 9,
+               number: int = 100, n: int = 10**4) -> dict[str, dict[str, float]]:
+    """Single-thread ns per vehicle (median and min over interleaved repeats) of the
+    batch path's two compiled passes, for the paper's controller and for the filter (the
+    same states)."""
     from .. import kernel as K
     from ..state import SPEED_TOL
 
     p = ctl.params
     v, gap, va, aa = _states(p, n, rng)
+    nominal = _nominal(p, n, rng)
     dummy = np.zeros(1)
     out = ctl.solve_batch(v, gap, va, aa)
+    sampled = ctl._form == K.FORM_SAMPLED
 
-    def kernel_args(gap_, va_, aa_):
+    def kernel_args(gap_, va_, aa_, tasks, nom):
         return (ctl._form, ctl._pred, ctl._leader, *ctl._pargs, ctl.drag.kernel_code,
                 *ctl._kparams, v, True, gap_, va_, True, aa_, False, dummy, False, dummy,
-                dummy, dummy, dummy, False, np.zeros(1, np.bool_), *out.arrays())
+                dummy, dummy, dummy, False, np.zeros(1, np.bool_), tasks, nom,
+                *out.arrays())
+
+    def validate_args(use_nom, nom):
+        return (0, n, p.v_min - SPEED_TOL, p.v_max + SPEED_TOL, p.a_min, p.a_max, p.dt, v,
+                True, gap, va, True, aa, False, dummy, dummy, dummy, dummy, sampled,
+                ctl.strict, use_nom, nom)
 
     lead = ~np.isnan(gap)
     follow_gap, follow_va = np.where(lead, gap, 40.0), np.where(lead, va, 25.0)
     follow_aa = np.where(lead, aa, -1.0)
     nan = np.full(n, np.nan)
-    cases = {
-        "validation": (K.validate_batch, (0, n, p.v_min - SPEED_TOL, p.v_max + SPEED_TOL,
-                                          p.a_min, p.a_max, p.dt, v, True, gap, va, True,
-                                          aa, False, dummy, dummy, dummy, dummy, True)),
-        "kernel, bench states": (K.solve_batch_kernel, (0, n, *kernel_args(gap, va, aa))),
-        "kernel, leaders only": (K.solve_batch_kernel, (0, n, *kernel_args(nan, nan, nan))),
-        "kernel, followers only": (K.solve_batch_kernel,
-                                   (0, n, *kernel_args(follow_gap, follow_va, follow_aa))),
+    solve, filt = (-1, dummy), (0, nominal)
+    cases: dict[str, tuple[Callable[..., Any], tuple]] = {
+        "validation": (K.validate_batch, validate_args(False, dummy)),
+        "kernel, bench states": (K.solve_batch_kernel, (0, n, *kernel_args(gap, va, aa,
+                                                                           *solve))),
+        "kernel, leaders only": (K.solve_batch_kernel, (0, n, *kernel_args(nan, nan, nan,
+                                                                           *solve))),
+        "kernel, followers only": (K.solve_batch_kernel, (0, n, *kernel_args(
+            follow_gap, follow_va, follow_aa, *solve))),
+        "filter validation": (K.validate_batch, validate_args(True, nominal)),
+        "filter kernel, bench states": (K.solve_batch_kernel, (0, n, *kernel_args(
+            gap, va, aa, *filt))),
+        "filter kernel, leaders only": (K.solve_batch_kernel, (0, n, *kernel_args(
+            nan, nan, nan, *filt))),
+        "filter kernel, followers only": (K.solve_batch_kernel, (0, n, *kernel_args(
+            follow_gap, follow_va, follow_aa, *filt))),
     }
-    result = {}
-    for name, (fn, args) in cases.items():
-        fn(*args)
-        result[name] = _median_time(lambda fn=fn, args=args: fn(*args), repeat,
-                                    number)[0] / n * 1e9
-    return result
+    for fn, args in cases.values():
+        fn(*args)  # compile
+    times = _interleaved({name: partial(fn, *args) for name, (fn, args) in cases.items()},
+                         repeat, number)
+    return {name: {"median": float(np.median(t)) / n * 1e9,
+                   "min": float(np.min(t)) / n * 1e9} for name, t in times.items()}
 
 
 def run_controller_benchmark(quick: bool = False, out_dir: str | Path | None = None,
                              sizes: tuple[int, ...] | None = None) -> dict:
-    """Time the controller; print a table; write ``controller.json`` into ``out_dir``.
+    """Time the controller and its filter; print a table; write ``controller.json``.
 
     Parameters
     ----------
@@ -107,70 +174,165 @@ def run_controller_benchmark(quick: bool = False, out_dir: str | Path | None = N
     Returns
     -------
     dict
-        The measured figures (seconds and nanoseconds, as named).
+        The measured figures: per-call times [s] (``solve_state_s``, ``solve_mapping_s``,
+        ``filter_state_s``, ``filter_mapping_s``), ``filter_over_solve`` ratios,
+        ``batch`` rows (ns per vehicle of both batch entries and of the copy, and their
+        ratio), ``breakdown_ns_per_vehicle_one_thread`` (medians) and
+        ``breakdown_min_ns_per_vehicle_one_thread`` (minima), ``targets`` and
+        ``load_average_1min`` (of the machine, at the start and the end).
     """
+    load_start = _loadavg()
     p = Params()
     ctl = Controller(p)
     rng = np.random.default_rng(0)
     state = VehicleState(v=28.0, gap=35.0, v_ahead=24.0, a_ahead=-1.0)
     mapping = {"v": 28.0, "gap": 35.0, "v_ahead": 24.0, "a_ahead": -1.0}
+    # a nominal the filter keeps (interior of [lo, hi], as solve's answer 0 is): the same
+    # kind of work as solve, no active row to name
+    a_nom = 1.0
     ctl.solve(state)
-    number, repeat = (200, 5) if quick else (5000, 15)
-    scalar = _median_time(lambda: ctl.solve(state), repeat, number)
-    scalar_map = _median_time(lambda: ctl.solve(mapping), repeat, number)
+    ctl.filter(state, a_nom)
+    # many short interleaved blocks: more pairs, each less likely to straddle a burst
+    number, repeat = (200, 6) if quick else (1000, 60)
+    scalar = _interleaved({
+        "solve_state": lambda: ctl.solve(state),
+        "filter_state": lambda: ctl.filter(state, a_nom),
+        "solve_mapping": lambda: ctl.solve(mapping),
+        "filter_mapping": lambda: ctl.filter(mapping, a_nom),
+    }, repeat, number)
     sizes = sizes or ((10**3, 10**4) if quick else (10**3, 10**5, 10**6))
     rows = []
     for n in sizes:
         v, gap, va, aa = _states(p, n, rng)
+        nom = _nominal(p, n, rng)
         out = ctl.solve_batch(v, gap, va, aa)  # compile + buffers
-        reps = 3 if quick else 9
+        fout = ctl.filter_batch(nom, v, gap, va, aa)
+        reps = 4 if quick else 20
         inner = max(1, 10**6 // n) if not quick else 1
-        reuse = _median_time(lambda v=v, gap=gap, va=va, aa=aa, out=out: ctl.solve_batch(
-            v, gap, va, aa, out=out), reps, inner)
-        alloc = _median_time(lambda v=v, gap=gap, va=va, aa=aa: ctl.solve_batch(
-            v, gap, va, aa), reps, inner)
         src = np.ones(n * BYTES_PER_VEHICLE // 8)
         dst = np.empty_like(src)
-        copy = _median_time(lambda src=src, dst=dst: np.copyto(dst, src), reps, inner)
+        fsrc = np.ones(n * BYTES_PER_VEHICLE_FILTER // 8)
+        fdst = np.empty_like(fsrc)
+        t = _interleaved({
+            "solve_reuse": partial(ctl.solve_batch, v, gap, va, aa, out=out),
+            "filter_reuse": partial(ctl.filter_batch, nom, v, gap, va, aa, out=fout),
+            "solve_alloc": partial(ctl.solve_batch, v, gap, va, aa),
+            "filter_alloc": partial(ctl.filter_batch, nom, v, gap, va, aa),
+            "copy": partial(np.copyto, dst, src),
+            "copy_filter": partial(np.copyto, fdst, fsrc),
+        }, reps, inner)
+
+        def ns(key, n=n, t=t):
+            return _stats(t[key])[0] / n * 1e9
+
+        reuse, freuse = _stats(t["solve_reuse"]), _stats(t["filter_reuse"])
         rows.append({
             "n": n,
             "ns_per_vehicle_reuse": reuse[0] / n * 1e9,
             "ns_per_vehicle_reuse_min": reuse[1] / n * 1e9,
             "ns_per_vehicle_reuse_max": reuse[2] / n * 1e9,
-            "ns_per_vehicle_alloc": alloc[0] / n * 1e9,
-            "ns_per_vehicle_copy": copy[0] / n * 1e9,
-            "copy_GBps": n * BYTES_PER_VEHICLE / copy[0] / 1e9,
+            "ns_per_vehicle_alloc": ns("solve_alloc"),
+            "filter_ns_per_vehicle_reuse": freuse[0] / n * 1e9,
+            "filter_ns_per_vehicle_reuse_min": freuse[1] / n * 1e9,
+            "filter_ns_per_vehicle_reuse_max": freuse[2] / n * 1e9,
+            "filter_ns_per_vehicle_alloc": ns("filter_alloc"),
+            "filter_over_solve_reuse": _ratio(t["filter_reuse"], t["solve_reuse"]),
+            "filter_over_solve_alloc": _ratio(t["filter_alloc"], t["solve_alloc"]),
+            "ns_per_vehicle_copy": ns("copy"),
+            "filter_ns_per_vehicle_copy": ns("copy_filter"),
+            "copy_GBps": n * BYTES_PER_VEHICLE / _stats(t["copy"])[0] / 1e9,
         })
-    breakdown = _breakdown(ctl, rng, number=10 if quick else 100)
+    breakdown = _breakdown(ctl, rng, *((9, 10) if quick else (25, 40)))
+    per_call = {
+        "state": _ratio(scalar["filter_state"], scalar["solve_state"]),
+        "mapping": _ratio(scalar["filter_mapping"], scalar["solve_mapping"]),
+    }
+    big = max(rows, key=lambda r: r["n"])
+    targets = {
+        "ratio": TARGET_RATIO,
+        "filter_per_call": per_call["state"]["of_medians"],
+        "filter_per_call_met": per_call["state"]["of_medians"] <= TARGET_RATIO,
+        "filter_batch_n": big["n"],
+        "filter_batch_per_vehicle": big["filter_over_solve_reuse"]["of_medians"],
+        "filter_batch_per_vehicle_met":
+            big["filter_over_solve_reuse"]["of_medians"] <= TARGET_RATIO,
+    }
     result = {
-        "solve_state_s": {"median": scalar[0], "min": scalar[1], "max": scalar[2]},
-        "solve_mapping_s": {"median": scalar_map[0], "min": scalar_map[1],
-                            "max": scalar_map[2]},
+        **{f"{k}_s": dict(zip(("median", "min", "max"), _stats(x), strict=True))
+           for k, x in scalar.items()},
+        "filter_nominal": a_nom,
+        "filter_over_solve": per_call,
         "batch": rows,
-        "breakdown_ns_per_vehicle_one_thread": breakdown,
+        "breakdown_ns_per_vehicle_one_thread": {k: x["median"] for k, x in breakdown.items()},
+        "breakdown_min_ns_per_vehicle_one_thread": {k: x["min"]
+                                                    for k, x in breakdown.items()},
+        "targets": targets,
+        "load_average_1min": {"start": load_start, "end": _loadavg(),
+                              "cpus": os.cpu_count()},
         "quick": quick,
     }
-    print("cdqp controller benchmark (closed form, median of repeats, one run)")
-    print(f"  solve(VehicleState): {scalar[0] * 1e6:8.2f} us  (min {scalar[1] * 1e6:.2f}, "
-          f"max {scalar[2] * 1e6:.2f})")
-    print(f"  solve(mapping):      {scalar_map[0] * 1e6:8.2f} us  "
-          f"(min {scalar_map[1] * 1e6:.2f}, max {scalar_map[2] * 1e6:.2f})")
-    print(f"  {'N':>9} {'batch ns/veh':>13} {'(min-max)':>15} {'alloc ns/veh':>13} "
-          f"{'copy ns/veh':>12} {'copy GB/s':>10}")
-    for r in rows:
-        span = f"{r['ns_per_vehicle_reuse_min']:.1f}-{r['ns_per_vehicle_reuse_max']:.1f}"
-        print(f"  {r['n']:>9} {r['ns_per_vehicle_reuse']:13.1f} {span:>15} "
-              f"{r['ns_per_vehicle_alloc']:13.1f} {r['ns_per_vehicle_copy']:12.2f} "
-              f"{r['copy_GBps']:10.1f}")
-    print("  where the batch time goes (one thread, N = 10^4, ns per vehicle):")
-    for name, ns in breakdown.items():
-        print(f"    {name:<24} {ns:6.1f}")
+    _print(result)
     if out_dir is not None:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "controller.json").write_text(json.dumps(result, indent=2))
-        _plot(rows, out / "controller.png")
+        folder = Path(out_dir)
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "controller.json").write_text(json.dumps(result, indent=2))
+        _plot(rows, folder / "controller.png")
     return result
+
+
+def _loadavg() -> float | None:
+    """The 1-minute load average (runnable processes; compare with the CPU count), or
+    None where the OS does not say: a benchmark on a busy machine is read with it."""
+    try:
+        return float(os.getloadavg()[0])
+    except (AttributeError, OSError):
+        return None
+
+
+def _print(result: dict) -> None:
+    def us(key: str) -> str:
+        s = result[key]
+        return (f"{s['median'] * 1e6:8.2f} us  (min {s['min'] * 1e6:.2f}, "
+                f"max {s['max'] * 1e6:.2f})")
+
+    def ratio(r: dict) -> str:
+        return (f"{r['of_medians']:.3f} (of minima {r['of_mins']:.3f}; paired "
+                f"{r['paired_median']:.3f}, {r['paired_min']:.2f}-{r['paired_max']:.2f})")
+
+    print("cdqp controller benchmark (closed form, median of interleaved repeats, one run)")
+    print(f"  solve(VehicleState):          {us('solve_state_s')}")
+    print(f"  filter(VehicleState, a_nom):  {us('filter_state_s')}")
+    print(f"  solve(mapping):               {us('solve_mapping_s')}")
+    print(f"  filter(mapping, a_nom):       {us('filter_mapping_s')}")
+    print(f"  filter/solve per call: VehicleState {ratio(result['filter_over_solve']['state'])}"
+          f"; mapping {ratio(result['filter_over_solve']['mapping'])}")
+    print(f"  {'N':>9} {'entry':>12} {'batch ns/veh':>13} {'(min-max)':>15} "
+          f"{'alloc ns/veh':>13} {'copy ns/veh':>12} {'copy GB/s':>10}")
+    for r in result["batch"]:
+        for entry, pre in (("solve_batch", ""), ("filter_batch", "filter_")):
+            span = (f"{r[pre + 'ns_per_vehicle_reuse_min']:.1f}-"
+                    f"{r[pre + 'ns_per_vehicle_reuse_max']:.1f}")
+            gbps = f"{r['copy_GBps']:10.1f}" if not pre else ""
+            print(f"  {r['n']:>9} {entry:>12} {r[pre + 'ns_per_vehicle_reuse']:13.1f} "
+                  f"{span:>15} {r[pre + 'ns_per_vehicle_alloc']:13.1f} "
+                  f"{r[pre + 'ns_per_vehicle_copy']:12.2f} {gbps}")
+        print(f"  {'':>9} {'filter/solve':>12} per vehicle (reuse) "
+              f"{ratio(r['filter_over_solve_reuse'])}; alloc "
+              f"{r['filter_over_solve_alloc']['of_medians']:.3f}")
+    print("  where the batch time goes (one thread, N = 10^4, ns per vehicle: median, min):")
+    lows = result["breakdown_min_ns_per_vehicle_one_thread"]
+    for name, ns in result["breakdown_ns_per_vehicle_one_thread"].items():
+        print(f"    {name:<30} {ns:6.1f} {lows[name]:6.1f}")
+    load = result["load_average_1min"]
+    if load["start"] is not None:
+        print(f"  load average (1 min): {load['start']:.1f} at the start, {load['end']:.1f} at "
+              f"the end, on {load['cpus']} CPUs")
+    t = result["targets"]
+    for label, key in (("filter/solve per call", "filter_per_call"),
+                       (f"filter_batch/solve_batch per vehicle at N = {t['filter_batch_n']}",
+                        "filter_batch_per_vehicle")):
+        print(f"  target {label} <= {t['ratio']:.2f}: {t[key]:.3f} "
+              f"{'met' if t[key + '_met'] else 'MISSED'}")
 
 
 def _plot(rows: list[dict], path: Path) -> None:
@@ -180,14 +342,18 @@ def _plot(rows: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     n = [r["n"] for r in rows]
-    fig, ax = plt.subplots(figsize=(5, 3.5))
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
     ax.loglog(n, [r["ns_per_vehicle_reuse"] for r in rows], "o-", label="solve_batch (reuse)")
     ax.loglog(n, [r["ns_per_vehicle_alloc"] for r in rows], "s--", label="solve_batch (alloc)")
+    ax.loglog(n, [r["filter_ns_per_vehicle_reuse"] for r in rows], "D-",
+              label="filter_batch (reuse)")
+    ax.loglog(n, [r["filter_ns_per_vehicle_alloc"] for r in rows], "v--",
+              label="filter_batch (alloc)")
     ax.loglog(n, [r["ns_per_vehicle_copy"] for r in rows], "^:", label="numpy copy, same bytes")
     ax.set_xlabel("vehicles N")
     ax.set_ylabel("ns per vehicle")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
