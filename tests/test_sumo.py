@@ -331,6 +331,9 @@ def test_filter_settings_are_checked(tmp_path):
             S.CarFollowing(**bad)
     with pytest.raises(S.ConfigError, match="unknown key"):
         S.CarFollowing.from_config({"taus": 1.0})
+    with pytest.raises(S.ConfigError, match="nominal"):  # a simulate option, not silently
+        S.cosimulate(load_scenario("paper", ["duration=1", "nominal=idm"]), 0,
+                     out_dir=tmp_path)
 
 
 def test_sumo_config_table_and_overrides(tmp_path):

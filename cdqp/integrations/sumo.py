@@ -787,6 +787,11 @@ def cosimulate(scenario: Any, seed: int = 0, *, out_dir: str | Path,
 
     if mode not in MODES:
         raise ConfigError("mode", mode, f"must be one of {list(MODES)}")
+    nominal = getattr(scenario, "nominal", "paper")
+    if nominal != "paper":
+        raise ConfigError("nominal", nominal, "is a cdqp simulate option; in cdqp sumo "
+                          "SUMO's own car-following model is the nominal driver "
+                          "(--mode filter)")
     if mode == "control":
         if car_following is not None:
             raise ConfigError("car_following", car_following.model, "is only used with "
