@@ -444,6 +444,8 @@ class Controller:
                                   nominal)
         a, status, role, act, dropped, cond, violated, lo, hi, relaxed = \
             K.with_out_of_model(res, oom)
+        p = self.params
+        a = min(max(a, p.a_min), p.a_max)  # (an interval empty by rounding: an ulp)
         message = ""
         solve_time = 0.0
         if not self.backend.is_closed_form and status != K.EMERGENCY:

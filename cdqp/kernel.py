@@ -184,6 +184,42 @@ def predecessor_step(v_p, a_p, dt, v_min, brake, worst):
     return v_p * dt + 0.5 * a_p * dt * dt, v_end
 
 
+@register_jitable
+def _quad_min(s0, rv, ra, t):
+    """Minimum over ``tau in [0, t]`` of ``s0 + rv tau + ra tau^2 / 2``."""
+    end = s0 + rv * t + 0.5 * ra * t * t
+    m = s0 if s0 < end else end
+    if ra > 0.0 and rv < 0.0:
+        tau = -rv / ra
+        if tau < t:
+            mid = s0 + rv * tau + 0.5 * ra * tau * tau
+            if mid < m:
+                m = mid
+    return m
+
+
+@register_jitable
+def period_min_gap(gap, v, a, v_p, a_p, floor, dt):
+    """Minimum gap [m] over one period: the follower holds ``a`` (with ``v + a dt >= 0``),
+    the vehicle ahead holds ``a_p`` until it reaches ``floor`` (when braking) and then
+    keeps that speed."""
+    t1 = dt
+    if a_p < 0.0:
+        t1 = (v_p - floor) / -a_p
+        if t1 < 0.0:
+            t1 = 0.0
+        if t1 > dt:
+            t1 = dt
+    m1 = _quad_min(gap, v_p - v, a_p - a, t1)
+    if t1 >= dt:
+        return m1
+    s1 = gap + (v_p - v) * t1 + 0.5 * (a_p - a) * t1 * t1
+    vp1 = v_p + a_p * t1
+    v1 = v + a * t1
+    m2 = _quad_min(s1, vp1 - v1, -a, dt - t1)
+    return m1 if m1 < m2 else m2
+
+
 @register_jitable  # (IR inlining of its conditional trips numba's inliner)
 def _sqrt0(x):
     """``sqrt(max(x, 0))``: the discriminants below are >= 0 in exact arithmetic and may
@@ -317,11 +353,11 @@ def build_bounds_ext(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, sa
     lo_accel = a_min
     below = v < v_min - SPEED_TOL_K
     above = v > v_max + SPEED_TOL_K
+    stop = -v / dt  # no reversing: v + a dt >= 0 (binds only when v < |a_min| dt)
+    if stop > lo_accel:
+        lo_accel = stop
     if below:
         oom |= 1 << SPEED_BELOW_MIN
-        stop = -v / dt  # no reversing: v + a dt >= 0
-        if stop > lo_accel:
-            lo_accel = stop
     if above:
         oom |= 1 << SPEED_ABOVE_MAX
     lo_speed = -INF
@@ -391,6 +427,15 @@ def build_bounds_ext(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, sa
             cap = safety if safety < in_step else in_step
             if lo_speed > cap:
                 lo_speed = cap
+                oom |= 1 << SPEED_FLOOR_YIELDS
+        elif g > SAFE_TOL and lo_speed > lo_accel:
+            # an emergency: braking at the speed floor is the answer unless it lets the
+            # gap fall below delta within the period while full braking would not
+            # (then the floor gives way: never worse than maximum braking)
+            a_w = a_p if communicated else a_min
+            if (period_min_gap(gap, v, lo_speed, v_ahead, a_w, floor, dt) < delta
+                    <= period_min_gap(gap, v, lo_accel, v_ahead, a_w, floor, dt)):
+                lo_speed = lo_accel
                 oom |= 1 << SPEED_FLOOR_YIELDS
     lo_deadline = -INF
     h_d = -INF
@@ -1038,6 +1083,12 @@ def solve_batch_kernel(start, stop, form, pred_model, leader_policy, v_min, v_ma
                                 nominal[i])
         a, status, role, act, dropped, cond, violated, lo, hi, rel_out = \
             with_out_of_model(res, oom)
+        # an interval empty by rounding (< FEAS_TOL) answers its hi, which may lie
+        # below a_min by an ulp: the answer is always within [a_min, a_max]
+        if a < a_min:
+            a = a_min
+        elif a > a_max:
+            a = a_max
         out_a[i] = a
         out_status[i] = status
         out_role[i] = role

@@ -384,3 +384,22 @@ def test_lane_entries_take_measured_gaps_and_touching_vehicles():
     for i in (1, 2):
         s = {"v": 25.0, "gap": gaps[i], "v_ahead": 25.0, "a_ahead": float(measured.accel[i - 1])}
         assert CTL.filter(s, 2.0).accel == measured.accel[i]
+
+
+def test_emergency_is_never_worse_than_full_braking():
+    """Braking only to v_min would end the period below delta where a_min keeps it
+    (found by cdqp verify): the speed floor yields."""
+    r = WORST.filter({"v": 20.2, "gap": 2.508, "v_ahead": 20.0}, 2.0)
+    assert r.status == "emergency" and r.accel == P.a_min
+    assert "speed_floor_yields" in r.conditions
+    end = _min_gap(np.array([2.508]), np.array([20.2]), np.array([20.0]),
+                   np.array([r.accel]), np.array([0.0]), P.dt)  # (ahead at v_min)
+    assert end[0] >= P.delta
+    # low-speed parameters (v_min < |a_min| dt): never reversing, never below -v/dt
+    q = Params(v_min=0.5, v_max=2.0, a_min=-6.0, a_max=3.0, dt=1.0)
+    r = Controller(q).filter({"v": 4.054, "gap": 4.3165, "v_ahead": 2.2457,
+                              "a_ahead": -13.42}, 0.0)
+    assert r.accel >= -4.054 / q.dt and r.status == "emergency"
+    r = Controller(q, predecessor="worst_case").filter(
+        {"v": 5.8787, "gap": 4.9491, "v_ahead": 0.9383}, 0.0)
+    assert r.accel == pytest.approx(-5.8787)  # full braking to standstill, not to v_min
