@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from cdqp import Params, ZabatDrag
+from cdqp import Controller, Params, ZabatDrag
 from cdqp.cli import main
 from cdqp.errors import ConfigError
 from cdqp.verify import zoh
@@ -41,7 +41,11 @@ def test_quick_verify_passes_and_counts_match(tmp_path):
     # the control experiments must fail, and are not counted
     ctrl = report["control_experiments"]
     assert ctrl and all(c["violations"] > 0 for c in ctrl)
-    assert all(c["min_margin"] < 0 for c in ctrl)
+    # each leaves the sampled safe set (g > 0); those with the margin removed need not
+    # also reach a gap below delta, since the emergency answer is never worse than
+    # full braking (docs/filter.md, §3)
+    assert all(c["min_margin"] < 0 or c["max_g"] > 0 for c in ctrl)
+    assert sum(c["min_margin"] < 0 for c in ctrl) >= 5
 
 
 def test_planted_bug_is_caught_with_exit_1(tmp_path, capsys):
@@ -170,3 +174,268 @@ def test_bad_config_values_exit_2_naming_the_key(tmp_path, capsys, text, needle)
     assert main(["verify", "--config", str(cfg), "--quick", "--report",
                  str(tmp_path / "r")]) == 2
     assert needle in capsys.readouterr().err
+
+
+# ---- the safety filter (docs/filter.md) ------------------------------------------------
+
+def _filter_sample(p, n=160, seed=11):
+    return sample_safe_states(n, p, seed=seed, min_margin=p.safety_eps, max_margin=10.0)
+
+
+@pytest.mark.parametrize("dt", [0.1, 0.5])
+def test_filter_invariance_for_any_nominal(dt):
+    from cdqp.verify.safety_filter import check_invariance
+
+    p = Params(dt=dt)
+    s = _filter_sample(p)
+    for nom in zoh.NOMINAL_NAMES:
+        res, tiled, cases = check_invariance(p, ZabatDrag(), s, nominal=nom, horizon=8.0,
+                                             seed=2)
+        assert len(tiled) == len(res["flags"]) == 2 * 5 * len(s)
+        assert set(cases) >= {"worst_case/a<=0/communicated", "open_system/a<=0/worst_case"}
+        assert (res["flags"] & zoh.FILTER_MASK).max() == 0, (nom, zoh.flag_counts(
+            res["flags"]))
+        assert res["min_margin"].min() >= 0
+        assert res["steps"].sum() == len(tiled) * round(8.0 / dt)
+
+
+def test_filter_nominal_policies_do_what_they_say():
+    import numba
+
+    nominal = numba.njit(zoh.nominal_accel)  # (compiled: uint64 hashing wraps by design)
+    p = Params()
+    wide = zoh.NOMINAL_NAMES.index("wide")
+    draws = [nominal(wide, p.a_min, p.a_max, 0.0, -10.0, 1, i, 0) for i in range(2000)]
+    assert min(draws) < p.a_min and max(draws) > p.a_max  # beyond the bounds
+    hi = -0.7
+    b = nominal(zoh.NOMINAL_NAMES.index("boundary"), p.a_min, p.a_max, hi, 0.0, 1, 3, 4)
+    assert hi < b <= hi + 0.05 + 1e-6
+    greedy = zoh.NOMINAL_NAMES.index("greedy")
+    assert nominal(greedy, p.a_min, p.a_max, hi, -1.0, 1, 3, 4) == p.a_max
+    assert nominal(greedy, p.a_min, p.a_max, hi, -50.0, 1, 3, 4) < p.a_max
+    assert nominal(zoh.NOMINAL_NAMES.index("max"), p.a_min, p.a_max, hi, -50.0, 1, 3,
+                   4) == p.a_max
+
+
+@pytest.mark.parametrize("variant", ["no_safety", "offset"])
+def test_a_broken_filter_is_caught_by_the_invariance_check(variant):
+    from cdqp.verify.safety_filter import check_invariance
+
+    p = Params()
+    s = _filter_sample(p)
+    kw = ({"variant": zoh.VARIANT_NO_SAFETY} if variant == "no_safety"
+          else {"safety_offset": 0.5})
+    res, _, _ = check_invariance(p, ZabatDrag(), s, nominal="boundary", horizon=8.0, **kw)
+    counts = zoh.flag_counts(res["flags"])
+    assert counts["gap_below_delta"] > 0 and res["min_margin"].min() < 0
+    assert counts["left_safe_set"] > 0
+
+
+def test_filter_with_paper_gs_row_is_caught_at_a_long_period():
+    from cdqp.verify.safety_filter import check_invariance
+
+    p = Params(dt=0.5)
+    res, _, _ = check_invariance(p, ZabatDrag(), _filter_sample(p), nominal="boundary",
+                                 horizon=10.0, variant=zoh.VARIANT_PAPER_GS)
+    flags = zoh.flag_counts(res["flags"])
+    # the broken row lets the state leave the sampled safe set (into emergencies); the
+    # gap may still stay above delta, as the emergency answer is never worse than full
+    # braking, and never falls below it by more than the margin's size
+    assert flags["left_safe_set"] > 0 and flags["status_emergency"] > 0
+    assert -p.brake * p.dt ** 2 / 8 - 1e-9 <= res["min_margin"].min()
+
+
+def test_in_step_row_is_implied_on_the_safe_set():
+    # (S6) only binds when v_hat dt > 2 (gap - delta); on the sampled safe set
+    # gap - delta >= v_hat dt / 2 (docs/verification.md), so dropping it changes nothing
+    # from a safe state: the brute force never sees it bind, and no rollout notices
+    from cdqp.verify.safety_filter import check_invariance, check_projection
+
+    p = Params(dt=0.5)
+    for pred in ("communicated", "worst_case"):
+        r = check_projection(p, 2000, predecessor=pred, seed=4)
+        assert r["in_step_binding"] == 0 and r["violations"] == 0
+    res, _, _ = check_invariance(p, ZabatDrag(), _filter_sample(p), nominal="boundary",
+                                 horizon=10.0, variant=zoh.VARIANT_NO_IN_STEP)
+    assert (res["flags"] & zoh.FILTER_MASK).max() == 0
+
+
+@pytest.mark.parametrize("dt", [0.05, 0.5])
+def test_filter_is_the_exact_projection(dt):
+    from cdqp.verify.safety_filter import PROJECTION_NAMES, check_projection
+
+    p = Params(dt=dt)
+    for pred in ("communicated", "worst_case"):
+        r = check_projection(p, 1500, predecessor=pred, seed=5)
+        assert r["violations"] == 0, r["example"]
+        assert r["max_deviation"] <= r["grid_spacing"] + 1e-7
+        assert r["nominal_kept"] > 100 and r["min_feasible_points"] >= 1
+        assert set(r["by_type"]) == set(PROJECTION_NAMES)
+    # the check can fail: an answer 0.01 m/s^2 too permissive or too timid is caught
+    up = check_projection(p, 1500, seed=5, answer_offset=0.01)
+    assert up["by_type"]["answer_infeasible"] > 0 and up["by_type"]["off_grid_minimiser"] > 0
+    assert up["by_type"]["feasible_nominal_modified"] > 0
+    down = check_projection(p, 1500, seed=5, answer_offset=-0.01)
+    assert down["by_type"]["not_closest"] > 0
+
+
+@pytest.mark.parametrize("pred", ["communicated", "worst_case"])
+def test_filter_out_of_model_states(pred):
+    from cdqp.verify.safety_filter import CLASS_NAMES, check_out_of_model
+
+    p = Params()
+    r = check_out_of_model(p, ZabatDrag(), 4000, predecessor=pred, seed=6, n_python=300)
+    assert r["violations"] == 0, r["examples"]
+    assert r["python_states"] == 300 and r["by_type"]["python_compiled_mismatch"] == 0
+    expect = set(CLASS_NAMES) - ({"announcement_optimistic", "announcement_harder"}
+                                 if pred == "worst_case" else set())
+    assert {k for k, v in r["classes"].items() if v > 0} == expect  # every kind sampled
+    assert r["statuses"]["emergency"] > 0 and r["statuses"]["recovery"] > 0
+    assert r["min_margin"] >= -1e-9
+
+
+def test_out_of_model_judge_catches_wrong_answers():
+    from cdqp import kernel as K
+    from cdqp.verify import safety_filter as SF
+
+    p = Params()
+    # unsafe (gap < delta, closing), a safe state, and one above v_max
+    v = np.array([25.0, 25.0, 36.0])
+    gap = np.array([1.0, 60.0, 80.0])
+    va = np.array([22.0, 25.0, 25.0])
+    aa = np.full(3, np.nan)
+
+    def judge(a, status, cond):
+        bits = np.zeros(3, np.int64)
+        out = [np.zeros(3, np.int64), np.zeros(3), np.zeros(3)]
+        SF.out_of_model_kernel(K.PRED_WORST_CASE, p.v_min, p.v_max, p.a_min, p.a_max,
+                               p.delta, p.dt, v, gap, va, aa, np.asarray(a, float),
+                               np.asarray(status, np.int64), np.asarray(cond, np.int64),
+                               bits, *out)
+        return bits
+
+    ctl = Controller(p, predecessor="worst_case")
+    good = ctl.filter_batch(np.full(3, 1.0), v, gap, va)
+    assert not judge(good.accel, good.status, good.conditions).any()
+    bad = judge([p.a_max, np.nan, p.a_max],
+                [K.OPTIMAL, K.OPTIMAL, K.OPTIMAL], [0, 0, 0])
+    assert bad[0] & SF.O_STATUS and bad[0] & SF.O_COND
+    assert bad[1] & SF.O_BOUNDS
+    assert bad[2] & SF.O_STATUS and bad[2] & SF.O_COND  # no recovery, no speed_above_max
+    # worse than maximum braking: accelerating where braking at a_min keeps the gap
+    # (2.72 - 0.2 = 2.52 m; with a_max the gap ends at 2.495 m)
+    v2, gap2, va2 = 28.0, 2.72, 26.0
+    bits = np.zeros(1, np.int64)
+    SF.out_of_model_kernel(K.PRED_WORST_CASE, p.v_min, p.v_max, p.a_min, p.a_max, p.delta,
+                           p.dt, np.array([v2]), np.array([gap2]), np.array([va2]),
+                           np.full(1, np.nan), np.array([p.a_max]),
+                           np.array([K.EMERGENCY], np.int64),
+                           np.array([1 << K.UNSAFE_STATE], np.int64), bits,
+                           np.zeros(1, np.int64), np.zeros(1), np.zeros(1))
+    assert bits[0] & SF.O_WORSE
+
+
+def test_emergency_keeping_speed_min_is_reported_as_a_finding():
+    # gap >= delta but outside the sampled safe set, 0.2 m/s above v_min: the emergency
+    # answer holds v_min (a = -2), the gap ends at 2.498 m < delta; a_min keeps >= 2.5013
+    from cdqp import kernel as K
+    from cdqp.verify import safety_filter as SF
+
+    p = Params()
+    ctl = Controller(p, predecessor="worst_case")
+    r = ctl.filter({"v": 20.2, "gap": 2.508, "v_ahead": 20.0}, 2.0)
+    # resolved: the speed floor yields, the answer is full braking, no finding
+    assert r.status == "emergency" and r.accel == p.a_min
+    assert "speed_floor_yields" in r.conditions
+
+    def judge(a, cond):
+        bits = np.zeros(1, np.int64)
+        mb = np.zeros(1)
+        mf = np.zeros(1)
+        SF.out_of_model_kernel(K.PRED_WORST_CASE, p.v_min, p.v_max, p.a_min, p.a_max,
+                               p.delta, p.dt, np.array([20.2]), np.array([2.508]),
+                               np.array([20.0]), np.full(1, np.nan), np.array([a]),
+                               np.array([K.EMERGENCY], np.int64),
+                               np.array([SF._cond_bits(cond)], np.int64), bits,
+                               np.zeros(1, np.int64), mb, mf)
+        return int(bits[0]), mb[0], mf[0]
+
+    assert judge(r.accel, r.conditions)[0] == 0
+    # the answer it used to give (brake to v_min) is what the finding reports
+    b, mb0, mf0 = judge(-2.0, ("unsafe_state", "hard_infeasible"))
+    assert b == SF.F_KEEPS_SPEED_MIN and mb0 > 0 > mf0 > -0.003
+
+
+def test_filter_continuous_form_control_experiment_fails():
+    from cdqp.verify.safety_filter import SCENARIOS, check_invariance
+
+    for dt in (0.1, 0.5):
+        p = Params(dt=dt)
+        res, _, _ = check_invariance(p, ZabatDrag(), _filter_sample(p), nominal="uniform",
+                                     scenarios=SCENARIOS[:1], horizon=10.0,
+                                     form="continuous")
+        counts = zoh.flag_counts(res["flags"])
+        assert counts["gap_below_delta"] + counts["speed_out_of_bounds"] > 0
+        assert (res["flags"] & zoh.FILTER_MASK).any()
+
+
+def test_verify_report_has_the_filter_checks_and_a_silent_control_fails_the_run(
+        monkeypatch):
+    from cdqp.verify import runner
+
+    rep = run_verification(_tiny(dts=(0.5,), samples=256))
+    names = [c["name"] for c in rep["checks"]]
+    assert {f"filter/invariance/dt=0.5/nominal={n}" for n in zoh.NOMINAL_NAMES} <= set(names)
+    assert {"filter/projection/dt=0.5", "filter/out_of_model/dt=0.5"} <= set(names)
+    ctrl = {c["name"]: c for c in rep["control_experiments"]}
+    for name in ("control/filter_continuous_form/dt=0.5",
+                 "control/filter_continuous_form/dt=0.1",
+                 "control/filter_without_safety_rows/dt=0.1",
+                 "control/filter_paper_gs_without_margin/dt=0.5"):
+        assert ctrl[name]["violations"] > 0
+    inv = next(c for c in rep["checks"] if c["name"].endswith("nominal=boundary"))
+    assert inv["states"] == 2 * 5 * 256 and inv["details"]["steps_total"] > 0
+    assert rep["summary"]["passed"]
+    assert any(f["name"] == "filter/out_of_model/emergency_keeps_speed_min"
+               for f in rep["findings"])
+
+    # a control experiment that finds nothing means the checks could not have failed
+    real = runner._filter_checks
+
+    def silent(cfg, drag, base, dts, fault, checks, controls, findings, prog):
+        real(cfg, drag, base, dts, fault, checks, controls, findings, prog)
+        controls.append(dict(controls[-1], name="control/silent", violations=0))
+
+    monkeypatch.setattr(runner, "_filter_checks", silent)
+    rep = run_verification(_tiny(dts=(0.5,), samples=256))
+    assert not rep["summary"]["passed"]
+    assert rep["summary"]["control_experiments_not_failing"] == ["control/silent"]
+
+
+def test_low_speed_counterexamples_are_caught():
+    # v_min < |a_min| dt: (B) a `recovery` answer below -v/dt (the safety row's ZOH
+    # kinematics let the follower reverse; the yielded speed_min row pins the action to
+    # that bound) loses the gap by 0.25 mm where a_min keeps 3.13 m; (A) an emergency above
+    # v_max that brakes only to v_min (docs/filter.md §3 promises full braking there)
+    from cdqp import kernel as K
+    from cdqp.verify import safety_filter as SF
+
+    p = Params(v_min=0.5, v_max=2.0, a_min=-6.0, a_max=3.0, dt=1.0)
+
+    def judge(pred, v, gap, va, aa, a, status, cond):
+        bits = np.zeros(1, np.int64)
+        SF.out_of_model_kernel(pred, p.v_min, p.v_max, p.a_min, p.a_max, p.delta, p.dt,
+                               np.array([v]), np.array([gap]), np.array([va]),
+                               np.array([aa]), np.array([a]), np.array([status], np.int64),
+                               np.array([SF._cond_bits(cond)], np.int64), bits,
+                               np.zeros(1, np.int64), np.zeros(1), np.zeros(1))
+        return int(bits[0])
+
+    b = judge(K.PRED_COMMUNICATED, 4.054, 4.3165, 2.2457, -13.42, -4.099207030551417,
+              K.RECOVERY, ("speed_above_max", "ahead_above_max", "announcement_out_of_model",
+                           "speed_floor_yields"))
+    assert b & SF.O_GAP and b & SF.O_LEFT
+    a = judge(K.PRED_WORST_CASE, 5.878686673084198, 4.949090336935034, 0.9382943666818395,
+              math.nan, -5.378686673084198, K.EMERGENCY,
+              ("unsafe_state", "hard_infeasible", "speed_above_max"))
+    assert a == SF.O_WORSE

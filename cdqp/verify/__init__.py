@@ -3,8 +3,9 @@
 Theorem 1 (recursive feasibility) in continuous time (an ODE integrator with events)
 and in sampled time (compiled zero-order-hold rollouts, gaps checked between samples),
 Lemma 1, Theorem 2, the infeasibility conditions eq. infeasible1-4 against a brute-force
-search, random and open-system predecessors, and control experiments that show the
-checks can fail. See ``docs/verification.md``.
+search, random and open-system predecessors, the safety filter (Theorem F for any
+nominal, the exact projection, out-of-model states: ``safety_filter``), and control
+experiments that show the checks can fail. See ``docs/verification.md``.
 """
 
 from __future__ import annotations

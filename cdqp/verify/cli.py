@@ -2,8 +2,8 @@
 
 Examples
 --------
-``cdqp verify --quick`` (seconds), ``cdqp verify --samples 1000000 --report runs/verify``
-(a few minutes on two cores).
+``cdqp verify --quick`` (seconds once compiled), ``cdqp verify --samples 1000000 --report
+runs/verify`` (about 20 minutes on two cores; docs/verification.md has the measurements).
 """
 
 from __future__ import annotations
@@ -78,8 +78,10 @@ def run(args: argparse.Namespace) -> int:
     print(f"{'PASSED' if s['passed'] else 'FAILED'}: {s['violations']} violating states "
           f"in {s['checks']} checks ({', '.join(s['failed_checks']) or 'none failed'}); "
           f"control experiments failing as expected: "
-          f"{s['control_experiments_failing_as_expected']}/{s['control_experiments']}; "
-          f"{report['meta']['time_s']} s")
+          f"{s['control_experiments_failing_as_expected']}/{s['control_experiments']}"
+          + (f" (not failing: {', '.join(s['control_experiments_not_failing'])})"
+             if s["control_experiments_not_failing"] else "")
+          + f"; {report['meta']['time_s']} s")
     if args.report:
         command = "cdqp verify " + " ".join(shlex.quote(a) for a in sys.argv[2:]) \
             if sys.argv[1:2] == ["verify"] else "cdqp verify"

@@ -26,11 +26,19 @@ def _fmt(x: Any, digits: int = 3) -> str:
     return str(x)
 
 
+def _steps(e: dict) -> str:
+    steps = e.get("details", {}).get("steps_total")
+    return "-" if steps is None else str(steps)
+
+
 def format_table(entries: list[dict], *, title: str = "") -> str:
-    """A plain-text table: name, states, violations, min margin [m], max g [m], time [s]."""
-    head = ("check", "states", "violations", "min gap-delta [m]", "max g [m]", "time [s]")
-    rows = [(e["name"], str(e["states"]), str(e["violations"]), _fmt(e["min_margin"]),
-             _fmt(e["max_g"]), _fmt(e["time_s"], 2)) for e in entries]
+    """A plain-text table: name, states, vehicle-steps (rollouts), violations, min margin
+    [m], max g [m], time [s]."""
+    head = ("check", "states", "vehicle-steps", "violations", "min gap-delta [m]",
+            "max g [m]", "time [s]")
+    rows = [(e["name"], str(e["states"]), _steps(e), str(e["violations"]),
+             _fmt(e["min_margin"]), _fmt(e["max_g"]), _fmt(e["time_s"], 2))
+            for e in entries]
     widths = [max(len(h), *(len(r[k]) for r in rows)) if rows else len(h)
               for k, h in enumerate(head)]
     line = "  ".join(h.ljust(w) for h, w in zip(head, widths, strict=True))
@@ -41,14 +49,50 @@ def format_table(entries: list[dict], *, title: str = "") -> str:
 
 
 def _md_table(entries: list[dict]) -> list[str]:
-    lines = ["| check | states | violations | by type | min gap - delta [m] | max g [m] "
-             "| time [s] |", "|---|---:|---:|---|---:|---:|---:|"]
+    lines = ["| check | states | vehicle-steps | violations | by type | min gap - delta [m] "
+             "| max g [m] | time [s] |", "|---|---:|---:|---:|---|---:|---:|---:|"]
     for e in entries:
         by = ", ".join(f"{k}: {v}" for k, v in e["by_type"].items() if v) or "none"
-        lines.append(f"| `{e['name']}` | {e['states']} | {e['violations']} | {by} | "
-                     f"{_fmt(e['min_margin'], 4)} | {_fmt(e['max_g'], 4)} | "
+        lines.append(f"| `{e['name']}` | {e['states']} | {_steps(e)} | {e['violations']} "
+                     f"| {by} | {_fmt(e['min_margin'], 4)} | {_fmt(e['max_g'], 4)} | "
                      f"{_fmt(e['time_s'], 2)} |")
     return lines
+
+
+def _md_filter(report: dict) -> list[str]:
+    """The safety filter's section: what each of its checks tried and found."""
+    entries = [e for e in report["checks"] + report["control_experiments"]
+               + report["findings"]
+               if e["name"].startswith(("filter/", "control/filter_"))]
+    if not entries:
+        return []
+    out = ["## Safety filter (docs/filter.md)", "",
+           "Theorem F (invariance for any nominal), the exact projection (F2) and the "
+           "out-of-model answers (docs/filter.md §3); rows also in the tables above.", ""]
+    for e in entries:
+        d = e.get("details", {})
+        line = f"- `{e['name']}`: {e['states']} states"
+        if "steps_total" in d:
+            line += f", {d['steps_total']} vehicle-steps"
+        line += f", {e['violations']} " + ("affected" if e in report["findings"] else
+                                           "violations")
+        if e.get("expected_violations"):
+            line += " (expected > 0)"
+        extra = []
+        for pred in ("communicated", "worst_case"):
+            r = d.get(pred)
+            if isinstance(r, dict) and "max_deviation" in r:
+                extra.append(f"{pred}: max |a - a_bruteforce| {_fmt(r['max_deviation'], 3)} "
+                             f"m/s^2 (grid {_fmt(r['grid_spacing'], 3)}), nominal returned "
+                             f"unchanged {r['nominal_kept']}, in-step row binding "
+                             f"{r['in_step_binding']}")
+            elif isinstance(r, dict) and "classes" in r:
+                cls = ", ".join(f"{k} {v}" for k, v in r["classes"].items())
+                extra.append(f"{pred}: {cls}; Python path {r['python_states']} states")
+        if extra:
+            line += " — " + "; ".join(extra)
+        out.append(line + ".")
+    return [*out, ""]
 
 
 def _md(report: dict, command: str) -> str:
@@ -61,6 +105,9 @@ def _md(report: dict, command: str) -> str:
         f"**{verdict}**: {s['violations']} violating states over {s['checks']} checks; "
         f"{s['control_experiments_failing_as_expected']} of {s['control_experiments']} "
         "control experiments found their expected violations.", "",
+        *([f"Control experiments that found no violation (the run fails): "
+           f"{', '.join(s['control_experiments_not_failing'])}", ""]
+          if s.get("control_experiments_not_failing") else []),
         f"- command: `{command}`",
         f"- samples per sampled-time Theorem 1 check: {cfg['samples']}; control periods "
         f"dt: {cfg['dts']} s; continuous-time states: {cfg['continuous_samples']}",
@@ -77,8 +124,10 @@ def _md(report: dict, command: str) -> str:
         "safe set, or `a > 0` (Lemma 1).", "",
         "## Checks (count towards the exit status)", "", *_md_table(report["checks"]), "",
         "## Control experiments (expected violations; not counted)", "",
-        "Each breaks the guarantee on purpose; the verifier must find violations.", "",
+        "Each breaks the guarantee on purpose; the verifier must find violations (a "
+        "control experiment that finds none fails the run).", "",
         *_md_table(report["control_experiments"]), "",
+        *_md_filter(report),
     ]
     if report["findings"]:
         out += ["## Findings (documented limitations; not counted)", ""]

@@ -2,7 +2,8 @@
 
 :func:`run_verification` takes a :class:`VerifyConfig` and returns a report dict with
 three lists: ``checks`` (count towards the exit status), ``control_experiments``
-(guarantees broken on purpose; violations are *expected*) and ``findings``
+(guarantees broken on purpose; violations are *expected*, and a control experiment that
+finds none fails the run: the checks could not have caught the bug) and ``findings``
 (documented limitations, reported with counts, not counted). Each entry has ``name``,
 ``claim``, ``states``, ``violations`` (states with at least one violation), ``by_type``,
 ``min_margin`` (smallest ``gap - delta`` over time, between samples included [m]),
@@ -263,6 +264,8 @@ def _worst(sample, idx, extra=None):
 
 
 def _rollout_entry(name, claim, sample, res, t0, details, mask=None):
+    """An entry for rollouts ``res`` (:func:`cdqp.verify.zoh.rollout`) from ``sample``;
+    ``mask`` selects the flags that are violations (default ``zoh.VIOLATION_MASK``)."""
     from .zoh import FLAG_NAMES, VIOLATION_MASK
 
     flags = res["flags"]
@@ -344,8 +347,12 @@ def run_verification(config: VerifyConfig) -> dict[str, Any]:
     n_ctrl = max(256, n // 20)
     n_t2 = max(256, n // 20)
     n_bf = max(256, n // 20)
+    dt_hi = max(cfg.dts)
+    filter_dts = (dt0,) if dt_hi == dt0 else (dt0, dt_hi)
+    from .zoh import NOMINAL_NAMES
+
     total = (2 * len(cfg.dts) + 1 + (1 if cfg.continuous_samples else 0) + 1 + 5 + 2
-             + 8 + 4)
+             + 8 + 4 + len(filter_dts) * len(NOMINAL_NAMES) + 2 * len(cfg.dts) + 4)
     prog = _Progress(cfg.progress, total)
     t_start = time.perf_counter()
     try:
@@ -501,6 +508,8 @@ def run_verification(config: VerifyConfig) -> dict[str, Any]:
                     t0, {"dt": p0.dt, "predecessor": pred, "scenario": sc,
                          "pred_accel_max": amax, "horizon_s": cfg.random_horizon, **probs}))
                 prog.step(checks[-1]["name"])
+        # ---- the safety filter (docs/filter.md) -----------------------------------------
+        _filter_checks(cfg, drag, base, filter_dts, fault, checks, controls, findings, prog)
         # ---- control experiments: the guarantee broken on purpose -----------------------
         cx = [("continuous_form_in_sampled_time", "continuous", VARIANT_CONTROLLER, 0.5),
               ("continuous_form_in_sampled_time", "continuous", VARIANT_CONTROLLER, 0.1),
@@ -526,18 +535,184 @@ def run_verification(config: VerifyConfig) -> dict[str, Any]:
     finally:
         prog.close()
     total_viol = sum(c["violations"] for c in checks)
+    controls_silent = [c["name"] for c in controls if not c["violations"]]
     return {
         "meta": {"config": cfg.as_dict(), "time_s": round(time.perf_counter() - t_start, 2),
                  "threads": numba.get_num_threads(), "cpu_count": os.cpu_count(),
                  "python": platform.python_version(), "numba": numba.__version__},
         "summary": {"checks": len(checks), "violations": total_viol,
                     "failed_checks": [c["name"] for c in checks if c["violations"]],
-                    "passed": total_viol == 0,
+                    "passed": total_viol == 0 and not controls_silent,
                     "control_experiments_failing_as_expected": sum(
                         1 for c in controls if c["violations"] > 0),
-                    "control_experiments": len(controls)},
+                    "control_experiments": len(controls),
+                    "control_experiments_not_failing": controls_silent},
         "checks": checks, "control_experiments": controls, "findings": findings,
     }
+
+
+def _filter_checks(cfg, drag, base, filter_dts, fault, checks, controls, findings, prog):
+    """The safety filter's checks, control experiments and finding (docs/filter.md).
+
+    Sizes (``n = cfg.samples``): invariance ``max(256, n // 100)`` initial states per
+    (dt, nominal policy), each rolled out against 5 predecessor scenarios in both
+    predecessor models for ``cfg.random_horizon`` seconds, at ``dt = 0.1`` (or the first
+    period) and the largest period; projection ``max(256, n // 100)`` states per (dt,
+    predecessor model); out-of-model ``max(256, n // 20)`` states per (dt, predecessor
+    model), the first ``max(64, n // 2000)`` of them also through the Python path;
+    control experiments ``max(256, n // 200)`` states per rollout.
+    """
+    from . import safety_filter as SF
+    from . import zoh
+    from .sampling import sample_safe_states
+
+    n = int(cfg.samples)
+    n_inv = max(256, n // 100)
+    n_proj = max(256, n // 100)
+    n_oom = max(256, n // 20)
+    n_py = max(64, n // 2000)
+    n_fc = max(256, n // 200)
+    preds = ("communicated", "worst_case")
+    theorem_f = ("Theorem F (docs/filter.md): the filter of any nominal keeps gap >= delta "
+                 "between samples, g_dt <= 0 at every sample, the hard rows non-empty (no "
+                 "emergency) and the speeds in bounds, under the verifier's predecessors")
+    # ---- Theorem F: invariance for any nominal ----
+    for dt in filter_dts:
+        p = base.replace(dt=dt)
+        s = sample_safe_states(n_inv, p, seed=cfg.seed + 21, min_margin=p.safety_eps)
+        for nom in zoh.NOMINAL_NAMES:
+            t0 = time.perf_counter()
+            res, tiled, cases = SF.check_invariance(
+                p, drag, s, nominal=nom, predecessors=preds, horizon=cfg.random_horizon,
+                seed=cfg.seed + 23, safety_offset=fault)
+            checks.append(_rollout_entry(
+                f"filter/invariance/dt={dt:g}/nominal={nom}", theorem_f, tiled, res, t0,
+                {"dt": dt, "nominal": nom, "initial_states": n_inv,
+                 "horizon_s": cfg.random_horizon, "cases": cases}, mask=zoh.FILTER_MASK))
+            prog.step(checks[-1]["name"])
+    # ---- (F2): the exact projection ----
+    for dt in cfg.dts:
+        p = base.replace(dt=dt)
+        t0 = time.perf_counter()
+        recs = {pred: SF.check_projection(p, n_proj, predecessor=pred,
+                                          seed=cfg.seed + 31) for pred in preds}
+        by = {k: sum(r["by_type"][k] for r in recs.values()) for k in SF.PROJECTION_NAMES}
+        r0 = recs[preds[0]]
+        checks.append(_entry(
+            f"filter/projection/dt={dt:g}",
+            "(F2): the filter's answer is the point of the hard rows closest to the "
+            "nominal: equal, up to the grid spacing, to a brute-force minimiser over a grid "
+            "of [a_min, a_max] whose points are tested row by row (end speed; exact ZOH "
+            "period, end state in the sampled safe set, in-period minimum gap), and the "
+            "nominal itself whenever it is feasible", sum(r["states"] for r in recs.values()),
+            by, violations=sum(r["violations"] for r in recs.values()),
+            worst=next((r["example"] for r in recs.values() if r["example"]), None),
+            time_s=time.perf_counter() - t0,
+            details={"dt": dt, "grid_points": 2001, "grid_spacing": r0["grid_spacing"],
+                     **{pred: {k: v for k, v in r.items() if k != "example"}
+                        for pred, r in recs.items()}}))
+        prog.step(checks[-1]["name"])
+    # ---- out-of-model states ----
+    keep_total = 0
+    keep_states = 0
+    keep_by = {}
+    keep_worst = None
+    keep_margin = math.inf
+    for dt in cfg.dts:
+        p = base.replace(dt=dt)
+        t0 = time.perf_counter()
+        recs = {pred: SF.check_out_of_model(p, drag, n_oom, predecessor=pred,
+                                            seed=cfg.seed + 41, n_python=n_py)
+                for pred in preds}
+        names = [k for k in SF.OOM_NAMES if k != "emergency_keeps_speed_min"]
+        by = {k: sum(r["by_type"][k] for r in recs.values()) for k in names}
+        mins = [r["min_margin"] for r in recs.values() if math.isfinite(r["min_margin"])]
+        checks.append(_entry(
+            f"filter/out_of_model/dt={dt:g}",
+            "docs/filter.md §3: on states outside the model (speeds outside their bounds, "
+            "gap below delta or negative, vehicle ahead outside its bounds, announcements "
+            "outside the model) the filter never raises (compiled and Python paths, which "
+            "agree), returns a finite action in [a_min, a_max] with the prescribed status "
+            "and conditions, is never worse than maximum braking over the coming period "
+            "(the documented emergency answer for in-model speeds, see the finding), and a "
+            "decided (non-emergency) action keeps gap >= delta and the safe set",
+            sum(r["states"] for r in recs.values()), by,
+            violations=sum(r["violations"] for r in recs.values()),
+            min_margin=min(mins) if mins else math.nan,
+            worst=next((e for r in recs.values() for k, e in r["examples"].items()
+                        if k != "emergency_keeps_speed_min"), None),
+            time_s=time.perf_counter() - t0,
+            details={"dt": dt, **{pred: {k: v for k, v in r.items() if k != "examples"}
+                                  for pred, r in recs.items()}}))
+        prog.step(checks[-1]["name"])
+        for pred, r in recs.items():
+            keep_states += r["states"]
+            keep_total += r["emergency_keeps_speed_min"]
+            keep_by[f"dt={dt:g}/{pred}"] = r["emergency_keeps_speed_min"]
+            wm = r["worst_finding_margin"]
+            if wm is not None and wm < keep_margin:
+                keep_margin = wm
+                keep_worst = dict(r["examples"]["emergency_keeps_speed_min"], dt=dt,
+                                  predecessor=pred)
+    findings.append(_entry(
+        "filter/out_of_model/emergency_keeps_speed_min",
+        "An emergency with the own speed in [v_min, v_max] (and the vehicle ahead's floor "
+        "at v_min) answers max(a_min, (v_min - v)/dt), maximum braking within the speed "
+        "bounds (docs/filter.md §3), not maximum braking max(a_min, -v/dt): within "
+        "|a_min| dt of v_min the gap can fall below delta over the period although braking "
+        "harder would keep it", keep_states, keep_by, violations=keep_total,
+        min_margin=keep_margin, worst=keep_worst,
+        details={"reference": "max(a_min, -v/dt) keeps gap >= delta over the period, the "
+                              "filter's action does not"}))
+    # ---- control experiments ----
+    fail = "Expected to fail: "
+    for dt in (0.5, 0.1):
+        p = base.replace(dt=dt)
+        s = sample_safe_states(n_fc, p, seed=cfg.seed + 51, min_margin=p.safety_eps)
+        t0 = time.perf_counter()
+        parts = [SF.check_invariance(p, drag, s, nominal=nom, predecessors=preds,
+                                     scenarios=SF.SCENARIOS[:1] + SF.SCENARIOS[2:3],
+                                     horizon=cfg.random_horizon, seed=cfg.seed + 53,
+                                     form="continuous")
+                 for nom in ("uniform", "max", "boundary")]
+        res = {k: np.concatenate([q[0][k] for q in parts]) for k in parts[0][0]}
+        tiled = _concat_samples([q[1] for q in parts])
+        e = _rollout_entry(
+            f"control/filter_continuous_form/dt={dt:g}",
+            fail + "the nominal clipped onto the continuous-form interval (Definition 1 "
+            "verbatim) applied once per period (ZOH)", tiled, res, t0,
+            {"dt": dt, "form": "continuous", "nominals": ["uniform", "max", "boundary"],
+             "cases": {f"{nom}/{k}": v for nom, q in zip(("uniform", "max", "boundary"),
+                                                         parts, strict=True)
+                       for k, v in q[2].items()}}, mask=zoh.FILTER_MASK)
+        e["expected_violations"] = True
+        controls.append(e)
+        prog.step(e["name"])
+    for name, variant, dt, what in (
+            ("filter_without_safety_rows", zoh.VARIANT_NO_SAFETY, 0.1,
+             "the nominal clipped onto the hard rows without the safety rows"),
+            ("filter_paper_gs_without_margin", zoh.VARIANT_PAPER_GS, 0.5,
+             "the filter with the safety row of the paper's set g_s <= 0 (no margin m)")):
+        p = base.replace(dt=dt)
+        s = sample_safe_states(n_fc, p, seed=cfg.seed + 55, min_margin=p.safety_eps)
+        t0 = time.perf_counter()
+        res, tiled, cases = SF.check_invariance(
+            p, drag, s, nominal="boundary", predecessors=preds,
+            scenarios=SF.SCENARIOS[:1] + SF.SCENARIOS[2:3], horizon=cfg.random_horizon,
+            seed=cfg.seed + 57, variant=variant)
+        e = _rollout_entry(f"control/{name}/dt={dt:g}", fail + what, tiled, res, t0,
+                           {"dt": dt, "nominal": "boundary", "cases": cases},
+                           mask=zoh.FILTER_MASK)
+        e["expected_violations"] = True
+        controls.append(e)
+        prog.step(e["name"])
+
+
+def _concat_samples(samples):
+    from .sampling import StateSample
+
+    return StateSample(*(np.concatenate([getattr(s, f) for s in samples])
+                         for f in ("v", "gap", "v_ahead", "margin")))
 
 
 def with_overrides(config: VerifyConfig, **changes: Any) -> VerifyConfig:

@@ -7,7 +7,10 @@ One call rolls N two-vehicle states (a follower and the vehicle ahead) forward f
    for ``s`` seconds then ``a2`` for ``dt - s``; the scenario says how, see
    ``SCENARIO_NAMES``) and, in the communicated model, announces ``a_comm``;
 2. the follower's rows are built and the policy decides, with the very functions the
-   controller uses (:func:`cdqp.kernel.build_bounds`, :func:`cdqp.kernel.decide`);
+   controller uses (:func:`cdqp.kernel.build_bounds_ext`, :func:`cdqp.kernel.decide`);
+   in *filter mode* (``nominal`` given) a nominal policy (``NOMINAL_NAMES``) proposes an
+   acceleration and the safety filter (:func:`cdqp.kernel.decide_filter`, hard rows
+   only) projects it;
 3. both vehicles move exactly (piecewise-quadratic positions) and the minimum gap over
    the period is found in closed form (end points and vertices of each quadratic piece),
    so ``gap >= delta`` is checked *between* samples, not only at them.
@@ -16,7 +19,8 @@ Every check failure sets a bit of the per-state ``flags`` (``FLAG_NAMES``). Faul
 injection (``safety_offset``, ``variant``) exists only for the control experiments that
 show the checks can fail; ``variant = VARIANT_PAPER_GS`` replaces the safety row by the
 one that keeps the end-of-period state in the *paper's* set ``g_s <= 0`` (no margin
-``m``).
+``m``); ``VARIANT_NO_IN_STEP`` drops the ``safety_in_step`` row and
+``VARIANT_NO_SAFETY`` both safety rows (broken filters: the nominal clipped without them).
 
 Random numbers come from a counter-based generator (splitmix64 of ``(seed, state,
 step, draw)``), so results do not depend on the thread schedule and a seeded run is
@@ -39,32 +43,62 @@ from .._numba_cache import invalidate_stale_cache
 invalidate_stale_cache(__file__, *K.SOURCES)
 
 __all__ = [
+    "FILTER_MASK",
     "FLAG_NAMES",
+    "NOMINAL_NAMES",
     "SCENARIO_NAMES",
     "flag_counts",
+    "nominal_accel",
     "rollout",
 ]
 
 INF = math.inf
 
 # ---- flags ---------------------------------------------------------------------------
-FLAG_EMPTY, FLAG_GAP, FLAG_EMERGENCY, FLAG_SPEED, FLAG_UNSAFE, FLAG_BACKUP, FLAG_LEMMA1 = (
-    1, 2, 4, 8, 16, 32, 64)
+FLAG_EMPTY, FLAG_GAP, FLAG_EMERGENCY, FLAG_SPEED, FLAG_UNSAFE, FLAG_BACKUP, FLAG_LEMMA1, \
+    FLAG_STATUS = (1, 2, 4, 8, 16, 32, 64, 128)
 #: bit -> name of the check it records (``flags & (1 << k)``)
 FLAG_NAMES = ("safe_set_empty", "gap_below_delta", "status_emergency", "speed_out_of_bounds",
-              "left_safe_set", "backup_infeasible", "lemma1_positive_accel")
-#: violations of the sampled-data guarantee (all flags)
+              "left_safe_set", "backup_infeasible", "lemma1_positive_accel",
+              "status_not_optimal")
+#: violations of the sampled-data guarantee by the paper's controller
 VIOLATION_MASK = 127
+#: violations of Theorem F by the safety filter (Lemma 1 is not claimed for a nominal;
+#: ``status_not_optimal``: ``recovery``/``relaxed`` from an in-model state)
+FILTER_MASK = (VIOLATION_MASK & ~FLAG_LEMMA1) | FLAG_STATUS
 
 # ---- scenarios -----------------------------------------------------------------------
 SC_WORST, SC_HELD, SC_SWITCH, SC_OPEN = range(4)
 SCENARIO_NAMES = ("worst_case", "random_held", "random_switching", "open_system")
-VARIANT_CONTROLLER, VARIANT_PAPER_GS = 0, 1
+VARIANT_CONTROLLER, VARIANT_PAPER_GS, VARIANT_NO_IN_STEP, VARIANT_NO_SAFETY = 0, 1, 2, 3
+
+# ---- nominal policies of the safety-filter rollouts ------------------------------------
+NOM_PAPER = -1  # not a filter: the paper's controller
+NOM_UNIFORM, NOM_WIDE, NOM_MAX, NOM_BOUNDARY, NOM_GREEDY = range(5)
+#: what the nominal planner proposes each period (``nominal_accel``)
+NOMINAL_NAMES = ("uniform", "wide", "max", "boundary", "greedy")
+#: ``greedy`` asks for ``a_max`` within this distance [m] of the safe-set boundary
+GREEDY_BAND = 2.0
 
 #: gap tolerance [m] below delta before a violation is recorded (rounding only)
 GAP_TOL = 1e-9
 #: speed tolerance [m/s] (same as :data:`cdqp.state.SPEED_TOL`)
 SPEED_TOL = 1e-9
+
+
+#: compiled once (and cached) for every verify kernel that calls them: numba otherwise
+#: compiles a ``register_jitable`` function into each caller (``decide_filter`` alone
+#: takes minutes). ``build_bounds_ext_nb`` is cached with cdqp/kernel.py's entries.
+build_bounds_ext_nb = numba.njit(cache=True)(K.build_bounds_ext)
+
+
+@numba.njit(cache=True)
+def filter_decide_nb(bounds, g, has_ahead, nominal, oom):
+    """The safety filter of ``nominal`` [m/s^2] on built rows: hard rows only, no
+    deadline (:func:`cdqp.kernel.decide_filter`, ``tasks = 0``), with the out-of-model
+    conditions ``oom`` folded in (:func:`cdqp.kernel.with_out_of_model`)."""
+    return K.with_out_of_model(K.decide_filter(bounds, g, -INF, False, has_ahead, False,
+                                               False, 0, nominal), oom)
 
 
 @register_jitable
@@ -212,14 +246,45 @@ def pred_profile(scenario, communicated, vp, v_min, v_max, a_min, a_hi, dt, seed
 
 
 @register_jitable
+def nominal_accel(policy, a_min, a_max, hi, g, seed, i, k):
+    """The nominal planner's acceleration [m/s^2] for state ``i`` at period ``k``.
+
+    ``uniform``: uniform in ``[a_min, a_max]``; ``wide``: uniform in
+    ``[2 a_min, 2 a_max]`` (beyond the bounds); ``max``: always ``a_max``;
+    ``boundary``: the hard-row interval's upper end ``hi`` plus up to 0.05 m/s^2 (it
+    pushes against the boundary every period); ``greedy``: ``a_max`` whenever the
+    state is within ``GREEDY_BAND`` [m] of the safe-set boundary (``g > -GREEDY_BAND``),
+    else uniform.
+    """
+    u = _u01(seed, i, k, 20)
+    if policy == NOM_UNIFORM:
+        return a_min + (a_max - a_min) * u
+    if policy == NOM_WIDE:
+        return 2.0 * a_min + 2.0 * (a_max - a_min) * u
+    if policy == NOM_MAX:
+        return a_max
+    if policy == NOM_BOUNDARY:
+        return hi + 1e-6 + 0.05 * u
+    if g > -GREEDY_BAND:
+        return a_max
+    return a_min + (a_max - a_min) * u
+
+
+@register_jitable
 def _with_fault(bounds, variant, safety_offset, v, gap, vp, a_p, communicated, v_min,
                 brake, dt, delta):
     b5 = bounds[5]
+    b6 = bounds[6]
     if variant == VARIANT_PAPER_GS:
         disp, v_end = K.predecessor_step(vp, a_p, dt, v_min, brake, not communicated)
         b5 = paper_gs_bound(v, gap, disp, v_end, v_min, brake, dt, delta)
+    elif variant == VARIANT_NO_IN_STEP:
+        b6 = INF
+    elif variant == VARIANT_NO_SAFETY:
+        b5 = INF
+        b6 = INF
     b5 = b5 + safety_offset
-    return (bounds[0], bounds[1], bounds[2], bounds[3], bounds[4], b5, bounds[6], bounds[7],
+    return (bounds[0], bounds[1], bounds[2], bounds[3], bounds[4], b5, b6, bounds[7],
             bounds[8])
 
 
@@ -227,8 +292,9 @@ def _with_fault(bounds, variant, safety_offset, v, gap, vp, a_p, communicated, v
 def _roll_one(i, form, pred_model, scenario, leader_policy, v_min, v_max, a_min, a_max,
               delta, dt, safety_eps, vehicle_length, model_code, mp0, mp1, mp2, mp3,
               v, gap, vp, n_steps, stop_when_settled, seed, a_hi, p_exit, p_cut, p_enter,
-              safety_offset, variant):
+              safety_offset, variant, nominal_policy):
     """One state's rollout (see :func:`rollout`); returns its record as a tuple."""
+    filt = nominal_policy >= 0
     brake = -a_min
     communicated = pred_model == K.PRED_COMMUNICATED
     has_ahead = True
@@ -293,14 +359,16 @@ def _roll_one(i, form, pred_model, scenario, leader_policy, v_min, v_max, a_min,
             a1, s, a2, a_c = pred_profile(scenario, communicated, vp, v_min, v_max,
                                           a_min, a_hi, dt, seed, i, k)
             a_comm = a_c if communicated else math.nan
-            ratio = K.flow_ratio_builtin(model_code, mp0, mp1, mp2, mp3, v, gap)
+            # (the filter's hard rows do not use the flow ratio)
+            ratio = 0.0 if filt else K.flow_ratio_builtin(model_code, mp0, mp1, mp2, mp3,
+                                                          v, gap)
         else:
             a1 = 0.0
             s = dt
             a2 = 0.0
             a_comm = math.nan
             ratio = 0.0
-        bounds, g, h_d, passed = K.build_bounds_nb(
+        bounds, g, h_d, passed, oom = build_bounds_ext_nb(
             form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps,
             v, has_ahead, gap, vp, a_comm, ratio, False, 0.0, 0.0, 0.0, 0.0)
         if has_ahead and (variant != VARIANT_CONTROLLER or safety_offset != 0.0):
@@ -329,12 +397,21 @@ def _roll_one(i, form, pred_model, scenario, leader_policy, v_min, v_max, a_min,
         backup = max(a_min, (v_min - v) / dt)
         if backup > hi_h + K.FEAS_TOL:
             step_flags |= FLAG_BACKUP
-        a, status, _role, _act, _dropped, _cond, _violated, _lo, _hi, _rel = K.decide_nb(
-            bounds, g, h_d, passed, has_ahead, False, False, leader_policy)
+        if filt:
+            nominal = nominal_accel(nominal_policy, a_min, a_max, hi_h,
+                                    g if has_ahead else -INF, seed, i, k)
+            res = filter_decide_nb(bounds, g, has_ahead, nominal, oom)
+            a = res[0]
+            status = res[1]
+            if status != K.OPTIMAL and status != K.EMERGENCY:
+                step_flags |= FLAG_STATUS
+        else:
+            a, status, _role, _act, _dropped, _cond, _violated, _lo, _hi, _rel = \
+                K.decide_nb(bounds, g, h_d, passed, has_ahead, False, False, leader_policy)
+            if a > 1e-12:
+                step_flags |= FLAG_LEMMA1
         if status == K.EMERGENCY:
             step_flags |= FLAG_EMERGENCY
-        if a > 1e-12:
-            step_flags |= FLAG_LEMMA1
         # ---- move ----
         if has_ahead:
             v_new, vp_new, gap_new, g_min = zoh_advance(v, vp, gap, a, a1, s, a2, dt)
@@ -377,7 +454,7 @@ def _roll_one(i, form, pred_model, scenario, leader_policy, v_min, v_max, a_min,
 def _rollout_kernel(form, pred_model, scenario, leader_policy, v_min, v_max, a_min, a_max,
                     delta, dt, safety_eps, vehicle_length, model_code, mp0, mp1, mp2, mp3,
                     v0, gap0, vp0, n_steps, stop_when_settled, seed, a_hi,
-                    p_exit, p_cut, p_enter, safety_offset, variant,
+                    p_exit, p_cut, p_enter, safety_offset, variant, nominal_policy,
                     out_flags, out_first, out_min_margin, out_max_g, out_steps, out_settled,
                     out_events, out_min_hard_width):
     n = v0.shape[0]
@@ -385,7 +462,8 @@ def _rollout_kernel(form, pred_model, scenario, leader_policy, v_min, v_max, a_m
         rec = _roll_one(i, form, pred_model, scenario, leader_policy, v_min, v_max, a_min,
                         a_max, delta, dt, safety_eps, vehicle_length, model_code, mp0, mp1,
                         mp2, mp3, v0[i], gap0[i], vp0[i], n_steps, stop_when_settled, seed,
-                        a_hi, p_exit, p_cut, p_enter, safety_offset, variant)
+                        a_hi, p_exit, p_cut, p_enter, safety_offset, variant,
+                        nominal_policy)
         out_flags[i] = rec[0]
         out_first[i] = rec[1]
         out_min_margin[i] = rec[2]
@@ -402,7 +480,7 @@ def _rollout_kernel(form, pred_model, scenario, leader_policy, v_min, v_max, a_m
 def rollout(params, drag, v, gap, v_ahead, *, form="sampled", predecessor="communicated",
             scenario="worst_case", leader_policy="brake", horizon=60.0, seed=0,
             pred_accel_max=0.0, p_exit=0.0, p_cut=0.0, p_enter=0.0, safety_offset=0.0,
-            variant=VARIANT_CONTROLLER, stop_when_settled=None):
+            variant=VARIANT_CONTROLLER, stop_when_settled=None, nominal=None):
     """Roll N follower/predecessor pairs forward in sampled time and check every period.
 
     Parameters
@@ -431,7 +509,17 @@ def rollout(params, drag, v, gap, v_ahead, *, form="sampled", predecessor="commu
     safety_offset : float
         Fault injection [m/s^2] added to the safety row (control experiments only).
     variant : int
-        ``VARIANT_CONTROLLER`` or ``VARIANT_PAPER_GS`` (control experiment).
+        ``VARIANT_CONTROLLER``, or a control experiment's broken row:
+        ``VARIANT_PAPER_GS``, ``VARIANT_NO_IN_STEP``, ``VARIANT_NO_SAFETY``.
+    stop_when_settled : bool, optional
+        Stop a state once both vehicles are at ``v_min`` (default: for the paper's
+        controller under ``worst_case``; never in filter mode, where a nominal may
+        accelerate again).
+    nominal : str, optional
+        Filter mode: the follower's action is the safety filter
+        (:func:`cdqp.kernel.decide_filter`, hard rows only, no task rows) applied to
+        this nominal policy (``NOMINAL_NAMES``, see :func:`nominal_accel`). ``None``:
+        the paper's controller (:func:`cdqp.kernel.decide`).
 
     Returns
     -------
@@ -452,7 +540,8 @@ def rollout(params, drag, v, gap, v_ahead, *, form="sampled", predecessor="commu
     p = params
     n_steps = math.ceil(horizon / p.dt - 1e-9)
     if stop_when_settled is None:
-        stop_when_settled = scenario == "worst_case"
+        stop_when_settled = scenario == "worst_case" and nominal is None
+    nominal_policy = NOM_PAPER if nominal is None else NOMINAL_NAMES.index(nominal)
     out = {
         "flags": np.zeros(n, np.int64), "first": np.zeros(n, np.int64),
         "min_margin": np.zeros(n), "max_g": np.zeros(n), "steps": np.zeros(n, np.int64),
@@ -465,7 +554,7 @@ def rollout(params, drag, v, gap, v_ahead, *, form="sampled", predecessor="commu
         p.v_min, p.v_max, p.a_min, p.a_max, p.delta, p.dt, p.safety_eps, p.vehicle_length,
         drag.kernel_code, *drag.kernel_params(), v, gap, v_ahead, n_steps,
         bool(stop_when_settled), int(seed), float(pred_accel_max), float(p_exit),
-        float(p_cut), float(p_enter), float(safety_offset), int(variant),
+        float(p_cut), float(p_enter), float(safety_offset), int(variant), nominal_policy,
         out["flags"], out["first"], out["min_margin"], out["max_g"], out["steps"],
         out["settled"], out["events"], out["min_hard_width"])
     return out
