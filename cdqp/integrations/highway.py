@@ -56,9 +56,10 @@ How highway-env's conventions map onto cdqp's (``docs/highway_env.md``)
   When the filter does not change the nominal, the action is passed on *unchanged*.
 * **No reversing.** highway-env's kinematic ``Vehicle`` reverses under a negative
   acceleration at zero speed. The wrapper never commands ``a < -v/dt`` (a brake
-  stops a car); cdqp's answer only needs this guard out of the model (``no_reverse``,
-  :class:`SafetyFilterWrapper`). Negative speeds that do occur (an IDM car's overshoot
-  at a stop) are passed to cdqp as 0, with ``ego_reversing`` / ``ahead_reversing``.
+  stops a car; ``no_reverse``, :class:`SafetyFilterWrapper`). cdqp's own answers keep
+  ``v + a dt >= 0``; the guard acts when the ego is already reversing. Negative
+  speeds that do occur (an IDM car's overshoot at a stop) are passed to cdqp as 0,
+  with ``ego_reversing`` / ``ahead_reversing``.
 * **Predecessor model.** IDM cars re-decide their acceleration at every simulation
   step, so there is no held ``a_ahead`` to communicate: the wrapper never passes
   ``a_ahead`` (cdqp then uses the worst case ``a_min``), and the default controller is
@@ -88,7 +89,7 @@ zero-order hold the sampled safe set is proven for, at every simulation step, an
   stop breaks the model's "never below ``v_min``": cdqp then switches its floor to 0,
   the state certified against ``v_min`` can fall outside the new set (``emergency``,
   ``ahead_below_min``) and the ego stops up to about ``v_min (1.5 dt + v/|a_min|)``
-  short of ``delta`` (measured: 0.01 m with ``v_min = 0.01``, 0.14 m with 0.1).
+  short of ``delta`` (measured: 0.014 m with ``v_min = 0.01``, 0.143 m with 0.1).
 * **Not guaranteed**: states the ego did not cause (a car cutting in closer than the
   safe set allows: ``emergency``; a car ahead that crashed and brakes at ``-speed``;
   a car ahead that reverses), the ego being rear-ended (the filter does not look
@@ -589,13 +590,13 @@ class SafetyFilterWrapper(gym.Wrapper):
         Euler integration an exact zero-order hold (default; module docstring), or
         the raw gap (``False``).
     no_reverse : bool
-        Never command an acceleration that takes the ego's speed below 0 over the
-        period (``a >= -v/dt``; default). cdqp's answer already keeps it in the model;
-        out of it (an ``emergency`` behind a car that has stopped, where the speed floor
-        gives way to the safety rows) cdqp may ask for more braking than stopping, which
-        highway-env's kinematic model would turn into driving backwards. The guard then
-        brakes to a standstill instead (``"no_reverse"`` in ``conditions``,
-        ``reverse_guard`` in the record; ``accel_cdqp`` keeps cdqp's answer).
+        Never command an acceleration that leaves the ego's speed below 0 at the end
+        of the period (``a >= -v/dt``; default): highway-env's kinematic model turns
+        more braking than stopping into driving backwards. cdqp's own answers keep
+        ``v + a dt >= 0`` for the speed it is given; the guard acts when the ego is
+        already reversing (cdqp is given ``v = 0``) or for a controller that does not
+        (``"no_reverse"`` in ``conditions``, ``reverse_guard`` in the record;
+        ``accel_cdqp`` keeps the controller's answer).
     monitor_substeps : bool
         Record the smallest bumper-to-bumper gap and model gap to the vehicle ahead
         over the simulation steps of each period (``info["cdqp"]["min_gap_period"]``,
