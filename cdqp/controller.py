@@ -433,7 +433,7 @@ class Controller:
         if self.strict:
             s.check(self.params, self._form == K.FORM_SAMPLED)
         bounds, g, h_d, passed, oom = self._bounds_ext(
-            s, tasks < 0 or tasks & (K.TASK_FLOW | K.TASK_PAPER))
+            s, tasks < 0 or bool(tasks & (K.TASK_FLOW | K.TASK_PAPER)))
         has_ahead = s.gap is not None
         if tasks < 0:
             res = K.decide(bounds, g, h_d, passed, has_ahead, s.deadline is not None,
@@ -802,7 +802,7 @@ class Controller:
         first = self._batch(v, gap, v_ahead, None, position, exit_position, deadline, t,
                             deadline_relaxed, None, False, True, tasks,
                             nominal)  # validates all, no backend solve
-        results = []
+        results: list[Result] = []
         for i in range(n):
             state: dict[str, Any] = {"v": float(v[i])}
             if i > 0:

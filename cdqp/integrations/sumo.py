@@ -823,6 +823,7 @@ def cosimulate(scenario: Any, seed: int = 0, *, out_dir: str | Path,
         types.write_text(_types_xml(scenario), encoding="utf-8")
         mingap_factor = "1"
     else:
+        assert car_following is not None  # set above for every mode but control
         types.write_text(car_following.types_xml(scenario), encoding="utf-8")
         mingap_factor = repr(car_following.collision_mingap_factor(scenario))
     coll_file = out_dir / "sumo_collisions.xml"
@@ -936,7 +937,7 @@ class _Loop:
     def _read(self) -> dict[int, tuple[float, float, str | None, float]]:
         """``{vid: (position, speed, leader sumo id or None, leader distance)}``."""
         tc = self.tc
-        out = {}
+        out: dict[int, tuple[float, float, str | None, float]] = {}
         res = self.T.vehicle.getAllSubscriptionResults()
         # only our inserted vehicles (libsumo may keep results of an earlier run's ids)
         for vid in list(self.offset):
@@ -952,7 +953,7 @@ class _Loop:
         return out
 
     #: SUMO variables subscribed for every vehicle
-    SUBSCRIBED = ("VAR_SPEED", "VAR_DISTANCE")
+    SUBSCRIBED: tuple[str, ...] = ("VAR_SPEED", "VAR_DISTANCE")
     #: vehicle type of the vehicles this loop adds
     TYPE_ID = "cdqp"
 

@@ -713,9 +713,10 @@ def check_out_of_model(params, drag, n, *, predecessor="communicated", seed=0,
 
 #: the predecessor scenarios of the invariance rollouts: (scenario, pred_accel_max
 #: (``None``: ``a_max``), open-system probabilities)
-SCENARIOS = (("worst_case", 0.0, {}), ("random_held", 0.0, {}), ("random_held", None, {}),
-             ("random_switching", None, {}),
-             ("open_system", 0.0, {"p_exit": 0.01, "p_cut": 0.02, "p_enter": 0.05}))
+SCENARIOS: tuple[tuple[str, float | None, dict[str, float]], ...] = (
+    ("worst_case", 0.0, {}), ("random_held", 0.0, {}), ("random_held", None, {}),
+    ("random_switching", None, {}),
+    ("open_system", 0.0, {"p_exit": 0.01, "p_cut": 0.02, "p_enter": 0.05}))
 
 
 def check_invariance(params, drag, sample, *, nominal, predecessors=("communicated",
