@@ -47,7 +47,7 @@ from .drag import DragModel, ZabatDrag, check_assumption1
 from .errors import ParameterError, StateError
 from .params import FORMS, LEADER_POLICIES, PREDECESSOR_MODELS, Params, check_finite
 from .problem import Problem1
-from .state import SPEED_TOL, VehicleState, as_state
+from .state import VehicleState, as_state
 
 __all__ = ["BatchResult", "Controller", "Result"]
 
@@ -282,9 +282,9 @@ class Controller:
                                  "option names must be str")
         self.backend = get_backend(backend, **opts)
         self.backend_name = backend
-        p = self.params
-        self._pargs = (p.v_min, p.v_max, p.a_min, p.a_max, p.delta, p.dt, p.safety_eps)
-        self._kparams = self.drag.kernel_params()
+        #: the packed settings every compiled kernel reads (built once)
+        self.settings: K.Settings = K.make_settings(self.params, self.drag, self._form,
+                                                    self._pred, self._leader)
 
     def __repr__(self) -> str:
         return (f"Controller(params={self.params!r}, drag={type(self.drag).__name__}, "
@@ -297,30 +297,30 @@ class Controller:
         gap = max(gap, 0.0)  # the drag of an overlap is that of touching
         code = self.drag.kernel_code
         if code:
-            return K.flow_ratio_builtin(code, *self._kparams, v, gap)
+            st = self.settings
+            return K.flow_ratio_builtin(code, st.mp0, st.mp1, st.mp2, st.mp3, v, gap)
         r = float(self.drag.flow_ratio(v, gap))
         if not (math.isfinite(r) and r >= 0.0):
             raise StateError("gap", gap, f"drag model gives flow ratio {r} at v={v}")
         return r
 
-    def _bounds(self, s: VehicleState):
-        """``(bounds, g, h_d, passed)`` of :func:`cdqp.kernel.build_bounds` for ``s``."""
-        return self._bounds_ext(s)[:4]
-
-    def _bounds_ext(self, s: VehicleState, need_ratio: bool = True):
-        """:func:`cdqp.kernel.build_bounds_ext` for ``s``: the bounds, ``g``, ``h_d``,
-        ``passed`` and the out-of-model conditions. ``need_ratio=False``: the flow row's
-        drag ratio is not computed (its bound is then 0 and must not be used)."""
+    def rows(self, state: VehicleState | Mapping[str, Any],
+             need_ratio: bool = True) -> K.Rows:
+        """Problem 1's rows for ``state`` (:func:`cdqp.kernel.build_rows`): every bound
+        of :data:`cdqp.kernel.ROWS`, the safety and deadline functions and the
+        out-of-model conditions. ``need_ratio=False``: the flow row's drag ratio is not
+        computed (its bound is then 0 and must not be used)."""
+        s = as_state(state)
         has_ahead = s.gap is not None
         has_dl = s.deadline is not None
         ratio = (self._ratio(s.v, s.gap)  # type: ignore[arg-type]
                  if has_ahead and need_ratio else 0.0)
-        return K.build_bounds_ext(
-            self._form, self._pred, *self._pargs, s.v, has_ahead,
-            s.gap if has_ahead else 0.0, s.v_ahead if has_ahead else 0.0,
+        return K.build_rows(self.settings, K.Sample(
+            s.v, has_ahead, s.gap if has_ahead else 0.0,  # type: ignore[arg-type]
+            s.v_ahead if has_ahead else 0.0,  # type: ignore[arg-type]
             s.a_ahead if s.a_ahead is not None else math.nan, ratio, has_dl,
-            s.position if has_dl else 0.0, s.exit_position if has_dl else 0.0,
-            s.deadline if has_dl else 0.0, s.t if has_dl else 0.0)
+            s.position if has_dl else 0.0, s.exit_position if has_dl else 0.0,  # type: ignore[arg-type]
+            s.deadline if has_dl else 0.0, s.t if has_dl else 0.0))  # type: ignore[arg-type]
 
     def problem(self, state: VehicleState | Mapping[str, Any]) -> Problem1:
         """Problem 1 as built for ``state``, before the policy (for inspection).
@@ -331,11 +331,11 @@ class Controller:
         s = as_state(state)
         if self.strict:
             s.check(self.params, self._form == K.FORM_SAMPLED)
-        bounds, _, _, _ = self._bounds(s)
+        bounds = self.rows(s).bounds
         excl = K.FLOW_LEADER if s.has_ahead else K.FLOW
         mask = K.ALL_MASK & ~(1 << excl)
         if not s.has_ahead:
-            mask &= ~((1 << K.SAFETY) | (1 << K.SAFETY_IN_STEP))
+            mask &= ~K.AHEAD_MASK
         return Problem1(bounds, mask)
 
     def solve(self, state: VehicleState | Mapping[str, Any]) -> Result:
@@ -432,25 +432,22 @@ class Controller:
         s = as_state(state)
         if self.strict:
             s.check(self.params, self._form == K.FORM_SAMPLED)
-        bounds, g, h_d, passed, oom = self._bounds_ext(
-            s, tasks < 0 or bool(tasks & (K.TASK_FLOW | K.TASK_PAPER)))
-        has_ahead = s.gap is not None
+        rows = self.rows(s, tasks < 0 or bool(tasks & (K.TASK_FLOW | K.TASK_PAPER)))
+        bounds = rows.bounds
+        g = rows.g
         if tasks < 0:
-            res = K.decide(bounds, g, h_d, passed, has_ahead, s.deadline is not None,
-                           s.deadline_relaxed, self._leader)
+            res = K.decide(rows, s.deadline_relaxed, self._leader)
         else:
-            res = K.decide_filter(bounds, g, h_d, passed, has_ahead,
-                                  s.deadline is not None, s.deadline_relaxed, tasks,
-                                  nominal)
+            res = K.decide_filter(rows, s.deadline_relaxed, tasks, nominal)
         a, status, role, act, dropped, cond, violated, lo, hi, relaxed = \
-            K.with_out_of_model(res, oom)
+            K.with_out_of_model(res, rows.oom)
         p = self.params
         a = min(max(a, p.a_min), p.a_max)  # (an interval empty by rounding: an ulp)
         message = ""
         solve_time = 0.0
         if not self.backend.is_closed_form and status != K.EMERGENCY:
-            problem, target = self.final_problem_of(bounds, role, dropped, has_ahead, cond,
-                                                    lo, hi, tasks, nominal)
+            problem, target = self._final(
+                rows, res, tasks, math.nan if nominal is None else nominal)
             a, act, status, message, solve_time = self._solve_with_backend(
                 bounds, problem, target, lo, hi, status)
         return Result(
@@ -463,37 +460,43 @@ class Controller:
             message=message, solve_time=solve_time, a_nominal=nominal,
             modified=nominal is not None and a != nominal)
 
-    def final_problem_of(self, bounds, role: int, dropped: int, has_ahead: bool,
-                         cond: int, lo: float, hi: float, tasks: int = -1,
-                         nominal: float | None = None) -> tuple[Problem1, float]:
-        """The policy's final problem and the target ``t`` of its objective
-        ``1/2 (a - t)^2`` [m/s^2]: 0 for followers and the leader policy's choice
-        otherwise (:meth:`solve`, ``tasks < 0``), ``nominal`` for the filter.
-        The batch path's :func:`cdqp.solvers.batch.final_masks` follows the same rule."""
-        mask = task_rows(tasks, role) & ~dropped
-        mask &= ~(1 << (K.FLOW_LEADER if role == K.FOLLOWER else K.FLOW))
-        if not has_ahead:
-            mask &= ~((1 << K.SAFETY) | (1 << K.SAFETY_IN_STEP))
-        if hi < lo <= hi + K.FEAS_TOL * (1 + abs(hi)):  # empty by < FEAS_TOL: the lower
-            # rows above hi go down to hi (a solver sees the point [hi, hi])
-            bounds = tuple(min(b, hi) if k in (K.ACCEL_MIN, K.SPEED_MIN, K.DEADLINE)
-                           else b for k, b in enumerate(bounds))
-        problem = Problem1(bounds, mask)
-        if nominal is not None:
-            target = nominal
-        elif role == K.LEADER:
-            # the leader's choice as a QP objective 1/2 (a - target)^2
-            if (cond >> K.LATE_LEADER) & 1:
-                target = bounds[K.ACCEL_MAX]
-            elif self._leader == K.LEADER_BRAKE:
-                target = bounds[K.ACCEL_MIN]
-            else:
-                target = 0.0
-        else:
-            target = 0.0
-        return problem, target
+    def final_problem(self, state: VehicleState | Mapping[str, Any], a_nominal=None, *,
+                      tasks: str | tuple[str, ...] | list[str] = ()) -> tuple[Problem1, float]:
+        """The problem a QP backend solves for ``state``: the rows the policy keeps and
+        the target ``t`` [m/s^2] of the objective ``1/2 (a - t)^2``.
 
-    _final_problem = final_problem_of  # (the name tests and benches used before)
+        The paper's controller (``a_nominal=None``): the final rows after the policy
+        (splits, deadline relaxation, late leaders) and target 0 for a follower, the
+        leader policy's choice for a leader. The filter (``a_nominal`` given): the hard
+        rows and the ``tasks`` rows kept, target ``a_nominal``. An emergency's problem is
+        its conflicting rows (no backend is asked to solve it). The QP backends solve
+        exactly this (:meth:`solve`, :meth:`solve_batch`); the closed form's answer is
+        its solution (:func:`cdqp.kernel.final_rows` is the one rule).
+        """
+        s = as_state(state)
+        if a_nominal is None:
+            code, nominal = -1, math.nan
+        else:
+            code = 0 if tasks == () else task_code(tasks)
+            nominal = check_finite("a_nominal", a_nominal, StateError)
+        rows = self.rows(s)
+        if code < 0:
+            res = K.decide(rows, s.deadline_relaxed, self._leader)
+        else:
+            res = K.decide_filter(rows, s.deadline_relaxed, code, nominal)
+        return self._final(rows, K.with_out_of_model(res, rows.oom), code, nominal)
+
+    def _final(self, rows: K.Rows, res: tuple, tasks: int,
+               nominal: float) -> tuple[Problem1, float]:
+        mask, target, thin = K.final_rows(rows.bounds, rows.has_ahead, res[2], res[4],
+                                          res[5], res[7], res[8], tasks, self._leader,
+                                          nominal)
+        bounds = rows.bounds
+        if thin:  # empty by < FEAS_TOL: the lower rows above hi go down to hi
+            hi = res[8]
+            bounds = tuple(b if K.ROW_IS_UPPER[k] else min(b, hi)
+                           for k, b in enumerate(bounds))
+        return Problem1(bounds, mask), target
 
     def _solve_with_backend(self, bounds, problem, target, lo, hi, status):
         qp = problem.to_qp(target)
@@ -639,10 +642,11 @@ class Controller:
         # every entry is checked before anything is written (a reused ``out`` keeps its
         # previous result on error); chunks in index order, so the first error found in
         # the first failing chunk is the first in the batch
-        found = _run_chunked(K.validate_batch, n, (
-            p.v_min - SPEED_TOL, p.v_max + SPEED_TOL, p.a_min, p.a_max, p.dt, v, use_gap,
-            gap, v_ahead, use_a, a_ahead, use_dl, position, exit_position, deadline, t,
-            self._form == K.FORM_SAMPLED, self.strict, use_nom, nominal))
+        ratio = dummy
+        inp = K.BatchInputs(v, use_gap, gap, v_ahead, use_a, a_ahead, chain, ratio, use_dl,
+                            position, exit_position, deadline, t, use_rel, relaxed, use_nom,
+                            nominal)
+        found = _run_chunked(K.validate_batch, n, (self.settings, inp, self.strict))
         code, i = next((r for r in found if r[0]), (0, -1))
         if code:
             field_name, rule = K.BATCH_ERRORS[code]
@@ -652,7 +656,6 @@ class Controller:
             raise StateError(f"{field_name}[{i}]", float(value),
                              f"{rule}; v in [{p.v_min}, {p.v_max}] m/s, a in "
                              f"[{p.a_min}, {p.a_max}] m/s^2")
-        ratio = dummy
         kcode = self.drag.kernel_code
         need_ratio = tasks < 0 or tasks & (K.TASK_FLOW | K.TASK_PAPER)
         if kcode == 0 and use_gap and need_ratio:
@@ -665,14 +668,12 @@ class Controller:
                 j = int(np.argmax(bad))
                 raise StateError(f"gap[{j}]", float(gap[j]),
                                  f"drag model gives flow ratio {ratio[j]}")
-            ratio = np.ascontiguousarray(ratio, dtype=float)
+            inp = inp._replace(ratio=np.ascontiguousarray(ratio, dtype=float))
         if out is not None and len(out) == n and out.backend == self.backend_name:
             arrays = out.arrays()
         else:
             arrays = _alloc(n)
-        args = (self._form, self._pred, self._leader, *self._pargs, kcode, *self._kparams,
-                v, use_gap, gap, v_ahead, use_a, a_ahead, chain, ratio, use_dl, position,
-                exit_position, deadline, t, use_rel, relaxed, tasks, nominal, *arrays)
+        args = (self.settings, inp, tasks, K.BatchOutputs(*arrays))
         if chain:
             K.solve_batch_kernel(0, n, *args)  # sequential: each decides after the one ahead
         else:
@@ -852,17 +853,9 @@ def task_code(tasks: Any) -> int:
 
 
 def task_rows(tasks: int, role: int) -> int:
-    """Bit mask over ``ROW_NAMES`` of the rows a final problem may keep: all for the
-    paper's controller (``tasks < 0``) and ``"paper"``, else the hard rows plus the task
-    rows selected (``flow`` or ``flow_leader`` by ``role``)."""
-    if tasks < 0 or tasks & K.TASK_PAPER:
-        return K.ALL_MASK
-    mask = K.HARD_MASK
-    if tasks & K.TASK_FLOW:
-        mask |= (1 << K.FLOW) if role == K.FOLLOWER else (1 << K.FLOW_LEADER)
-    if tasks & K.TASK_DEADLINE:
-        mask |= 1 << K.DEADLINE
-    return mask
+    """Bit mask over ``ROW_NAMES`` of the rows a final problem may keep
+    (:func:`cdqp.kernel.task_mask`)."""
+    return int(K.task_mask(tasks, role))
 
 
 #: below this many vehicles one thread is faster than two

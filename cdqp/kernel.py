@@ -31,6 +31,7 @@ a row ``a <= bound`` (an *upper* row) or ``a >= bound`` (a *lower* row, i.e. the
 from __future__ import annotations
 
 import math
+from typing import Any, NamedTuple
 
 import numba
 from numba.extending import register_jitable
@@ -47,13 +48,21 @@ __all__ = [
     "COND_NAMES",
     "N_ROWS",
     "ROLE_NAMES",
+    "ROWS",
     "ROW_EQUATIONS",
     "ROW_IS_UPPER",
     "ROW_KINDS",
     "ROW_NAMES",
     "STATUS_NAMES",
-    "build_bounds",
+    "BatchInputs",
+    "BatchOutputs",
+    "Row",
+    "Rows",
+    "Sample",
+    "Settings",
+    "build_rows",
     "decide",
+    "make_settings",
     "rear_safety_paper",
     "rear_safety_sampled",
     "sampled_margin",
@@ -61,27 +70,48 @@ __all__ = [
 
 INF = math.inf
 
-# ---- row table --------------------------------------------------------------------
-ACCEL_MIN, SPEED_MIN, DEADLINE, ACCEL_MAX, SPEED_MAX, SAFETY, SAFETY_IN_STEP, FLOW, \
-    FLOW_LEADER = range(9)
-N_ROWS = 9
-ROW_NAMES = ("accel_min", "speed_min", "deadline", "accel_max", "speed_max", "safety",
-             "safety_in_step", "flow", "flow_leader")
-ROW_IS_UPPER = (False, False, False, True, True, True, True, True, True)
-ROW_KINDS = ("hard", "hard", "task", "hard", "hard", "hard", "hard", "task", "task")
-ROW_EQUATIONS = ("eq. aConst", "eq. vConst", "eq. deadline", "eq. aConst", "eq. vConst",
-                 "eq. rearSafety", "eq. safeDist (between samples)", "eq. flowConstraint",
-                 "eq. flowConstraint0")
-LOWER_MASK = (1 << ACCEL_MIN) | (1 << SPEED_MIN) | (1 << DEADLINE)
-HARD_MASK = ((1 << ACCEL_MIN) | (1 << SPEED_MIN) | (1 << ACCEL_MAX) | (1 << SPEED_MAX)
-             | (1 << SAFETY) | (1 << SAFETY_IN_STEP))
-ALL_MASK = (1 << N_ROWS) - 1
-#: the rows a follower's Problem 1 uses (all but the leader's flow row)
-FOLLOWER_MASK = ALL_MASK & ~(1 << FLOW_LEADER)
-#: the rows of a leader with nobody ahead (no follower flow row, no safety rows)
-LEADER_ALONE_MASK = ALL_MASK & ~((1 << FLOW) | (1 << SAFETY) | (1 << SAFETY_IN_STEP))
-#: its hard rows
-LEADER_HARD_MASK = HARD_MASK & LEADER_ALONE_MASK
+# ---- the row table -----------------------------------------------------------------
+class Row(NamedTuple):
+    """One row of Problem 1 (a line of :data:`ROWS`).
+
+    Everything the kernel knows about a row besides its formula is here: its index is
+    its place in :data:`ROWS`, and the names, senses, masks, conflict conditions and the
+    simulator's counters are derived from the table (docs/design.md, "Adding a row").
+    The row's bound is computed by :func:`build_bounds_ext` and handed to
+    :func:`pack_bounds` by name.
+    """
+
+    #: row name (``Result.active`` and friends use it)
+    name: str
+    #: ``True``: ``a <= bound``; ``False``: ``a >= bound``
+    upper: bool
+    #: ``"hard"`` (never dropped: safety, physics) or ``"task"`` (the policy may drop it)
+    kind: str
+    #: what the row bounds, for naming conflicts: ``"accel"``, ``"speed"``,
+    #: ``"deadline"``, ``"safety"`` or ``"flow"`` (see :data:`CONFLICT_CONDITIONS`)
+    group: str
+    #: who has the row: ``"any"`` vehicle, only one with a vehicle ``"ahead"``, or only
+    #: a ``"leader"``
+    scope: str
+    #: where it comes from (the paper's equation labels, docs/derivation.md)
+    equation: str
+
+
+#: Problem 1's rows, in kernel order (lower rows first; the order is the bit order of
+#: every row mask). A new row is a line here plus its formula in
+#: :func:`build_bounds_ext` (docs/design.md, "Adding a row").
+ROWS: tuple[Row, ...] = (
+    Row("accel_min", False, "hard", "accel", "any", "eq. aConst"),
+    Row("speed_min", False, "hard", "speed", "any", "eq. vConst"),
+    Row("deadline", False, "task", "deadline", "any", "eq. deadline"),
+    Row("accel_max", True, "hard", "accel", "any", "eq. aConst"),
+    Row("speed_max", True, "hard", "speed", "any", "eq. vConst"),
+    Row("safety", True, "hard", "safety", "ahead", "eq. rearSafety"),
+    Row("safety_in_step", True, "hard", "safety", "ahead",
+        "eq. safeDist (between samples)"),
+    Row("flow", True, "task", "flow", "ahead", "eq. flowConstraint"),
+    Row("flow_leader", True, "task", "flow", "leader", "eq. flowConstraint0"),
+)
 
 # ---- conditions, statuses, roles, option codes --------------------------------------
 INFEASIBLE1, INFEASIBLE2, INFEASIBLE3, INFEASIBLE4, DEADLINE_UNREACHABLE, UNSAFE_STATE, \
@@ -99,6 +129,99 @@ OUT_OF_MODEL_MASK = ((1 << SPEED_ABOVE_MAX) | (1 << SPEED_BELOW_MIN) | (1 << AHE
 RECOVERY_MASK = (1 << SPEED_ABOVE_MAX) | (1 << SPEED_BELOW_MIN) | (1 << SPEED_FLOOR_YIELDS)
 OPTIMAL, RELAXED, EMERGENCY, SOLVER_FAILED, RECOVERY = 0, 1, 2, 3, 4
 STATUS_NAMES = ("optimal", "relaxed", "emergency", "solver_failed", "recovery")
+#: row groups (:attr:`Row.group`)
+_GROUPS = ("accel", "speed", "deadline", "safety", "flow")
+#: the paper's names for a conflict between a lower row (first group) and an upper row
+#: (second group); any other pair of conflicting rows is ``hard_infeasible``
+CONFLICT_CONDITIONS = {
+    ("speed", "flow"): INFEASIBLE1, ("accel", "flow"): INFEASIBLE2,
+    ("deadline", "flow"): INFEASIBLE3, ("deadline", "safety"): INFEASIBLE4,
+    ("deadline", "accel"): DEADLINE_UNREACHABLE, ("deadline", "speed"): DEADLINE_UNREACHABLE,
+}
+def _derive_rows(rows: tuple[Row, ...]) -> dict[str, Any]:
+    """Everything the kernel derives from a row table (names, senses, masks, the
+    conflict table, the packing function); see :data:`ROWS`."""
+    names = tuple(r.name for r in rows)
+    if len(set(names)) != len(names):
+        raise ValueError(f"row names must be unique: {names}")
+    for r in rows:
+        if r.kind not in ("hard", "task") or r.scope not in ("any", "ahead", "leader") \
+                or r.group not in _GROUPS:
+            raise ValueError(f"row {r.name!r}: kind must be hard/task, scope any/ahead/"
+                             f"leader, group one of {_GROUPS}")
+    n = len(rows)
+    if n > 30:
+        raise ValueError(f"{n} rows: row masks are int32/int64 bit masks (at most 30)")
+
+    def mask(pred) -> int:
+        return sum(1 << k for k, r in enumerate(rows) if pred(r))
+
+    pair = []
+    for lo in rows:
+        for hi in rows:
+            if lo.upper or not hi.upper:
+                pair.append(-1)
+            else:
+                pair.append(CONFLICT_CONDITIONS.get((lo.group, hi.group), HARD_INFEASIBLE))
+    args = ", ".join(names)
+    src = (f"def pack_bounds({args}):\n"
+           f"    return ({args},)\n")
+    ns: dict[str, Any] = {}
+    exec(compile(src, "<cdqp.kernel.pack_bounds>", "exec"), ns)
+    return dict(
+        N_ROWS=n, ROW_NAMES=names, ROW_IS_UPPER=tuple(r.upper for r in rows),
+        ROW_KINDS=tuple(r.kind for r in rows),
+        ROW_EQUATIONS=tuple(r.equation for r in rows),
+        LOWER_MASK=mask(lambda r: not r.upper),
+        HARD_MASK=mask(lambda r: r.kind == "hard"),
+        AHEAD_MASK=mask(lambda r: r.scope == "ahead"),
+        LEADER_ONLY_MASK=mask(lambda r: r.scope == "leader"),
+        SAFETY_MASK=mask(lambda r: r.group == "safety"),
+        FLOW_MASK=mask(lambda r: r.group == "flow"),
+        ALL_MASK=(1 << n) - 1, PAIR_CONDITION=tuple(pair),
+        pack_bounds=register_jitable(inline="always")(ns["pack_bounds"]),
+    )
+
+
+_D = _derive_rows(ROWS)
+N_ROWS: int = _D["N_ROWS"]
+ROW_NAMES: tuple[str, ...] = _D["ROW_NAMES"]
+ROW_IS_UPPER: tuple[bool, ...] = _D["ROW_IS_UPPER"]
+ROW_KINDS: tuple[str, ...] = _D["ROW_KINDS"]
+ROW_EQUATIONS: tuple[str, ...] = _D["ROW_EQUATIONS"]
+#: rows ``a >= bound``
+LOWER_MASK: int = _D["LOWER_MASK"]
+#: the hard rows (never dropped)
+HARD_MASK: int = _D["HARD_MASK"]
+#: the rows only a vehicle with somebody ahead has
+AHEAD_MASK: int = _D["AHEAD_MASK"]
+#: the rows only a leader has
+LEADER_ONLY_MASK: int = _D["LEADER_ONLY_MASK"]
+#: the rear-end safety rows
+SAFETY_MASK: int = _D["SAFETY_MASK"]
+#: the gradient-flow rows (follower and leader)
+FLOW_MASK: int = _D["FLOW_MASK"]
+ALL_MASK: int = _D["ALL_MASK"]
+#: ``PAIR_CONDITION[lo * N_ROWS + hi]``: the condition (index into ``COND_NAMES``) named
+#: when lower row ``lo`` exceeds upper row ``hi`` (-1: not a lower/upper pair)
+PAIR_CONDITION: tuple[int, ...] = _D["PAIR_CONDITION"]
+#: ``pack_bounds(accel_min=..., speed_min=..., ...)``: the bounds tuple in table order
+pack_bounds = _D["pack_bounds"]
+#: the rows a follower's Problem 1 uses (all but the leader-only rows)
+FOLLOWER_MASK = ALL_MASK & ~LEADER_ONLY_MASK
+#: the rows of a leader with nobody ahead (no rows that need a vehicle ahead)
+LEADER_ALONE_MASK = ALL_MASK & ~AHEAD_MASK
+#: its hard rows
+LEADER_HARD_MASK = HARD_MASK & LEADER_ALONE_MASK
+#: the lower hard rows (the emergency answer is their maximum)
+LOWER_HARD_MASK = LOWER_MASK & HARD_MASK
+# the rows the policy refers to by name
+_IDX = {name: k for k, name in enumerate(ROW_NAMES)}
+ACCEL_MIN, SPEED_MIN, DEADLINE, ACCEL_MAX, SPEED_MAX, SAFETY, SAFETY_IN_STEP, FLOW, \
+    FLOW_LEADER = (_IDX[name] for name in (
+        "accel_min", "speed_min", "deadline", "accel_max", "speed_max", "safety",
+        "safety_in_step", "flow", "flow_leader"))
+
 #: task selections of :func:`decide_filter` (bits)
 TASK_FLOW, TASK_DEADLINE, TASK_PAPER = 1, 2, 4
 FOLLOWER, LEADER = 0, 1
@@ -120,6 +243,101 @@ SPEED_TOL = 1e-9
 SPEED_TOL_K = SPEED_TOL
 #: tolerance on a communicated acceleration [m/s^2] and the speed it leads to [m/s]
 ANNOUNCE_TOL = 1e-9
+
+
+# ---- the packed settings and records of the compiled code -----------------------------
+class Settings(NamedTuple):
+    """Everything the compiled kernels need to know about one controller, packed once.
+
+    Built by :class:`cdqp.Controller` (``Controller.settings``) and used unchanged by the
+    scalar path, the batch path, the simulator, the verifier and the benches. Numba
+    passes it as one typed struct; pure Python reads it by name.
+    """
+
+    #: ``FORM_SAMPLED`` or ``FORM_CONTINUOUS``
+    form: int
+    #: ``PRED_COMMUNICATED`` or ``PRED_WORST_CASE``
+    pred_model: int
+    #: ``LEADER_BRAKE`` or ``LEADER_CRUISE``
+    leader_policy: int
+    #: speed bounds [m/s] (eq. vConst)
+    v_min: float
+    v_max: float
+    #: acceleration bounds [m/s^2] (eq. aConst; ``a_min < 0``)
+    a_min: float
+    a_max: float
+    #: standstill distance [m]
+    delta: float
+    #: control period [s]
+    dt: float
+    #: rounding margin of the sampled safety row [m]
+    safety_eps: float
+    #: compiled drag model code (0: a Python drag model, ratios passed in)
+    drag_code: int
+    #: its four parameters (:meth:`cdqp.drag.DragModel.kernel_params`)
+    mp0: float
+    mp1: float
+    mp2: float
+    mp3: float
+
+
+def make_settings(params: Any, drag: Any, form: int = 0, pred_model: int = 0,
+                  leader_policy: int = 0) -> Settings:
+    """:class:`Settings` of a :class:`cdqp.Params`, a drag model and the option codes."""
+    p = params
+    mp = tuple(float(x) for x in drag.kernel_params())
+    return Settings(int(form), int(pred_model), int(leader_policy), float(p.v_min),
+                    float(p.v_max), float(p.a_min), float(p.a_max), float(p.delta),
+                    float(p.dt), float(p.safety_eps), int(drag.kernel_code), *mp)
+
+
+@register_jitable
+def worst_case_of(s):
+    """``s`` with the worst-case predecessor model (compiled code too)."""
+    return Settings(s.form, PRED_WORST_CASE, s.leader_policy, s.v_min, s.v_max, s.a_min,
+                    s.a_max, s.delta, s.dt, s.safety_eps, s.drag_code, s.mp0, s.mp1, s.mp2,
+                    s.mp3)
+
+
+class Sample(NamedTuple):
+    """One vehicle's state as the kernel reads it (absent parts as ``has_*`` flags)."""
+
+    #: own speed [m/s]
+    v: float
+    #: whether there is a vehicle ahead
+    has_ahead: bool
+    #: bumper-to-bumper gap [m] (0 without a vehicle ahead)
+    gap: float
+    #: its speed [m/s] (0 without)
+    v_ahead: float
+    #: its communicated acceleration [m/s^2] (NaN: not communicated)
+    a_ahead: float
+    #: flow ratio ``|F_phat|/F_v`` [1/s] at ``(v, gap)`` (0 without a vehicle ahead)
+    ratio: float
+    #: whether the vehicle has an arrival deadline
+    has_deadline: bool
+    #: position [m], exit position [m], deadline [s] and time [s] (0 without)
+    position: float
+    exit_position: float
+    deadline: float
+    t: float
+
+
+class Rows(NamedTuple):
+    """Problem 1's rows for one vehicle (:func:`build_rows`), what the policy reads."""
+
+    #: the ``N_ROWS`` bounds, in the order of :data:`ROWS` (absent rows ``-inf``/``+inf``)
+    bounds: tuple
+    #: the form's safety function [m] (``-inf`` with nobody ahead)
+    g: float
+    #: deadline function ``(S - p) - (t_f - t) v`` [m] (``-inf`` without a deadline)
+    h_d: float
+    #: whether the deadline has passed before the vehicle reached its exit
+    passed: bool
+    #: bit mask over ``COND_NAMES`` of the out-of-model conditions (0 in model)
+    oom: int
+    has_ahead: bool
+    has_deadline: bool
 
 
 # ---- the safety functions ------------------------------------------------------------
@@ -314,14 +532,12 @@ def continuous_safety_bound(v, gap, v_p, a_p, v_min, a_min, delta, tol):
 
 
 @register_jitable
-def build_bounds_ext(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps,
-                     v, has_ahead, gap, v_ahead, a_ahead, ratio,
-                     has_deadline, position, exit_position, deadline, t):
-    """All nine row bounds of Problem 1 for one vehicle, plus diagnostics.
+def build_rows(s, x):
+    """Problem 1's rows for one vehicle: every bound of :data:`ROWS`, plus diagnostics.
 
-    Parameters are floats/bools; ``a_ahead`` is NaN when not communicated (the worst
-    case ``a_min`` is then used whatever ``pred_model`` says), ``ratio`` is the flow
-    ratio ``|F_phat|/F_v`` [1/s] at ``(v, gap)``.
+    ``s`` is the controller's :class:`Settings`, ``x`` the vehicle's :class:`Sample`
+    (``x.a_ahead`` NaN when not communicated: the worst case ``a_min`` is then used
+    whatever ``s.pred_model`` says).
 
     A physical state outside the model (docs/filter.md, §3) still gets rows, the safest
     that can be kept: an own speed outside ``[v_min, v_max]`` gets speed rows that pull it
@@ -336,17 +552,23 @@ def build_bounds_ext(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, sa
 
     Returns
     -------
-    bounds : tuple of 9 floats
-        In the order of ``ROW_NAMES``; ``-inf``/``+inf`` marks an absent row.
-    g : float
-        Value of the form's safety function [m] (``-inf`` with nobody ahead).
-    h_d : float
-        Deadline function ``(S - p) - (t_f - t) v`` [m] (``-inf`` without a deadline).
-    passed : bool
-        Whether the deadline has passed before the vehicle reached its exit.
-    oom : int
-        Bit mask over ``COND_NAMES`` of the out-of-model conditions found (0 in model).
+    Rows
+        The bounds (in the order of :data:`ROWS`; ``-inf``/``+inf`` marks an absent
+        row), the safety and deadline functions, whether the deadline has passed and the
+        out-of-model conditions.
     """
+    form = s.form
+    v_min = s.v_min
+    v_max = s.v_max
+    a_min = s.a_min
+    a_max = s.a_max
+    delta = s.delta
+    dt = s.dt
+    v = x.v
+    has_ahead = x.has_ahead
+    gap = x.gap
+    v_ahead = x.v_ahead
+    a_ahead = x.a_ahead
     brake = -a_min
     sampled = form == FORM_SAMPLED
     oom = 0
@@ -386,7 +608,7 @@ def build_bounds_ext(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, sa
         if v_ahead < v_min - SPEED_TOL_K:
             oom |= 1 << AHEAD_BELOW_MIN
             floor = 0.0
-        communicated = pred_model == PRED_COMMUNICATED and not math.isnan(a_ahead)
+        communicated = s.pred_model == PRED_COMMUNICATED and not math.isnan(a_ahead)
         if communicated:
             v_next = v_ahead + a_ahead * dt
             if a_ahead > a_max + ANNOUNCE_TOL or (
@@ -401,14 +623,14 @@ def build_bounds_ext(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, sa
                 if sampled and v_next < v_min - SPEED_TOL_K - ANNOUNCE_TOL:
                     floor = 0.0
         a_p = a_ahead if communicated else a_min
-        flow = ratio * (v - v_ahead)
+        flow = x.ratio * (v - v_ahead)
         if sampled:
             g = rear_safety_sampled(v, gap, v_ahead, floor, a_min, delta, dt)
             # rounding margin, never more than the state's own slack (so the backup
             # action stays feasible: docs/derivation.md, Theorem S)
             eps = -g
-            if eps > safety_eps:
-                eps = safety_eps
+            if eps > s.safety_eps:
+                eps = s.safety_eps
             if eps < 0.0:
                 eps = 0.0
             disp, v_end = predecessor_step(v_ahead, a_p, dt, floor, brake, not communicated)
@@ -440,10 +662,10 @@ def build_bounds_ext(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, sa
     lo_deadline = -INF
     h_d = -INF
     passed = False
-    if has_deadline:
-        remaining = exit_position - position
+    if x.has_deadline:
+        remaining = x.exit_position - x.position
         if remaining > 0.0:
-            horizon = deadline - t
+            horizon = x.deadline - x.t
             h_d = remaining - horizon * v
             if sampled:
                 if horizon > 0.5 * dt:
@@ -456,21 +678,25 @@ def build_bounds_ext(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, sa
                         lo_deadline = 0.0
                 else:
                     passed = True
-    bounds = (lo_accel, lo_speed, lo_deadline, a_max, hi_speed, safety, in_step, flow,
-              flow_leader)
-    return bounds, g, h_d, passed, oom
+    bounds = pack_bounds(accel_min=lo_accel, speed_min=lo_speed, deadline=lo_deadline,
+                         accel_max=a_max, speed_max=hi_speed, safety=safety,
+                         safety_in_step=in_step, flow=flow, flow_leader=flow_leader)
+    return Rows(bounds, g, h_d, passed, oom, has_ahead, x.has_deadline)
 
 
 @register_jitable
-def build_bounds(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps,
-                 v, has_ahead, gap, v_ahead, a_ahead, ratio,
-                 has_deadline, position, exit_position, deadline, t):
-    """:func:`build_bounds_ext` without its out-of-model conditions:
-    ``(bounds, g, h_d, passed)``."""
-    bounds, g, h_d, passed, _oom = build_bounds_ext(
-        form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps, v, has_ahead,
-        gap, v_ahead, a_ahead, ratio, has_deadline, position, exit_position, deadline, t)
-    return bounds, g, h_d, passed
+def with_bounds(rows, bounds):
+    """``rows`` with other bounds (a verification's faulty rows; compiled code too)."""
+    return Rows(bounds, rows.g, rows.h_d, rows.passed, rows.oom, rows.has_ahead,
+                rows.has_deadline)
+
+
+@register_jitable
+def sample(v, has_ahead=False, gap=0.0, v_ahead=0.0, a_ahead=math.nan, ratio=0.0,
+           has_deadline=False, position=0.0, exit_position=0.0, deadline=0.0, t=0.0):
+    """A :class:`Sample` with the absent parts defaulted (compiled code too)."""
+    return Sample(v, has_ahead, gap, v_ahead, a_ahead, ratio, has_deadline, position,
+                  exit_position, deadline, t)
 
 
 # ---- the closed form and the policy ------------------------------------------------------
@@ -490,43 +716,37 @@ def _hi(b, mask, k, hi):
     return hi
 
 
-@register_jitable(inline="always")
+# The functions over all rows loop over the table: ``N_ROWS`` and ``ROW_IS_UPPER`` are
+# compile-time constants, so numba/LLVM unroll the loop and fold the sense tests away
+# (the same code as a hand-unrolled one; ``tests/test_rows.py`` checks it bit for bit).
+# They are not IR-inlined: numba's inliner mis-scopes loop variables.
+
+
+@register_jitable
 def interval(bounds, mask):
-    """``[lo, hi]`` of the rows selected by bit ``mask`` (absent rows are ``+-inf``)."""
-    lo = _lo(bounds[0], mask, 0, -INF)
-    lo = _lo(bounds[1], mask, 1, lo)
-    lo = _lo(bounds[2], mask, 2, lo)
-    hi = _hi(bounds[3], mask, 3, INF)
-    hi = _hi(bounds[4], mask, 4, hi)
-    hi = _hi(bounds[5], mask, 5, hi)
-    hi = _hi(bounds[6], mask, 6, hi)
-    hi = _hi(bounds[7], mask, 7, hi)
-    hi = _hi(bounds[8], mask, 8, hi)
+    """``[lo, hi]`` of the rows selected by bit ``mask`` (absent rows are ``+-inf``;
+    NaN is never taken)."""
+    lo = -INF
+    hi = INF
+    for k in range(N_ROWS):
+        if (mask >> k) & 1:
+            b = bounds[k]
+            if ROW_IS_UPPER[k]:
+                if b < hi:
+                    hi = b
+            elif b > lo:
+                lo = b
     return lo, hi
 
 
-@register_jitable(inline="always")
+@register_jitable
 def present_rows(bounds):
     """Bit mask of the rows that apply (finite bound)."""
     m = 0
-    if bounds[0] > -INF:
-        m |= 1
-    if bounds[1] > -INF:
-        m |= 2
-    if bounds[2] > -INF:
-        m |= 4
-    if bounds[3] < INF:
-        m |= 8
-    if bounds[4] < INF:
-        m |= 16
-    if bounds[5] < INF:
-        m |= 32
-    if bounds[6] < INF:
-        m |= 64
-    if bounds[7] < INF:
-        m |= 128
-    if bounds[8] < INF:
-        m |= 256
+    for k in range(N_ROWS):
+        b = bounds[k]
+        if (b < INF) if ROW_IS_UPPER[k] else (b > -INF):
+            m |= 1 << k
     return m
 
 
@@ -540,34 +760,22 @@ def closest_to_zero(lo, hi):
 def conflicts(bounds, mask):
     """Bit mask of the named conditions behind an empty interval of rows ``mask``.
 
-    Pairs (lower row, upper row) with ``lower > upper`` map to the paper's conditions:
+    Every pair (lower row, upper row) with ``lower > upper`` names the condition of
+    :data:`PAIR_CONDITION`, i.e. of the rows' groups (:data:`CONFLICT_CONDITIONS`):
     (speed_min, flow) -> infeasible1, (accel_min, flow) -> infeasible2,
     (deadline, flow or flow_leader) -> infeasible3, (deadline, safety) -> infeasible4,
     (deadline, accel_max or speed_max) -> deadline_unreachable; a conflict between two
     hard rows -> hard_infeasible.
     """
     cond = 0
-    for lo_k in (ACCEL_MIN, SPEED_MIN, DEADLINE):
-        if not (mask >> lo_k) & 1:
+    for lo_k in range(N_ROWS):
+        if ROW_IS_UPPER[lo_k] or not (mask >> lo_k) & 1:
             continue
-        for hi_k in (ACCEL_MAX, SPEED_MAX, SAFETY, SAFETY_IN_STEP, FLOW, FLOW_LEADER):
-            if not (mask >> hi_k) & 1:
+        for hi_k in range(N_ROWS):
+            if not ROW_IS_UPPER[hi_k] or not (mask >> hi_k) & 1:
                 continue
             if bounds[lo_k] > bounds[hi_k] + FEAS_TOL:
-                if hi_k == FLOW or hi_k == FLOW_LEADER:
-                    if lo_k == SPEED_MIN:
-                        cond |= 1 << INFEASIBLE1
-                    elif lo_k == ACCEL_MIN:
-                        cond |= 1 << INFEASIBLE2
-                    else:
-                        cond |= 1 << INFEASIBLE3
-                elif lo_k == DEADLINE:
-                    if hi_k == SAFETY or hi_k == SAFETY_IN_STEP:
-                        cond |= 1 << INFEASIBLE4
-                    else:
-                        cond |= 1 << DEADLINE_UNREACHABLE
-                else:
-                    cond |= 1 << HARD_INFEASIBLE
+                cond |= 1 << PAIR_CONDITION[lo_k * N_ROWS + hi_k]
     return cond
 
 
@@ -578,15 +786,14 @@ def _act(b, mask, k, a, tol):
     return 0
 
 
-@register_jitable(inline="always")
+@register_jitable
 def active_rows(bounds, mask, a):
     """Bit mask of the rows of ``mask`` whose bound equals ``a`` (to rounding)."""
     tol = FEAS_TOL * (1.0 + abs(a))
-    return (_act(bounds[0], mask, 0, a, tol) | _act(bounds[1], mask, 1, a, tol)
-            | _act(bounds[2], mask, 2, a, tol) | _act(bounds[3], mask, 3, a, tol)
-            | _act(bounds[4], mask, 4, a, tol) | _act(bounds[5], mask, 5, a, tol)
-            | _act(bounds[6], mask, 6, a, tol) | _act(bounds[7], mask, 7, a, tol)
-            | _act(bounds[8], mask, 8, a, tol))
+    act = 0
+    for k in range(N_ROWS):
+        act |= _act(bounds[k], mask, k, a, tol)
+    return act
 
 
 @register_jitable  # not IR-inlined: its conditional updates trip numba's inliner
@@ -596,14 +803,13 @@ def active_rows_at(bounds, mask, a, lo, hi):
     (a lower row ``b <= lo`` with ``|b - a| <= tol`` forces ``|a - lo| <= tol``, and
     likewise above), so an interior ``a`` needs no row test at all."""
     tol = FEAS_TOL * (1.0 + abs(a))
+    at_lo = abs(a - lo) <= tol
+    at_hi = abs(a - hi) <= tol
     act = 0
-    if abs(a - lo) <= tol:
-        act |= (_act(bounds[0], mask, 0, a, tol) | _act(bounds[1], mask, 1, a, tol)
-                | _act(bounds[2], mask, 2, a, tol))
-    if abs(a - hi) <= tol:
-        act |= (_act(bounds[3], mask, 3, a, tol) | _act(bounds[4], mask, 4, a, tol)
-                | _act(bounds[5], mask, 5, a, tol) | _act(bounds[6], mask, 6, a, tol)
-                | _act(bounds[7], mask, 7, a, tol) | _act(bounds[8], mask, 8, a, tol))
+    if at_lo or at_hi:
+        for k in range(N_ROWS):
+            if at_hi if ROW_IS_UPPER[k] else at_lo:
+                act |= _act(bounds[k], mask, k, a, tol)
     return act
 
 
@@ -615,7 +821,7 @@ def clip(x, lo, hi):
 
 
 @register_jitable
-def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_policy):
+def decide(rows, relaxed, leader_policy):
     """The paper's policy on top of Problem 1 (paper §III and §IV; DESIGN.md §3).
 
     1. A state outside the safe set (``g > 0``), or whose hard rows conflict, gets an
@@ -640,13 +846,11 @@ def decide(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_poli
         ``(a, status, role, active, dropped, cond, violated, lo, hi, relaxed_out)``;
         masks are bit masks over ``ROW_NAMES`` / ``COND_NAMES``.
     """
-    return decide_target(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed,
-                         leader_policy, math.nan)
+    return decide_target(rows, relaxed, leader_policy, math.nan)
 
 
 @register_jitable
-def decide_target(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, leader_policy,
-                  nominal):
+def decide_target(rows, relaxed, leader_policy, nominal):
     """:func:`decide` with the objective ``(a - nominal)^2/2`` instead of the paper's
     when ``nominal`` is not NaN (the safety filter with the paper's policy,
     ``tasks="paper"``): the same rows, drops, roles and conditions, and the action is the
@@ -656,8 +860,11 @@ def decide_target(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, lead
     # comparisons in the same order (a row absent, +-inf, or NaN is never taken by
     # ``interval``, as there), so the same answer to the bit; an infinite answer
     # (impossible bounds) goes the general way. ``tests/test_closed_form.py`` checks it.
+    bounds = rows.bounds
+    g = rows.g
+    has_ahead = rows.has_ahead
     filt = not math.isnan(nominal)
-    if not relaxed and not passed:
+    if not relaxed and not rows.passed:
         if has_ahead:
             if not g > SAFE_TOL:
                 lo, hi = interval(bounds, HARD_MASK)
@@ -680,29 +887,28 @@ def decide_target(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, lead
                 if not lo > hi + FEAS_TOL and -INF < a < INF:
                     act = active_rows_at(bounds, LEADER_ALONE_MASK, a, lo, hi)
                     return (a, OPTIMAL, LEADER, act, 0, 0, 0, lo, hi, False)
-    return decide_general_target(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed,
-                                 leader_policy, nominal)
+    return decide_general_target(rows, relaxed, leader_policy, nominal)
 
 
 @register_jitable
-def decide_general(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed,
-                   leader_policy):
+def decide_general(rows, relaxed, leader_policy):
     """:func:`decide` without its fast paths (same arguments and results)."""
-    return decide_general_target(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed,
-                                 leader_policy, math.nan)
+    return decide_general_target(rows, relaxed, leader_policy, math.nan)
 
 
 @register_jitable
-def emergency(bounds, g, present, has_ahead, cond, relaxed, lo_h, hi_h):
+def emergency(rows, present, cond, relaxed, lo_h, hi_h):
     """The answer to a state outside the safe set or with conflicting hard rows: maximum
     braking within what the speeds allow (``max(accel_min, speed_min)``; below
     ``v_min``, or with the speed floor yielding, ``speed_min`` is already capped by the
     safety rows and ``accel_min`` by standstill), with the violated rows named."""
-    if has_ahead and g > SAFE_TOL:
+    bounds = rows.bounds
+    has_ahead = rows.has_ahead
+    if has_ahead and rows.g > SAFE_TOL:
         cond |= 1 << UNSAFE_STATE
     if lo_h > hi_h + FEAS_TOL:
         cond |= conflicts(bounds, present & HARD_MASK) | (1 << HARD_INFEASIBLE)
-    a, _ = interval(bounds, present & ((1 << ACCEL_MIN) | (1 << SPEED_MIN)))
+    a, _ = interval(bounds, present & LOWER_HARD_MASK)
     violated = 0
     for k in range(N_ROWS):
         if (present >> k) & 1:
@@ -714,16 +920,20 @@ def emergency(bounds, g, present, has_ahead, cond, relaxed, lo_h, hi_h):
                 violated |= 1 << k
     if (cond >> UNSAFE_STATE) & 1:
         violated |= 1 << SAFETY
-    act = active_rows_at(bounds, present & ((1 << ACCEL_MIN) | (1 << SPEED_MIN)), a,
-                         a, INF)
+    act = active_rows_at(bounds, present & LOWER_HARD_MASK, a, a, INF)
     return (a, EMERGENCY, FOLLOWER if has_ahead else LEADER, act,
             violated & present & ~(1 << SAFETY), cond, violated, lo_h, hi_h, relaxed)
 
 
 @register_jitable
-def decide_general_target(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed,
-                          leader_policy, nominal):
+def decide_general_target(rows, relaxed, leader_policy, nominal):
     """:func:`decide_target` without its fast paths (same arguments and results)."""
+    bounds = rows.bounds
+    g = rows.g
+    h_d = rows.h_d
+    passed = rows.passed
+    has_ahead = rows.has_ahead
+    has_deadline = rows.has_deadline
     filt = not math.isnan(nominal)
     cond = 0
     dropped = 0
@@ -731,17 +941,17 @@ def decide_general_target(bounds, g, h_d, passed, has_ahead, has_deadline, relax
         cond |= 1 << DEADLINE_PASSED
     present = present_rows(bounds)
     if not has_ahead:
-        present &= ~((1 << FLOW) | (1 << SAFETY) | (1 << SAFETY_IN_STEP))
+        present &= ~AHEAD_MASK
     hard = present & HARD_MASK
     lo_h, hi_h = interval(bounds, hard)
     if (has_ahead and g > SAFE_TOL) or lo_h > hi_h + FEAS_TOL:
-        return emergency(bounds, g, present, has_ahead, cond, relaxed, lo_h, hi_h)
+        return emergency(rows, present, cond, relaxed, lo_h, hi_h)
 
     if relaxed:
         dropped |= 1 << DEADLINE
     role = LEADER
     if has_ahead:
-        mask = present & ~(1 << FLOW_LEADER) & ~dropped
+        mask = present & ~LEADER_ONLY_MASK & ~dropped
         # the follower interval is the hard one narrowed by the two task rows
         lo = _lo(bounds[DEADLINE], mask, DEADLINE, lo_h)
         hi = _hi(bounds[FLOW], mask, FLOW, hi_h)
@@ -811,8 +1021,7 @@ def decide_general_target(bounds, g, h_d, passed, has_ahead, has_deadline, relax
 
 
 @register_jitable
-def decide_filter(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, tasks,
-                  nominal):
+def decide_filter(rows, relaxed, tasks, nominal):
     r"""The safety filter: the point closest to ``nominal`` [m/s^2] of the hard rows and
     the task rows selected by ``tasks`` (bits ``TASK_FLOW``, ``TASK_DEADLINE``,
     ``TASK_PAPER``; docs/filter.md).
@@ -831,8 +1040,11 @@ def decide_filter(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, task
     leader policy does not matter (the nominal is the objective of every role).
     """
     if tasks & TASK_PAPER:
-        return decide_target(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, 0,
-                             nominal)
+        return decide_target(rows, relaxed, 0, nominal)
+    bounds = rows.bounds
+    g = rows.g
+    passed = rows.passed
+    has_ahead = rows.has_ahead
     cond0 = (1 << DEADLINE_PASSED) if passed else 0
     if tasks == 0:  # the common case, hard rows only: constant masks, one interval
         mask0 = HARD_MASK if has_ahead else LEADER_HARD_MASK
@@ -850,7 +1062,7 @@ def decide_filter(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, task
     if tasks & TASK_DEADLINE:
         keep |= 1 << DEADLINE
     if not has_ahead:
-        keep &= ~((1 << SAFETY) | (1 << SAFETY_IN_STEP))
+        keep &= ~AHEAD_MASK
     hard = keep & HARD_MASK
     # fast path: constant-shaped masks (absent rows are +-inf and never taken)
     if not (has_ahead and g > SAFE_TOL):
@@ -868,7 +1080,7 @@ def decide_filter(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, task
     present = present_rows(bounds) & keep
     lo_h, hi_h = interval(bounds, present & HARD_MASK)
     if (has_ahead and g > SAFE_TOL) or lo_h > hi_h + FEAS_TOL:
-        return emergency(bounds, g, present, has_ahead, cond, relaxed, lo_h, hi_h)
+        return emergency(rows, present, cond, relaxed, lo_h, hi_h)
     mask = present
     dropped = 0
     lo, hi = interval(bounds, mask)
@@ -887,8 +1099,8 @@ def decide_filter(bounds, g, h_d, passed, has_ahead, has_deadline, relaxed, task
             mask &= ~(1 << DEADLINE)
             lo, hi = interval(bounds, mask)
         if lo > hi + FEAS_TOL:
-            dropped |= mask & ((1 << FLOW) | (1 << FLOW_LEADER))
-            mask &= ~((1 << FLOW) | (1 << FLOW_LEADER))
+            dropped |= mask & FLOW_MASK
+            mask &= ~FLOW_MASK
             lo, hi = interval(bounds, mask)
     a = clip(nominal, lo, hi)
     act = active_rows_at(bounds, mask, a, lo, hi)
@@ -917,12 +1129,67 @@ def with_out_of_model(res, oom):
     return (a, status, role, act, dropped, cond, violated, lo, hi, rel)
 
 
+@register_jitable
+def task_mask(tasks, role):
+    """Bit mask of the rows a final problem may keep: all for the paper's controller
+    (``tasks < 0``) and ``TASK_PAPER``, else the hard rows plus the task rows selected
+    (``flow`` or ``flow_leader`` by ``role``)."""
+    if tasks < 0 or tasks & TASK_PAPER:
+        return ALL_MASK
+    mask = HARD_MASK
+    if tasks & TASK_FLOW:
+        mask |= (1 << FLOW) if role == FOLLOWER else (1 << FLOW_LEADER)
+    if tasks & TASK_DEADLINE:
+        mask |= 1 << DEADLINE
+    return mask
+
+
+@register_jitable
+def final_rows(bounds, has_ahead, role, dropped, cond, lo, hi, tasks, leader_policy,
+               nominal):
+    """The policy's final problem for one decided vehicle: ``(mask, target, thin)``.
+
+    ``bounds`` (a tuple or a 1-D array) and ``has_ahead`` from :func:`build_rows`;
+    ``role``, ``dropped``, ``cond``, ``lo``, ``hi`` of the decision (:func:`decide` or
+    :func:`decide_filter`). ``mask``: the present rows the decision keeps (those of
+    :func:`task_mask`, minus the dropped ones, minus ``flow_leader`` for a follower or
+    ``flow`` for a leader, minus the rows that need a vehicle ahead when there is none).
+    ``target`` [m/s^2]: the point the QP objective ``1/2 (a - target)^2`` pulls to: 0 for
+    followers, the leader policy's choice for leaders (``accel_max`` when late,
+    ``accel_min`` braking, 0 cruising), ``nominal`` for the filter (NaN: not the
+    filter). ``thin``: the interval is empty by less than ``FEAS_TOL`` (accepted by the
+    policy); a solver must then see its lower rows lowered to ``hi`` (the point
+    ``[hi, hi]``). The one rule behind :meth:`cdqp.Controller.final_problem` and the QP
+    backends' batch path.
+    """
+    mask = task_mask(tasks, role) & ~dropped
+    mask &= ~(1 << (FLOW_LEADER if role == FOLLOWER else FLOW))
+    if not has_ahead:
+        mask &= ~AHEAD_MASK
+    mask &= present_rows(bounds)
+    thin = hi < lo <= hi + FEAS_TOL * (1.0 + abs(hi))
+    if not math.isnan(nominal):
+        target = nominal
+    elif role == LEADER:
+        if (cond >> LATE_LEADER) & 1:
+            target = bounds[ACCEL_MAX]
+        elif leader_policy == LEADER_BRAKE:
+            target = bounds[ACCEL_MIN]
+            if thin and target > hi:  # (the lowered row of a thin interval)
+                target = hi
+        else:
+            target = 0.0
+    else:
+        target = 0.0
+    return mask, target, thin
+
+
 #: the shipped drag models' compiled flow ratio (one source: :mod:`cdqp.drag`)
 flow_ratio_builtin = compiled_flow_ratio
 
 
 # ---- compiled versions ---------------------------------------------------------------
-build_bounds_nb = numba.njit(cache=True)(build_bounds)
+build_rows_nb = numba.njit(cache=True)(build_rows)
 decide_nb = numba.njit(cache=True)(decide)
 
 
@@ -949,30 +1216,85 @@ BATCH_ERRORS = (
 )
 
 
+class BatchInputs(NamedTuple):
+    """The arrays of a batch (shape (N,); unused ones may have length 1), as
+    :meth:`cdqp.Controller.solve_batch` validates them. NaN in ``gap`` marks a vehicle
+    with nobody ahead, NaN in ``a_ahead`` an action not communicated, NaN in
+    ``deadline`` no deadline; the ``use_*`` flags say whether an array is given at all."""
+
+    #: speeds [m/s]
+    v: Any
+    use_gap: bool
+    #: gaps [m] and speeds ahead [m/s]
+    gap: Any
+    v_ahead: Any
+    use_a: bool
+    #: communicated accelerations ahead [m/s^2]
+    a_ahead: Any
+    #: one lane, front to back: vehicle ``i``'s ``a_ahead`` is vehicle ``i - 1``'s
+    #: decided action (Assumption 3); the range must then be run in one piece
+    chain: bool
+    #: flow ratios [1/s] of a Python drag model (``Settings.drag_code == 0``)
+    ratio: Any
+    use_dl: bool
+    #: positions [m], exit positions [m], deadlines [s], times [s]
+    position: Any
+    exit_position: Any
+    deadline: Any
+    t: Any
+    use_relaxed: bool
+    #: whether each vehicle's deadline is relaxed (bool)
+    relaxed: Any
+    use_nominal: bool
+    #: the filter's nominal accelerations [m/s^2]
+    nominal: Any
+
+
+class BatchOutputs(NamedTuple):
+    """The result arrays of a batch (the fields of :class:`cdqp.BatchResult`)."""
+
+    accel: Any
+    status: Any
+    role: Any
+    active: Any
+    dropped: Any
+    conditions: Any
+    violated: Any
+    lo: Any
+    hi: Any
+    relaxed: Any
+    g: Any
+
+
 @numba.njit(cache=True, nogil=True)
-def validate_batch(start, stop, v_lo, v_hi, a_lo, a_hi, dt, v, use_gap, gap, v_ahead,
-                   use_a, a_ahead, use_dl, position, exit_position, deadline, t,
-                   sampled, strict, use_nom, nominal):
-    """First malformed entry of the index range ``[start, stop)`` of a batch:
-    ``(code, index)`` (``(0, -1)`` if none).
+def validate_batch(start, stop, s, inp, strict):
+    """First malformed entry of the index range ``[start, stop)`` of a batch
+    (:class:`BatchInputs` ``inp`` for :class:`Settings` ``s``): ``(code, index)``
+    (``(0, -1)`` if none).
 
     ``code`` indexes :data:`BATCH_ERRORS`. One pass over the arrays, without the GIL (so
     callers split N over threads and take the first chunk's error). ``strict=False``
     accepts physical states outside the model (speeds outside their bounds, a negative
     gap, an out-of-model announcement): only malformed numbers are refused.
     """
+    v_lo = s.v_min - SPEED_TOL_K
+    v_hi = s.v_max + SPEED_TOL_K
+    a_lo = s.a_min
+    a_hi = s.a_max
+    dt = s.dt
+    sampled = s.form == FORM_SAMPLED
     for i in range(start, stop):
-        vi = v[i]
+        vi = inp.v[i]
         if not math.isfinite(vi) or vi < 0.0:
             return 1, i
-        if use_nom and not math.isfinite(nominal[i]):
+        if inp.use_nominal and not math.isfinite(inp.nominal[i]):
             return 16, i
         if strict and (vi < v_lo or vi > v_hi):
             return 2, i
         ahead = False
-        if use_gap:
-            g = gap[i]
-            va = v_ahead[i]
+        if inp.use_gap:
+            g = inp.gap[i]
+            va = inp.v_ahead[i]
             ahead = not math.isnan(g)
             if ahead == math.isnan(va):
                 return 3, i
@@ -985,8 +1307,8 @@ def validate_batch(start, stop, v_lo, v_hi, a_lo, a_hi, dt, v, use_gap, gap, v_a
                     return 6, i
                 if strict and (va < v_lo or va > v_hi):
                     return 7, i
-        if use_a:
-            aa = a_ahead[i]
+        if inp.use_a:
+            aa = inp.a_ahead[i]
             if not math.isnan(aa):
                 if not ahead:
                     return 8, i
@@ -994,17 +1316,17 @@ def validate_batch(start, stop, v_lo, v_hi, a_lo, a_hi, dt, v, use_gap, gap, v_a
                     return 9, i
                 if strict and (aa < a_lo - 1e-9 or aa > a_hi + 1e-9):
                     return 10, i
-                vn = v_ahead[i] + aa * dt
+                vn = inp.v_ahead[i] + aa * dt
                 if strict and sampled and (vn < v_lo - 1e-9 or vn > v_hi + 1e-9):
                     return 11, i
-        if use_dl:
-            d = deadline[i]
+        if inp.use_dl:
+            d = inp.deadline[i]
             if not math.isnan(d):
-                if not math.isfinite(position[i]):
+                if not math.isfinite(inp.position[i]):
                     return 12, i
-                if not math.isfinite(exit_position[i]):
+                if not math.isfinite(inp.exit_position[i]):
                     return 13, i
-                if not math.isfinite(t[i]):
+                if not math.isfinite(inp.t[i]):
                     return 14, i
                 if not math.isfinite(d):
                     return 15, i
@@ -1012,94 +1334,85 @@ def validate_batch(start, stop, v_lo, v_hi, a_lo, a_hi, dt, v, use_gap, gap, v_a
 
 
 @numba.njit(cache=True, nogil=True)
-def solve_batch_kernel(start, stop, form, pred_model, leader_policy, v_min, v_max, a_min,
-                       a_max, delta, dt, safety_eps, model_code, mp0, mp1, mp2, mp3,
-                       v, use_gap, gap, v_ahead, use_a, a_ahead, chain, ratio_in,
-                       use_dl, position, exit_position, deadline, t, use_relaxed,
-                       relaxed_in, tasks, nominal,
-                       out_a, out_status, out_role, out_active, out_dropped, out_cond,
-                       out_violated, out_lo, out_hi, out_relaxed, out_g):
-    """Vectorised Problem 1 + policy over N vehicles, from raw (validated) arrays.
+def solve_batch_kernel(start, stop, s, inp, tasks, out):
+    """Vectorised Problem 1 + policy over the vehicles ``[start, stop)`` of a batch.
 
-    NaN in ``gap`` marks a vehicle with nobody ahead, NaN in ``a_ahead`` an action not
-    communicated, NaN in ``deadline`` no deadline; ``use_*`` flags say whether the
-    optional arrays are given at all (unused ones may have length 1). Works on the index
-    range ``[start, stop)`` without the GIL, so callers split N over threads.
-
-    ``chain``: the vehicles are one lane, front to back, and vehicle ``i``'s
-    ``a_ahead`` is the action just decided for vehicle ``i - 1`` (Assumption 3: decide
-    front to back); the range must then be run in one piece.
+    ``s``: :class:`Settings`; ``inp``: validated :class:`BatchInputs`; ``out``:
+    :class:`BatchOutputs` written in place. Runs without the GIL, so callers split N
+    over threads (one piece when ``inp.chain``).
 
     ``tasks < 0``: the paper's controller (:func:`decide`); ``tasks >= 0``: the safety
-    filter of ``nominal[i]`` with those task bits (:func:`decide_filter`).
+    filter of ``inp.nominal[i]`` with those task bits (:func:`decide_filter`).
     """
+    a_min = s.a_min
+    a_max = s.a_max
     # the flow ratio only where a flow row can be used (the filter without "flow" never)
     need_ratio = tasks < 0 or (tasks & (TASK_FLOW | TASK_PAPER)) != 0
     for i in range(start, stop):
         has_ahead = False
         g_i = 0.0
         va_i = 0.0
-        if use_gap:
-            g_i = gap[i]
+        if inp.use_gap:
+            g_i = inp.gap[i]
             if not math.isnan(g_i):
                 has_ahead = True
-                va_i = v_ahead[i]
+                va_i = inp.v_ahead[i]
             else:
                 g_i = 0.0
         aa_i = math.nan
-        if use_a:
-            aa_i = a_ahead[i]
-        elif chain and has_ahead and i > start:
-            aa_i = out_a[i - 1]
+        if inp.use_a:
+            aa_i = inp.a_ahead[i]
+        elif inp.chain and has_ahead and i > start:
+            aa_i = out.accel[i - 1]
         r = 0.0
         if has_ahead and need_ratio:
-            if model_code == 0:
-                r = ratio_in[i]
+            if s.drag_code == 0:
+                r = inp.ratio[i]
             else:  # (the drag of an overlap is that of touching: no NaN from a model)
-                r = flow_ratio_builtin(model_code, mp0, mp1, mp2, mp3, v[i],
+                r = flow_ratio_builtin(s.drag_code, s.mp0, s.mp1, s.mp2, s.mp3, inp.v[i],
                                        g_i if g_i > 0.0 else 0.0)
         has_dl = False
         p_i = 0.0
         s_i = 0.0
         d_i = 0.0
         t_i = 0.0
-        if use_dl:
-            d_i = deadline[i]
+        if inp.use_dl:
+            d_i = inp.deadline[i]
             if not math.isnan(d_i):
                 has_dl = True
-                p_i = position[i]
-                s_i = exit_position[i]
-                t_i = t[i]
+                p_i = inp.position[i]
+                s_i = inp.exit_position[i]
+                t_i = inp.t[i]
         rel = False
-        if use_relaxed:
-            rel = relaxed_in[i]
-        bounds, g, h_d, passed, oom = build_bounds_ext(
-            form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps,
-            v[i], has_ahead, g_i, va_i, aa_i, r, has_dl, p_i, s_i, d_i, t_i)
+        if inp.use_relaxed:
+            rel = inp.relaxed[i]
+        rows = build_rows(s, Sample(inp.v[i], has_ahead, g_i, va_i, aa_i, r, has_dl, p_i,
+                                    s_i, d_i, t_i))
         if tasks < 0:
-            res = decide(bounds, g, h_d, passed, has_ahead, has_dl, rel, leader_policy)
+            res = decide(rows, rel, s.leader_policy)
         else:
-            res = decide_filter(bounds, g, h_d, passed, has_ahead, has_dl, rel, tasks,
-                                nominal[i])
+            res = decide_filter(rows, rel, tasks, inp.nominal[i])
         a, status, role, act, dropped, cond, violated, lo, hi, rel_out = \
-            with_out_of_model(res, oom)
+            with_out_of_model(res, rows.oom)
         # an interval empty by rounding (< FEAS_TOL) answers its hi, which may lie
         # below a_min by an ulp: the answer is always within [a_min, a_max]
         if a < a_min:
             a = a_min
         elif a > a_max:
             a = a_max
-        out_a[i] = a
-        out_status[i] = status
-        out_role[i] = role
-        out_active[i] = act
-        out_dropped[i] = dropped
-        out_cond[i] = cond
-        out_violated[i] = violated
-        out_lo[i] = lo
-        out_hi[i] = hi
-        out_relaxed[i] = rel_out
-        out_g[i] = g
+        out.accel[i] = a
+        out.status[i] = status
+        out.role[i] = role
+        out.active[i] = act
+        out.dropped[i] = dropped
+        out.conditions[i] = cond
+        out.violated[i] = violated
+        out.lo[i] = lo
+        out.hi[i] = hi
+        out.relaxed[i] = rel_out
+        out.g[i] = rows.g
+
+
 
 
 _ROW_NAME_TABLE: dict[int, tuple[str, ...]] = {}

@@ -152,7 +152,7 @@ def test_the_policys_fast_path_equals_its_general_path(leader_policy):
     flags it must give exactly what ``decide_general`` gives."""
     import numba
 
-    @numba.njit
+    @numba.njit(cache=True)
     def mismatches(B, G, HD, flags, pol):
         bad = 0
         common = 0  # cases the fast paths answer: optimal, nothing dropped, no condition
@@ -160,8 +160,9 @@ def test_the_policys_fast_path_equals_its_general_path(leader_policy):
             b = (B[i, 0], B[i, 1], B[i, 2], B[i, 3], B[i, 4], B[i, 5], B[i, 6], B[i, 7],
                  B[i, 8])
             f = flags[i]
-            r1 = K.decide(b, G[i], HD[i], f[0], f[1], f[2], f[3], pol)
-            r2 = K.decide_general(b, G[i], HD[i], f[0], f[1], f[2], f[3], pol)
+            rows = K.Rows(b, G[i], HD[i], f[0], 0, f[1], f[2])
+            r1 = K.decide(rows, f[3], pol)
+            r2 = K.decide_general(rows, f[3], pol)
             for x1, x2 in ((r1[0], r2[0]), (r1[7], r2[7]), (r1[8], r2[8])):
                 if not (x1 == x2 or (math.isnan(x1) and math.isnan(x2))):
                     bad += 1

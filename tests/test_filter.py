@@ -68,7 +68,7 @@ def test_filter_interval_is_the_hard_rows_of_solve():
     for i in range(v.size):
         s = as_state(v[i], gap[i], va[i], aa[i])
         st = cdqp.VehicleState(**s)
-        bounds, _g, _h, _p = CTL._bounds(st)
+        bounds = CTL.rows(st).bounds
         mask = K.HARD_MASK if st.has_ahead else K.LEADER_HARD_MASK
         lo, hi = K.interval(bounds, mask)
         r = CTL.filter(s, 0.3)

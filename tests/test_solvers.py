@@ -19,7 +19,7 @@ from cdqp.errors import UnknownBackendError
 from cdqp.problem import QP, Problem1
 from cdqp.solvers import TOLERANCE_OPTIONS, available_backends, get_backend
 from cdqp.solvers.base import Backend, RawResult, check_kkt
-from cdqp.solvers.batch import batch_bounds, final_masks
+from cdqp.solvers.batch import batch_bounds, final_problems
 from cdqp.state import as_state
 
 BACKENDS = [b for b in available_backends() if b != "closed_form"]
@@ -70,14 +70,13 @@ def final_qp(ctl: Controller, state: dict) -> tuple[QP, float] | None:
     """The QP the controller sends a backend for ``state``, and the closed form's answer
     (None in an emergency, which no backend sees)."""
     s = as_state(state)
-    bounds, g, h_d, passed = ctl._bounds(s)
-    a, status, role, _act, dropped, cond, _v, lo, hi, _r = K.decide(
-        bounds, g, h_d, passed, s.gap is not None, s.deadline is not None,
-        s.deadline_relaxed, ctl._leader)
-    if status == K.EMERGENCY:
+    r = ctl.solve(s) if ctl.backend.is_closed_form else Controller(
+        ctl.params, form=ctl.form, predecessor=ctl.predecessor,
+        leader_policy=ctl.leader_policy).solve(s)
+    if r.status == "emergency":
         return None
-    problem, target = ctl._final_problem(bounds, role, dropped, s.gap is not None, cond,
-                                         lo, hi)
+    a = r.accel
+    problem, target = ctl.final_problem(s)
     return problem.to_qp(target), a
 
 
@@ -253,21 +252,35 @@ def test_batch_agrees_with_closed_form(name):
         ref = Controller(PARAMS).solve_batch(**arrays)
 
 
-def test_batch_final_masks_match_final_problem():
+@pytest.mark.parametrize("nominal", [False, True])
+def test_batch_final_problems_match_final_problem(nominal):
+    """The batch path's final problems (one compiled loop over
+    :func:`cdqp.kernel.final_rows`) are the scalar :meth:`Controller.final_problem`'s."""
     rng = np.random.default_rng(11)
-    for _ in range(300):
-        s = as_state(random_state(rng))
-        bounds, g, h_d, passed = CTL._bounds(s)
-        out = K.decide(bounds, g, h_d, passed, s.gap is not None, s.deadline is not None,
-                       False, CTL._leader)
-        if out[1] == K.EMERGENCY:  # never sent to a backend
+    states = [random_state(rng) for _ in range(300)]
+    noms = rng.uniform(-6.0, 4.0, len(states))
+    arrays = {k: np.array([x.get(k, np.nan) for x in states], dtype=float)
+              for k in ("v", "gap", "v_ahead", "a_ahead", "position", "exit_position",
+                        "deadline", "t")}
+    res = (CTL.filter_batch(noms, **arrays) if nominal else CTL.solve_batch(**arrays))
+    has_ahead = ~np.isnan(arrays["gap"])
+    bounds = batch_bounds(CTL, arrays["v"], has_ahead, arrays["gap"], arrays["v_ahead"],
+                          arrays["a_ahead"], ~np.isnan(arrays["deadline"]),
+                          arrays["position"], arrays["exit_position"], arrays["deadline"],
+                          arrays["t"])
+    masks, targets, _thin = final_problems(CTL, bounds, res, has_ahead, 0 if nominal else -1,
+                                           noms if nominal else None)
+    checked = 0
+    for i, state in enumerate(states):
+        if res.status[i] == K.EMERGENCY:  # never sent to a backend
             continue
-        role, dropped, cond = out[2], out[4], out[5]
-        p, _ = CTL._final_problem(bounds, role, dropped, s.gap is not None, cond, out[7],
-                                  out[8])
-        m = final_masks(np.array([bounds]), np.array([role]), np.array([dropped]),
-                        np.array([s.gap is not None]))
-        assert int(m[0]) == p.mask
+        p, target = (CTL.final_problem(state, float(noms[i])) if nominal
+                     else CTL.final_problem(state))
+        assert int(masks[i]) == p.mask, i
+        assert targets[i] == target, i
+        assert np.array_equal(np.asarray(p.bounds), bounds[i]), i
+        checked += 1
+    assert checked > 200
 
 
 class _Wrong(Backend):
@@ -288,8 +301,7 @@ def test_wrong_answers_are_explicit_failures():
     ctl.backend = _Wrong()
     r = ctl.solve({"v": 25.0, "gap": 12.0, "v_ahead": 23.0, "a_ahead": -1.0})
     assert r.status == "solver_failed" and "failed" in r.message
-    bounds, *_ = ctl._bounds(as_state({"v": 25.0, "gap": 12.0, "v_ahead": 23.0,
-                                       "a_ahead": -1.0}))
+    bounds = ctl.rows({"v": 25.0, "gap": 12.0, "v_ahead": 23.0, "a_ahead": -1.0}).bounds
     assert r.accel == max(bounds[K.ACCEL_MIN], bounds[K.SPEED_MIN])
     res = ctl.solve_batch(**_batch_arrays(50, seed=5))
     non_emergency = res.status != K.EMERGENCY

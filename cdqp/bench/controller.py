@@ -109,25 +109,24 @@ def _breakdown(ctl: Controller, rng: np.random.Generator, repeat: int = 9,
     batch path's two compiled passes, for the paper's controller and for the filter (the
     same states)."""
     from .. import kernel as K
-    from ..state import SPEED_TOL
 
     p = ctl.params
     v, gap, va, aa = _states(p, n, rng)
     nominal = _nominal(p, n, rng)
     dummy = np.zeros(1)
-    out = ctl.solve_batch(v, gap, va, aa)
-    sampled = ctl._form == K.FORM_SAMPLED
+    out = K.BatchOutputs(*ctl.solve_batch(v, gap, va, aa).arrays())
+
+    def inputs(gap_, va_, aa_, nom):
+        return K.BatchInputs(v, True, gap_, va_, True, aa_, False, dummy, False, dummy,
+                             dummy, dummy, dummy, False, np.zeros(1, np.bool_),
+                             nom is not dummy, nom)
 
     def kernel_args(gap_, va_, aa_, tasks, nom):
-        return (ctl._form, ctl._pred, ctl._leader, *ctl._pargs, ctl.drag.kernel_code,
-                *ctl._kparams, v, True, gap_, va_, True, aa_, False, dummy, False, dummy,
-                dummy, dummy, dummy, False, np.zeros(1, np.bool_), tasks, nom,
-                *out.arrays())
+        return (ctl.settings, inputs(gap_, va_, aa_, nom), tasks, out)
 
     def validate_args(use_nom, nom):
-        return (0, n, p.v_min - SPEED_TOL, p.v_max + SPEED_TOL, p.a_min, p.a_max, p.dt, v,
-                True, gap, va, True, aa, False, dummy, dummy, dummy, dummy, sampled,
-                ctl.strict, use_nom, nom)
+        return (0, n, ctl.settings, inputs(gap, va, aa, nom if use_nom else dummy),
+                ctl.strict)
 
     lead = ~np.isnan(gap)
     follow_gap, follow_va = np.where(lead, gap, 40.0), np.where(lead, va, 25.0)

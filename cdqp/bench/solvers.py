@@ -21,7 +21,6 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import kernel as K
 from .._stdio import captured_report, captured_solver_output
 from ..controller import Controller
 from ..params import Params
@@ -52,18 +51,16 @@ def final_qps(ctl: Controller, n: int, seed: int = 0) -> list[tuple[QP, float]]:
     """``n`` final Problem 1 QPs (as the controller sends them to a backend) from random
     states, each with the closed form's answer [m/s^2]; emergencies are skipped."""
     rng = np.random.default_rng(seed)
+    oracle = Controller(ctl.params, ctl.drag, form=ctl.form, predecessor=ctl.predecessor,
+                        leader_policy=ctl.leader_policy)  # the closed form's answers
     out: list[tuple[QP, float]] = []
     while len(out) < n:
         s = as_state(_state(rng, ctl.params))
-        bounds, g, h_d, passed = ctl._bounds(s)
-        a, status, role, _, dropped, cond, _, lo, hi, _ = K.decide(
-            bounds, g, h_d, passed, s.gap is not None, s.deadline is not None, False,
-            ctl._leader)
-        if status == K.EMERGENCY:
+        r = oracle.solve(s)
+        if r.status == "emergency":
             continue
-        problem, target = ctl._final_problem(bounds, role, dropped, s.gap is not None,
-                                             cond, lo, hi)
-        out.append((problem.to_qp(target), a))
+        problem, target = ctl.final_problem(s)
+        out.append((problem.to_qp(target), r.accel))
     return out
 
 

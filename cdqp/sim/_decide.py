@@ -22,26 +22,29 @@ ENTRY_REASONS = ("", "speed_out_of_bounds", "unsafe_to_vehicle_ahead",
 
 
 @numba.njit(cache=True)
-def decide_vehicle(form, pred, lpol, v_min, v_max, a_min, a_max, delta, dt, eps, code,
-                   mp0, mp1, mp2, mp3, v, has_ahead, gap, v_ahead, a_comm, p, s_exit,
-                   t_f, t, relaxed):
-    """:func:`cdqp.kernel.build_bounds` then :func:`cdqp.kernel.decide` for one vehicle.
+def _rows(s, v, has_ahead, gap, v_ahead, a_comm, p, s_exit, t_f, t):
+    ratio = 0.0
+    if has_ahead:
+        ratio = K.flow_ratio_builtin(s.drag_code, s.mp0, s.mp1, s.mp2, s.mp3, v, gap)
+    else:
+        gap = 0.0
+        v_ahead = 0.0
+    return K.build_rows(s, K.Sample(v, has_ahead, gap, v_ahead, a_comm, ratio, True, p,
+                                    s_exit, t_f, t))
+
+
+@numba.njit(cache=True)
+def decide_vehicle(s, v, has_ahead, gap, v_ahead, a_comm, p, s_exit, t_f, t, relaxed):
+    """:func:`cdqp.kernel.build_rows` then :func:`cdqp.kernel.decide` for one vehicle
+    (:class:`cdqp.kernel.Settings` ``s``).
 
     ``gap``/``v_ahead`` are ignored without a vehicle ahead; ``a_comm`` is NaN when not
     communicated. Returns ``(a, status, role, active, dropped, cond, relaxed_out, g)``.
     """
-    ratio = 0.0
-    if has_ahead:
-        ratio = K.flow_ratio_builtin(code, mp0, mp1, mp2, mp3, v, gap)
-    else:
-        gap = 0.0
-        v_ahead = 0.0
-    bounds, g, h_d, passed = K.build_bounds(
-        form, pred, v_min, v_max, a_min, a_max, delta, dt, eps, v, has_ahead, gap,
-        v_ahead, a_comm, ratio, True, p, s_exit, t_f, t)
+    rows = _rows(s, v, has_ahead, gap, v_ahead, a_comm, p, s_exit, t_f, t)
     a, status, role, act, dropped, cond, _viol, _lo, _hi, rel = K.decide(
-        bounds, g, h_d, passed, has_ahead, True, relaxed, lpol)
-    return a, status, role, act, dropped, cond, rel, g
+        rows, relaxed, s.leader_policy)
+    return a, status, role, act, dropped, cond, rel, rows.g
 
 
 #: smallest gap [m] the IDM's interaction term divides by (a guard: the filter keeps
@@ -76,66 +79,53 @@ def idm_accel(v, has_ahead, gap, v_ahead, v0, T, a, b, s0, exponent):
 
 
 @numba.njit(cache=True)
-def filter_vehicle(form, pred, v_min, v_max, a_min, a_max, delta, dt, eps, code,
-                   mp0, mp1, mp2, mp3, v, has_ahead, gap, v_ahead, a_comm, p, s_exit,
-                   t_f, t, relaxed, tasks, nominal):
-    """:func:`cdqp.kernel.build_bounds_ext` then :func:`cdqp.kernel.decide_filter` of
+def filter_vehicle(s, v, has_ahead, gap, v_ahead, a_comm, p, s_exit, t_f, t, relaxed,
+                   tasks, nominal):
+    """:func:`cdqp.kernel.build_rows` then :func:`cdqp.kernel.decide_filter` of
     ``nominal`` [m/s^2] with task bits ``tasks`` for one vehicle, out-of-model
     conditions folded in (:func:`cdqp.kernel.with_out_of_model`).
 
     Arguments as :func:`decide_vehicle`; returns the same
     ``(a, status, role, active, dropped, cond, relaxed_out, g)``.
     """
-    ratio = 0.0
-    if has_ahead:
-        ratio = K.flow_ratio_builtin(code, mp0, mp1, mp2, mp3, v, gap)
-    else:
-        gap = 0.0
-        v_ahead = 0.0
-    bounds, g, h_d, passed, oom = K.build_bounds_ext(
-        form, pred, v_min, v_max, a_min, a_max, delta, dt, eps, v, has_ahead, gap,
-        v_ahead, a_comm, ratio, True, p, s_exit, t_f, t)
-    res = K.decide_filter(bounds, g, h_d, passed, has_ahead, True, relaxed, tasks,
-                          nominal)
-    a, status, role, act, dropped, cond, _viol, _lo, _hi, rel = K.with_out_of_model(res,
-                                                                                    oom)
-    return a, status, role, act, dropped, cond, rel, g
+    rows = _rows(s, v, has_ahead, gap, v_ahead, a_comm, p, s_exit, t_f, t)
+    res = K.decide_filter(rows, relaxed, tasks, nominal)
+    a, status, role, act, dropped, cond, _viol, _lo, _hi, rel = K.with_out_of_model(
+        res, rows.oom)
+    return a, status, role, act, dropped, cond, rel, rows.g
 
 
 @numba.njit(cache=True)
-def _pair_ok(form, v_min, v_max, a_min, a_max, delta, dt, safety_eps, v, gap, v_ahead):
+def _pair_ok(s, v, gap, v_ahead):
     """Whether a follower at ``(v, gap, v_ahead)`` is safe and has a hard-feasible action.
 
     Safe: the form's safety function is ``<= 0``. Feasible: the interval of the hard
     rows of Problem 1 is non-empty when the vehicle ahead does its worst (``a_min``).
     """
-    if gap < delta:
+    if gap < s.delta:
         return False
-    if form == K.FORM_SAMPLED:
-        g = K.rear_safety_sampled(v, gap, v_ahead, v_min, a_min, delta, dt)
+    if s.form == K.FORM_SAMPLED:
+        g = K.rear_safety_sampled(v, gap, v_ahead, s.v_min, s.a_min, s.delta, s.dt)
     else:
-        g = K.rear_safety_paper(v, gap, v_ahead, v_min, a_min, delta)
+        g = K.rear_safety_paper(v, gap, v_ahead, s.v_min, s.a_min, s.delta)
     if g > K.SAFE_TOL:
         return False
-    bounds, _g, _h, _p = K.build_bounds(form, K.PRED_WORST_CASE, v_min, v_max, a_min,
-                                        a_max, delta, dt, safety_eps, v, True, gap,
-                                        v_ahead, math.nan, 0.0, False, 0.0, 0.0, 0.0, 0.0)
+    bounds = K.build_rows(K.worst_case_of(s), K.sample(v, True, gap, v_ahead)).bounds
     lo, hi = K.interval(bounds, K.HARD_MASK)
     return lo <= hi + K.FEAS_TOL
 
 
 @numba.njit(cache=True)
-def entry_code(form, v_min, v_max, a_min, a_max, delta, dt, safety_eps, length,
-               p0, v0, has_ahead, p_ahead, v_ahead, has_behind, p_behind, v_behind):
-    """Compiled discard test; returns an index into ``ENTRY_REASONS`` (0 = admit)."""
-    if not (v_min - 1e-9 <= v0 <= v_max + 1e-9):
+def entry_code(s, length, p0, v0, has_ahead, p_ahead, v_ahead, has_behind, p_behind,
+               v_behind):
+    """Compiled discard test (:class:`cdqp.kernel.Settings` ``s``, vehicle length [m]);
+    returns an index into ``ENTRY_REASONS`` (0 = admit)."""
+    if not (s.v_min - 1e-9 <= v0 <= s.v_max + 1e-9):
         return 1
     if has_ahead:
-        if not _pair_ok(form, v_min, v_max, a_min, a_max, delta, dt, safety_eps, v0,
-                        p_ahead - length - p0, v_ahead):
+        if not _pair_ok(s, v0, p_ahead - length - p0, v_ahead):
             return 2
     if has_behind:
-        if not _pair_ok(form, v_min, v_max, a_min, a_max, delta, dt, safety_eps,
-                        v_behind, p0 - length - p_behind, v0):
+        if not _pair_ok(s, v_behind, p0 - length - p_behind, v0):
             return 3
     return 0

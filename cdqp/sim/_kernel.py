@@ -27,6 +27,7 @@ One control period ``[t_k, t_k + dt)`` with ``t_k = k dt``:
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -85,13 +86,36 @@ N_CNT = O_MODM + N_MASKS
 G_MIN_GAP, G_MIN_GAP_BETWEEN, G_V_OVER, G_V_UNDER, G_A_OVER, G_A_UNDER, G_ENERGY, \
     G_ENERGY_BASE, G_VTIME, G_PTIME, G_NOM_ABS, G_NOM_MAX = range(12)
 NG = 12
-# config floats / ints
-(F_VMIN, F_VMAX, F_AMIN, F_AMAX, F_DELTA, F_DT, F_EPS, F_LEN, F_MP0, F_MP1, F_MP2, F_MP3,
- F_KDRAG, F_PGAP, F_PVTOL, F_IDM_V0, F_IDM_T, F_IDM_A, F_IDM_B, F_IDM_S0,
- F_IDM_EXP) = range(21)
-NCF = 21
-I_FORM, I_PRED, I_LEADER, I_CODE, I_REC_EVERY, I_NSTEPS, I_NOMINAL, I_TASKS = range(8)
-NCI = 8
+# the run's configuration: the controller's packed kernel settings plus the simulator's own
+class SimConfig(NamedTuple):
+    """What the compiled simulator reads: the controller's :class:`cdqp.kernel.Settings`
+    (the same object :class:`cdqp.Controller` builds) and the scenario's own numbers."""
+
+    s: K.Settings
+    #: vehicle length [m]
+    length: float
+    #: the drag model's ``k`` (energy accounting) [1/m]
+    kdrag: float
+    #: a follower is in a platoon within ``delta + platoon_gap`` [m] ...
+    platoon_gap: float
+    #: ... and ``platoon_speed_tol`` [m/s] of the speed ahead
+    platoon_speed_tol: float
+    #: the IDM nominal driver's parameters (``cdqp.sim.scenario.IDMParams``)
+    idm_v0: float
+    idm_T: float
+    idm_a: float
+    idm_b: float
+    idm_s0: float
+    idm_exponent: float
+    #: record trajectories every this many periods (0: off)
+    record_every: int
+    n_steps: int
+    #: nominal driver (index into ``cdqp.sim.scenario.NOMINALS``)
+    nominal: int
+    #: the filter's task bits (:func:`cdqp.kernel.decide_filter`)
+    tasks: int
+
+
 # nominal drivers (index into cdqp.sim.scenario.NOMINALS)
 NOMINAL_PAPER, NOMINAL_IDM = 0, 1
 # events
@@ -169,14 +193,14 @@ def arrivals_due(cand, cnt, t):
 
 
 @numba.njit(cache=True)
-def capacity_check(k, vf, cnt, cf, ci, cand, ev_f, rec_f, bufn):
+def capacity_check(k, vf, cnt, c, cand, ev_f, rec_f, bufn):
     """``OK`` or the buffer that must grow before step ``k`` can run."""
-    t = k * cf[F_DT]
+    t = k * c.s.dt
     n = cnt[C_N]
     n_arr = arrivals_due(cand, cnt, t)
     if n + n_arr > vf.shape[1]:
         return NEED_VEHICLES
-    every = ci[I_REC_EVERY]
+    every = c.record_every
     if every > 0 and k % every == 0 and bufn[0] + n + n_arr > rec_f.shape[1]:
         return NEED_RECORDS
     if bufn[1] + EVENTS_PER_VEHICLE_STEP * (n + n_arr) + 2 * n_arr + 2 > ev_f.shape[1]:
@@ -235,13 +259,13 @@ def remove_exited(t_now, vf, vi, sf, si, cnt, ev_f, ev_i, bufn):
 
 
 @numba.njit(cache=True)
-def admit(k, vf, vi, sf, si, cnt, cf, ci, cand, ev_f, ev_i, bufn):
+def admit(k, vf, vi, sf, si, cnt, c, cand, ev_f, ev_i, bufn):
     """Exits of the last period, then admissions/discards of the candidates due at ``t_k``."""
-    t = k * cf[F_DT]
+    t = k * c.s.dt
     remove_exited(t, vf, vi, sf, si, cnt, ev_f, ev_i, bufn)
     m = cand.shape[1]
-    L = cf[F_LEN]
-    v_min = cf[F_VMIN]
+    L = c.length
+    v_min = c.s.v_min
     while cnt[C_NEXT_CAND] < m and cand[0, cnt[C_NEXT_CAND]] <= t + 1e-9:
         vid = cnt[C_NEXT_CAND]
         cnt[C_NEXT_CAND] = vid + 1
@@ -265,9 +289,7 @@ def admit(k, vf, vi, sf, si, cnt, cf, ci, cand, ev_f, ev_i, bufn):
         va = vf[V, j - 1] if has_a else 0.0
         pb = vf[P, j] if has_b else 0.0
         vb = vf[V, j] if has_b else 0.0
-        code = entry_code(ci[I_FORM], v_min, cf[F_VMAX], cf[F_AMIN], cf[F_AMAX],
-                          cf[F_DELTA], cf[F_DT], cf[F_EPS], L, p0, v0, has_a, pa, va,
-                          has_b, pb, vb)
+        code = entry_code(c.s, L, p0, v0, has_a, pa, va, has_b, pb, vb)
         if code != 0:
             si[STATE, vid] = DISCARDED
             si[REASON, vid] = code
@@ -314,41 +336,38 @@ def _flush_platoon(cnt, size):
 
 
 @numba.njit(cache=True)
-def step_pass(k, vf, vi, sf, si, cnt, gl, cf, ci, ev_f, ev_i, rec_f, rec_i, bufn,
+def step_pass(k, vf, vi, sf, si, cnt, gl, c, ev_f, ev_i, rec_f, rec_i, bufn,
               xf, xi, use_external):
     """Decide (or take ``xf``/``xi`` decisions), book-keep and move every vehicle.
 
-    With the IDM nominal driver (``ci[I_NOMINAL] == NOMINAL_IDM``) each vehicle's IDM
-    acceleration is filtered (tasks ``ci[I_TASKS]``); unless the tasks are the
+    With the IDM nominal driver (``c.nominal == NOMINAL_IDM``) each vehicle's IDM
+    acceleration is filtered (tasks ``c.tasks``); unless the tasks are the
     paper's, the role is then gap-based: a *follower* is a vehicle in a platoon
     (``gap <= delta + platoon_gap`` and ``|v_hat| <= platoon_speed_tol``), every other
     vehicle leads its own platoon. The filter's changes to the nominals are counted.
     """
-    dt = cf[F_DT]
+    dt = c.s.dt
     t = k * dt
-    v_min = cf[F_VMIN]
-    v_max = cf[F_VMAX]
-    a_min = cf[F_AMIN]
-    a_max = cf[F_AMAX]
-    delta = cf[F_DELTA]
-    eps = cf[F_EPS]
-    L = cf[F_LEN]
-    mp0 = cf[F_MP0]
-    mp1 = cf[F_MP1]
-    mp2 = cf[F_MP2]
-    mp3 = cf[F_MP3]
-    kdrag = cf[F_KDRAG]
-    pgap = delta + cf[F_PGAP]
-    pvtol = cf[F_PVTOL]
-    form = ci[I_FORM]
-    pred = ci[I_PRED]
-    lpol = ci[I_LEADER]
-    code = ci[I_CODE]
-    every = ci[I_REC_EVERY]
+    v_min = c.s.v_min
+    v_max = c.s.v_max
+    a_min = c.s.a_min
+    a_max = c.s.a_max
+    delta = c.s.delta
+    L = c.length
+    mp0 = c.s.mp0
+    mp1 = c.s.mp1
+    mp2 = c.s.mp2
+    mp3 = c.s.mp3
+    kdrag = c.kdrag
+    pgap = delta + c.platoon_gap
+    pvtol = c.platoon_speed_tol
+    pred = c.s.pred_model
+    code = c.s.drag_code
+    every = c.record_every
     record = every > 0 and k % every == 0
     communicated = pred == K.PRED_COMMUNICATED
-    idm = ci[I_NOMINAL] == NOMINAL_IDM
-    tasks = ci[I_TASKS]
+    idm = c.nominal == NOMINAL_IDM
+    tasks = c.tasks
     gap_roles = idm and (tasks & K.TASK_PAPER) == 0
     n = cnt[C_N]
     prev_p = 0.0
@@ -381,17 +400,15 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, cf, ci, ev_f, ev_i, rec_f, rec_i, bufn
                 a_nom = xf[X_NOM, i]
         elif idm:
             a_comm = a_a if communicated else math.nan
-            a_nom = idm_accel(v, has_ahead, gap, v_a, cf[F_IDM_V0], cf[F_IDM_T],
-                              cf[F_IDM_A], cf[F_IDM_B], cf[F_IDM_S0], cf[F_IDM_EXP])
+            a_nom = idm_accel(v, has_ahead, gap, v_a, c.idm_v0, c.idm_T,
+                              c.idm_a, c.idm_b, c.idm_s0, c.idm_exponent)
             a, status, role, act, dropped, cond, rel, gval = filter_vehicle(
-                form, pred, v_min, v_max, a_min, a_max, delta, dt, eps, code, mp0, mp1,
-                mp2, mp3, v, has_ahead, gap, v_a, a_comm, p, vf[S, i], vf[TF, i], t,
+                c.s, v, has_ahead, gap, v_a, a_comm, p, vf[S, i], vf[TF, i], t,
                 vi[RELAXED, i] != 0, tasks, a_nom)
         else:
             a_comm = a_a if communicated else math.nan
             a, status, role, act, dropped, cond, rel, gval = decide_vehicle(
-                form, pred, lpol, v_min, v_max, a_min, a_max, delta, dt, eps, code, mp0,
-                mp1, mp2, mp3, v, has_ahead, gap, v_a, a_comm, p, vf[S, i], vf[TF, i], t,
+                c.s, v, has_ahead, gap, v_a, a_comm, p, vf[S, i], vf[TF, i], t,
                 vi[RELAXED, i] != 0)
         if idm:
             if gap_roles:  # the filter has no roles: the platoon definition gives them
@@ -536,16 +553,16 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, cf, ci, ev_f, ev_i, rec_f, rec_i, bufn
 
 
 @numba.njit(cache=True)
-def run_chunk(k0, k1, vf, vi, sf, si, cnt, gl, cf, ci, cand, ev_f, ev_i, rec_f, rec_i,
+def run_chunk(k0, k1, vf, vi, sf, si, cnt, gl, c, cand, ev_f, ev_i, rec_f, rec_i,
               bufn, xf, xi):
     """Run steps ``k0 .. k1 - 1``; return ``(next k, reason)`` (reason ``OK`` if done)."""
     k = k0
     while k < k1:
-        reason = capacity_check(k, vf, cnt, cf, ci, cand, ev_f, rec_f, bufn)
+        reason = capacity_check(k, vf, cnt, c, cand, ev_f, rec_f, bufn)
         if reason != OK:
             return k, reason
-        admit(k, vf, vi, sf, si, cnt, cf, ci, cand, ev_f, ev_i, bufn)
-        step_pass(k, vf, vi, sf, si, cnt, gl, cf, ci, ev_f, ev_i, rec_f, rec_i, bufn,
+        admit(k, vf, vi, sf, si, cnt, c, cand, ev_f, ev_i, bufn)
+        step_pass(k, vf, vi, sf, si, cnt, gl, c, ev_f, ev_i, rec_f, rec_i, bufn,
                   xf, xi, False)
         k += 1
     return k, OK

@@ -22,7 +22,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -30,6 +30,9 @@ from .. import kernel as K
 from ..params import FORMS, LEADER_POLICIES, PREDECESSOR_MODELS
 from . import _kernel as SK
 from .scenario import NOMINALS, Candidates, Scenario, draw_candidates
+
+if TYPE_CHECKING:
+    from ..controller import Controller
 
 __all__ = ["SimResult", "simulate"]
 
@@ -94,30 +97,21 @@ class SimResult:
     reference: SimResult | None = None
 
 
-def _config_arrays(sc: Scenario, record_every: int) -> tuple[np.ndarray, np.ndarray]:
+def _config(sc: Scenario, record_every: int) -> SK.SimConfig:
+    """The compiled simulator's configuration: the controller's packed kernel settings
+    (:func:`cdqp.kernel.make_settings`, as :class:`cdqp.Controller` builds them) and the
+    scenario's own numbers."""
     p = sc.params
-    cf = np.zeros(SK.NCF)
-    cf[SK.F_VMIN], cf[SK.F_VMAX], cf[SK.F_AMIN], cf[SK.F_AMAX] = (p.v_min, p.v_max,
-                                                                  p.a_min, p.a_max)
-    cf[SK.F_DELTA], cf[SK.F_DT], cf[SK.F_EPS], cf[SK.F_LEN] = (p.delta, p.dt, p.safety_eps,
-                                                               p.vehicle_length)
-    cf[SK.F_MP0:SK.F_MP3 + 1] = sc.drag.kernel_params()
-    cf[SK.F_KDRAG] = sc.drag.k
-    cf[SK.F_PGAP] = sc.platoon_gap
-    cf[SK.F_PVTOL] = sc.platoon_speed_tol
+    settings = K.make_settings(p, sc.drag, FORMS.index(sc.form),
+                               PREDECESSOR_MODELS.index(sc.predecessor),
+                               LEADER_POLICIES.index(sc.leader_policy))
     idm = sc.idm
-    cf[SK.F_IDM_V0], cf[SK.F_IDM_T], cf[SK.F_IDM_A] = idm.v0, idm.T, idm.a
-    cf[SK.F_IDM_B], cf[SK.F_IDM_S0], cf[SK.F_IDM_EXP] = idm.b, idm.s0, idm.exponent
-    ci = np.zeros(SK.NCI, np.int64)
-    ci[SK.I_FORM] = FORMS.index(sc.form)
-    ci[SK.I_PRED] = PREDECESSOR_MODELS.index(sc.predecessor)
-    ci[SK.I_LEADER] = LEADER_POLICIES.index(sc.leader_policy)
-    ci[SK.I_CODE] = sc.drag.kernel_code
-    ci[SK.I_REC_EVERY] = record_every
-    ci[SK.I_NSTEPS] = sc.n_steps
-    ci[SK.I_NOMINAL] = NOMINALS.index(sc.nominal)
-    ci[SK.I_TASKS] = _task_bits(sc.filter_tasks)
-    return cf, ci
+    assert idm.v0 is not None  # set by Scenario.__post_init__
+    return SK.SimConfig(
+        settings, float(p.vehicle_length), float(sc.drag.k), float(sc.platoon_gap),
+        float(sc.platoon_speed_tol), float(idm.v0), float(idm.T), float(idm.a),
+        float(idm.b), float(idm.s0), float(idm.exponent), int(record_every),
+        int(sc.n_steps), NOMINALS.index(sc.nominal), _task_bits(sc.filter_tasks))
 
 
 def _task_bits(tasks: str | tuple[str, ...]) -> int:
@@ -233,7 +227,7 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
     gl = np.zeros(SK.NG)
     gl[SK.G_MIN_GAP] = np.inf
     gl[SK.G_MIN_GAP_BETWEEN] = np.inf
-    cf, ci = _config_arrays(scenario, record_every)
+    c = _config(scenario, record_every)
     if record_every:
         rows = (n_steps // record_every + 1) * max(1, min(cap, 4 * (m + 1)))
         n_rec = int(min(max(rows, 1024), 1 << 16))  # grows by flushing when full
@@ -249,7 +243,7 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
                          predecessor=scenario.predecessor,
                          leader_policy=scenario.leader_policy, backend=scenario.backend)
     # compile / load from cache outside the timed region
-    SK.run_chunk(0, 0, vf, vi, sf, si, cnt, gl, cf, ci, cand, buf.ev_f, buf.ev_i,
+    SK.run_chunk(0, 0, vf, vi, sf, si, cnt, gl, c, cand, buf.ev_f, buf.ev_i,
                  buf.rec_f, buf.rec_i, buf.bufn, xf, xi)
     bar = None
     if progress:
@@ -265,10 +259,11 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
         t0 = time.perf_counter()
         c0 = time.process_time()
         if use_python:
-            k_next, reason = _python_chunk(ctl, k, k1, vf, vi, sf, si, cnt, gl, cf, ci,
+            assert ctl is not None  # built above exactly when use_python
+            k_next, reason = _python_chunk(ctl, k, k1, vf, vi, sf, si, cnt, gl, c,
                                            cand, buf, scenario)
         else:
-            k_next, reason = SK.run_chunk(k, k1, vf, vi, sf, si, cnt, gl, cf, ci, cand,
+            k_next, reason = SK.run_chunk(k, k1, vf, vi, sf, si, cnt, gl, c, cand,
                                           buf.ev_f, buf.ev_i, buf.rec_f, buf.rec_i,
                                           buf.bufn, xf, xi)
         sim_time += time.perf_counter() - t0
@@ -303,7 +298,10 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
     return result
 
 
-def _python_chunk(ctl, k0, k1, vf, vi, sf, si, cnt, gl, cf, ci, cand, buf, scenario):
+def _python_chunk(ctl: Controller, k0: int, k1: int, vf: np.ndarray, vi: np.ndarray,
+                  sf: np.ndarray, si: np.ndarray, cnt: np.ndarray, gl: np.ndarray,
+                  c: SK.SimConfig, cand: np.ndarray, buf: _Buffers,
+                  scenario: Scenario) -> tuple[int, int]:
     """The decision step in Python through ``ctl.solve`` (any backend)."""
     from ..state import VehicleState
     from ._decide import idm_accel
@@ -316,10 +314,10 @@ def _python_chunk(ctl, k0, k1, vf, vi, sf, si, cnt, gl, cf, ci, cand, buf, scena
     cond_bits = {name: 1 << j for j, name in enumerate(K.COND_NAMES)}
     L = scenario.params.vehicle_length
     for k in range(k0, k1):
-        reason = SK.capacity_check(k, vf, cnt, cf, ci, cand, buf.ev_f, buf.rec_f, buf.bufn)
+        reason = SK.capacity_check(k, vf, cnt, c, cand, buf.ev_f, buf.rec_f, buf.bufn)
         if reason != SK.OK:
             return k, reason
-        SK.admit(k, vf, vi, sf, si, cnt, cf, ci, cand, buf.ev_f, buf.ev_i, buf.bufn)
+        SK.admit(k, vf, vi, sf, si, cnt, c, cand, buf.ev_f, buf.ev_i, buf.bufn)
         n = int(cnt[SK.C_N])
         t = k * scenario.params.dt
         xf = np.zeros((SK.NXF, max(n, 1)))
@@ -351,13 +349,15 @@ def _python_chunk(ctl, k0, k1, vf, vi, sf, si, cnt, gl, cf, ci, cand, buf, scena
             xi[SK.XI_DROP, i] = sum(row_bits[x] for x in r.dropped)
             xi[SK.XI_COND, i] = sum(cond_bits[x] for x in r.conditions)
             xi[SK.XI_REL, i] = int(r.deadline_relaxed)
-        SK.step_pass(k, vf, vi, sf, si, cnt, gl, cf, ci, buf.ev_f, buf.ev_i, buf.rec_f,
+        SK.step_pass(k, vf, vi, sf, si, cnt, gl, c, buf.ev_f, buf.ev_i, buf.rec_f,
                      buf.rec_i, buf.bufn, xf, xi, True)
     return k1, SK.OK
 
 
-def _assemble(scenario, seed, candidates, buf, sf, si, cnt, gl, record_every, final_t,
-              wall0, sim_time, vf, vi, sim_cpu) -> SimResult:
+def _assemble(scenario: Scenario, seed: int | np.random.Generator, candidates: Candidates,
+              buf: _Buffers, sf: np.ndarray, si: np.ndarray, cnt: np.ndarray, gl: np.ndarray,
+              record_every: int, final_t: float, wall0: float, sim_time: float,
+              vf: np.ndarray, vi: np.ndarray, sim_cpu: float) -> SimResult:
     ev_f, ev_i = buf.events()
     order = np.argsort(ev_f[0], kind="stable")
     events = {"time": ev_f[0][order], "vehicle_id": ev_i[0][order],

@@ -495,6 +495,7 @@ def draw_candidates(scenario: Scenario, seed: int | np.random.Generator) -> Cand
         sel = e_idx == j
         x_idx = np.minimum((U[sel, 2] * exits.size).astype(np.int64), exits.size - 1)
         exit_[sel] = exits[x_idx]
+    assert scenario.initial_speed is not None  # set by Scenario.__post_init__
     s_lo, s_hi = scenario.initial_speed
     speed = s_lo + (s_hi - s_lo) * U[:, 3]
     cat = np.concatenate
@@ -513,6 +514,7 @@ def _draw_initial(scenario: Scenario, rng: np.random.Generator) -> tuple[np.ndar
     speed = np.empty(n)
     exit_ = np.empty(n)
     u = rng.random((n, 4)) if n else np.empty((0, 4))
+    assert scenario.initial_speed is not None  # set by Scenario.__post_init__
     s_lo, s_hi = scenario.initial_speed
     x = scenario.road_length - 1.0
     placed = 0
@@ -603,8 +605,8 @@ def entry_feasible(scenario: Scenario | Params, position: float, speed: float,
     else:
         p = scenario
         form = form or "sampled"
-    code = entry_code(FORMS.index(form), p.v_min, p.v_max, p.a_min, p.a_max, p.delta,
-                      p.dt, p.safety_eps, p.vehicle_length, float(position), float(speed),
+    settings = K.make_settings(p, ZabatDrag(), FORMS.index(form))  # (no drag row used)
+    code = entry_code(settings, float(p.vehicle_length), float(position), float(speed),
                       ahead is not None, *(ahead or (0.0, 0.0)), behind is not None,
                       *(behind or (0.0, 0.0)))
     return EntryDecision(code == 0, ENTRY_REASONS[code])

@@ -11,7 +11,7 @@ chosen every vehicle's final row set, a QP backend re-solves the final problems 
 with ``G`` block diagonal (one block of rows per vehicle; every row touches only its
 vehicle's ``a_i``), built as a ``scipy.sparse`` CSC matrix. ``t_i`` is the policy's
 target (0 for followers; ``accel_min``/``accel_max``/0 for braking, late and cruising
-leaders, as in :meth:`cdqp.controller.Controller._final_problem`). Vehicles in an
+leaders, as in :meth:`cdqp.Controller.final_problem`). Vehicles in an
 emergency are not sent to the solver (their rows conflict by definition); their answer
 stays the closed form's maximum braking.
 
@@ -30,6 +30,7 @@ own stationarity/complementarity residuals; a vehicle that fails gets status
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 
 import numba
@@ -43,7 +44,7 @@ from ..problem import QP
 # the compiled bounds kernel below compiles cdqp.kernel in: keep its cache honest
 invalidate_stale_cache(__file__, *K.SOURCES)
 
-__all__ = ["batch_bounds", "final_masks", "final_targets", "snap", "solve_batch_with_backend"]
+__all__ = ["batch_bounds", "final_problems", "snap", "solve_batch_with_backend"]
 
 #: rows that become lines of ``G`` (accel_min/accel_max are the variable bounds)
 G_ROWS = np.array([k for k in range(K.N_ROWS) if k not in (K.ACCEL_MIN, K.ACCEL_MAX)])
@@ -51,26 +52,25 @@ _SIGN = np.array([1.0 if up else -1.0 for up in K.ROW_IS_UPPER])
 
 
 @numba.njit(cache=True)
-def _bounds_kernel(form, pred, v_min, v_max, a_min, a_max, delta, dt, safety_eps,
-                   code, p0, p1, p2, p3, v, has_ahead, gap, v_ahead, a_ahead, ratio_in,
-                   has_dl, position, exit_position, deadline, t, out):  # pragma: no cover
+def _bounds_kernel(s, v, has_ahead, gap, v_ahead, a_ahead, ratio_in, has_dl, position,
+                   exit_position, deadline, t, out):  # pragma: no cover
     for i in range(v.shape[0]):
         if has_ahead[i]:
-            r = ratio_in[i] if code == 0 else K.flow_ratio_builtin(
-                code, p0, p1, p2, p3, v[i], gap[i] if gap[i] > 0.0 else 0.0)
+            r = ratio_in[i] if s.drag_code == 0 else K.flow_ratio_builtin(
+                s.drag_code, s.mp0, s.mp1, s.mp2, s.mp3, v[i],
+                gap[i] if gap[i] > 0.0 else 0.0)
         else:
             r = 0.0
-        b, _, _, _ = K.build_bounds(form, pred, v_min, v_max, a_min, a_max, delta, dt,
-                                    safety_eps, v[i], has_ahead[i], gap[i], v_ahead[i],
-                                    a_ahead[i], r, has_dl[i], position[i], exit_position[i],
-                                    deadline[i], t[i])
-        for k in range(9):
+        b = K.build_rows(s, K.Sample(v[i], has_ahead[i], gap[i], v_ahead[i], a_ahead[i], r,
+                                     has_dl[i], position[i], exit_position[i], deadline[i],
+                                     t[i])).bounds
+        for k in range(K.N_ROWS):
             out[i, k] = b[k]
 
 
 def batch_bounds(controller, v, has_ahead, gap, v_ahead, a_ahead, has_dl, position,
                  exit_position, deadline, t) -> np.ndarray:
-    """The nine row bounds of every vehicle, shape (N, 9), from :func:`kernel.build_bounds`.
+    """The row bounds of every vehicle, shape (N, N_ROWS), from :func:`kernel.build_bounds`.
 
     Arguments are the arrays :meth:`cdqp.Controller.solve_batch` passes (``NaN`` gap /
     deadline = absent).
@@ -85,8 +85,7 @@ def batch_bounds(controller, v, has_ahead, gap, v_ahead, a_ahead, has_dl, positi
     else:
         ratio = np.zeros(n)
     out = np.empty((n, K.N_ROWS))
-    _bounds_kernel(controller._form, controller._pred, *controller._pargs, code,
-                   *controller._kparams, v, has_ahead, g,
+    _bounds_kernel(controller.settings, v, has_ahead, g,
                    np.where(has_ahead, v_ahead, 0.0), a_ahead,
                    np.ascontiguousarray(ratio, dtype=float), has_dl, position, exit_position,
                    np.where(has_dl, deadline, 0.0), t, out)
@@ -99,37 +98,34 @@ def present_masks(bounds: np.ndarray) -> np.ndarray:
     return (finite.astype(np.int64) << np.arange(K.N_ROWS)).sum(axis=1)
 
 
-def final_masks(bounds: np.ndarray, role: np.ndarray, dropped: np.ndarray,
-                has_ahead: np.ndarray, tasks: int = -1) -> np.ndarray:
-    """The rows of every vehicle's final problem, as bit masks, shape (N,).
-
-    The same rule as :meth:`cdqp.controller.Controller.final_problem_of`: every present
-    row the controller or filter keeps (``tasks``: see
-    :func:`cdqp.controller.task_rows`), minus the dropped ones, minus ``flow_leader`` for
-    a follower or ``flow`` for a leader, minus the safety rows for a vehicle with nobody
-    ahead.
-    """
-    from ..controller import task_rows
-
-    allowed = np.where(role == K.FOLLOWER, task_rows(tasks, K.FOLLOWER),
-                       task_rows(tasks, K.LEADER)).astype(np.int64)
-    mask = allowed & ~dropped.astype(np.int64)
-    mask &= ~np.where(role == K.FOLLOWER, 1 << K.FLOW_LEADER, 1 << K.FLOW)
-    mask &= ~np.where(has_ahead, 0, (1 << K.SAFETY) | (1 << K.SAFETY_IN_STEP))
-    return mask & present_masks(bounds)
+@numba.njit(cache=True)
+def _final_kernel(bounds, has_ahead, role, dropped, cond, lo, hi, tasks, leader_policy,
+                  nominal, use_nominal, out_mask, out_target, out_thin):  # pragma: no cover
+    for i in range(bounds.shape[0]):
+        m, t, thin = K.final_rows(bounds[i], has_ahead[i], role[i], dropped[i], cond[i],
+                                  lo[i], hi[i], tasks, leader_policy,
+                                  nominal[i] if use_nominal else math.nan)
+        out_mask[i] = m
+        out_target[i] = t
+        out_thin[i] = thin
 
 
-def final_targets(bounds: np.ndarray, role: np.ndarray, conditions: np.ndarray,
-                  leader_policy: int) -> np.ndarray:
-    """The point each vehicle's objective ``1/2 (a - t)^2`` pulls towards [m/s^2].
-
-    Followers: 0 (Problem 1). Leaders: ``accel_max`` when late, ``accel_min`` with the
-    ``brake`` policy, 0 with ``cruise``.
-    """
-    late = (conditions >> K.LATE_LEADER) & 1 == 1
-    lead = np.where(late, bounds[:, K.ACCEL_MAX],
-                    bounds[:, K.ACCEL_MIN] if leader_policy == K.LEADER_BRAKE else 0.0)
-    return np.where(role == K.LEADER, lead, 0.0)
+def final_problems(controller, bounds: np.ndarray, result, has_ahead: np.ndarray,
+                   tasks: int = -1, nominal: np.ndarray | None = None):
+    """Every vehicle's final problem: row masks (N,), objective targets (N,) [m/s^2] and
+    whether its interval is empty by rounding (N,), by :func:`cdqp.kernel.final_rows`
+    (the rule of :meth:`cdqp.Controller.final_problem`)."""
+    n = bounds.shape[0]
+    mask = np.empty(n, np.int64)
+    target = np.empty(n)
+    thin = np.empty(n, np.bool_)
+    use_nom = nominal is not None
+    _final_kernel(np.ascontiguousarray(bounds), np.ascontiguousarray(has_ahead, np.bool_),
+                  result.role, result.dropped, result.conditions, result.lo, result.hi,
+                  int(tasks), controller.settings.leader_policy,
+                  np.ascontiguousarray(nominal, float) if use_nom else np.zeros(1),
+                  use_nom, mask, target, thin)
+    return mask, target, thin
 
 
 def block_qp(bounds: np.ndarray, masks: np.ndarray, targets: np.ndarray):
@@ -229,16 +225,12 @@ def solve_batch_with_backend(backend, controller, result, v, has_ahead, gap, v_a
     n = v.shape[0]
     bounds = batch_bounds(controller, v, has_ahead, gap, v_ahead, a_ahead, has_dl,
                           position, exit_position, deadline, t)
-    masks = final_masks(bounds, result.role, result.dropped, has_ahead, tasks)
+    masks, targets, thin = final_problems(controller, bounds, result, has_ahead, tasks,
+                                          nominal)
     # an interval empty by less than FEAS_TOL (accepted by the policy) is sent as the
-    # point [hi, hi], as in Controller._final_problem
-    with np.errstate(invalid="ignore"):  # (an emergency's hi may be -inf: not thin)
-        thin = ((result.lo > result.hi)
-                & (result.lo <= result.hi + K.FEAS_TOL * (1 + np.abs(result.hi))))
+    # point [hi, hi], as in Controller.final_problem
     thin = thin[:, None] & ~np.array(K.ROW_IS_UPPER)[None, :]
     bounds = np.where(thin, np.minimum(bounds, result.hi[:, None]), bounds)
-    targets = (final_targets(bounds, result.role, result.conditions, controller._leader)
-               if nominal is None else nominal)
     solve_idx = np.flatnonzero(result.status != K.EMERGENCY)
     accel = result.accel.copy()
     failed = np.zeros(n, dtype=bool)

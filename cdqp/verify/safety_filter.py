@@ -207,10 +207,10 @@ def _project_one(pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps, 
     outside_bounds)``."""
     brake = -a_min
     h = (a_max - a_min) / (n_grid - 1)
-    bounds, g, _h_d, _passed, oom = zoh.build_bounds_ext_nb(
-        K.FORM_SAMPLED, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps,
-        vi, True, gi, pi, aa, 0.0, False, 0.0, 0.0, 0.0, 0.0)
-    res = zoh.filter_decide_nb(bounds, g, True, nom, oom)
+    st = K.Settings(K.FORM_SAMPLED, pred_model, 0, v_min, v_max, a_min, a_max, delta, dt,
+                    safety_eps, 0, 0.0, 0.0, 0.0, 0.0)  # (no flow row: no drag model)
+    rows = zoh.build_rows_nb(st, K.sample(vi, True, gi, pi, aa))
+    res = zoh.filter_decide_nb(rows, nom)
     a = res[0] + answer_offset
     # ---- independent: the predecessor's period and the row tests ----
     if pred_model == K.PRED_COMMUNICATED and not math.isnan(aa):

@@ -109,9 +109,15 @@ def check_lemma1(params, drag, n, *, seed=0, backend="closed_form"):
 
 
 @numba.njit(cache=True)
-def _platoon_one(form, pred_model, leader_policy, v_min, v_max, a_min, a_max, delta, dt,
-                 safety_eps, model_code, mp0, mp1, mp2, mp3, v, gap, vp, n_steps, tol_v,
-                 tol_gap):
+def _platoon_one(s, v, gap, vp, n_steps, tol_v, tol_gap):
+    pred_model = s.pred_model
+    leader_policy = s.leader_policy
+    v_min = s.v_min
+    v_max = s.v_max
+    a_min = s.a_min
+    delta = s.delta
+    dt = s.dt
+    safety_eps = s.safety_eps
     brake = -a_min
     communicated = pred_model == K.PRED_COMMUNICATED
     flags = 0
@@ -121,18 +127,13 @@ def _platoon_one(form, pred_model, leader_policy, v_min, v_max, a_min, a_max, de
     formed = -1
     while k < n_steps:
         # the leader decides first (nobody ahead of it)
-        lb, lg, lh, lp = K.build_bounds_nb(form, pred_model, v_min, v_max, a_min, a_max,
-                                           delta, dt, safety_eps, vp, False, 0.0, 0.0,
-                                           math.nan, 0.0, False, 0.0, 0.0, 0.0, 0.0)
-        a_l = K.decide_nb(lb, lg, lh, lp, False, False, False, leader_policy)[0]
+        a_l = K.decide_nb(K.build_rows_nb(s, K.sample(vp)), False, leader_policy)[0]
         if a_l > 1e-12:
             flags |= FLAG_LEMMA1
         a_comm = a_l if communicated else math.nan
-        ratio = K.flow_ratio_builtin(model_code, mp0, mp1, mp2, mp3, v, gap)
-        bounds, g, h_d, passed = K.build_bounds_nb(
-            form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps,
-            v, True, gap, vp, a_comm, ratio, False, 0.0, 0.0, 0.0, 0.0)
-        res = K.decide_nb(bounds, g, h_d, passed, True, False, False, leader_policy)
+        ratio = K.flow_ratio_builtin(s.drag_code, s.mp0, s.mp1, s.mp2, s.mp3, v, gap)
+        rows = K.build_rows_nb(s, K.sample(v, True, gap, vp, a_comm, ratio))
+        res = K.decide_nb(rows, False, leader_policy)
         a = res[0]
         if res[1] == K.EMERGENCY:
             flags |= FLAG_EMERGENCY
@@ -163,14 +164,10 @@ def _platoon_one(form, pred_model, leader_policy, v_min, v_max, a_min, a_max, de
 
 
 @numba.njit(cache=True, parallel=True)
-def _platoon_kernel(form, pred_model, leader_policy, v_min, v_max, a_min, a_max, delta, dt,
-                    safety_eps, model_code, mp0, mp1, mp2, mp3, v0, gap0, vp0, n_steps,
-                    tol_v, tol_gap, out_flags, out_formed, out_min_margin, out_min_vhat,
-                    out_vhat_end, out_gap_end):
+def _platoon_kernel(s, v0, gap0, vp0, n_steps, tol_v, tol_gap, out_flags, out_formed,
+                    out_min_margin, out_min_vhat, out_vhat_end, out_gap_end):
     for i in numba.prange(v0.shape[0]):
-        r = _platoon_one(form, pred_model, leader_policy, v_min, v_max, a_min, a_max,
-                         delta, dt, safety_eps, model_code, mp0, mp1, mp2, mp3, v0[i],
-                         gap0[i], vp0[i], n_steps, tol_v, tol_gap)
+        r = _platoon_one(s, v0[i], gap0[i], vp0[i], n_steps, tol_v, tol_gap)
         out_flags[i] = r[0]
         out_formed[i] = r[1]
         out_min_margin[i] = r[2]
@@ -214,10 +211,10 @@ def check_theorem2(params, drag, v, gap, v_ahead, *, predecessor="communicated",
     out = {"flags": np.zeros(n, np.int64), "formed": np.zeros(n, np.int64),
            "min_margin": np.zeros(n), "min_vhat": np.zeros(n), "vhat_end": np.zeros(n),
            "gap_end": np.zeros(n)}
-    _platoon_kernel(FORMS.index("sampled"), PREDECESSOR_MODELS.index(predecessor),
-                    LEADER_POLICIES.index(leader_policy), p.v_min, p.v_max, p.a_min,
-                    p.a_max, p.delta, p.dt, p.safety_eps, drag.kernel_code,
-                    *drag.kernel_params(), np.ascontiguousarray(v, dtype=float),
+    s = K.make_settings(p, drag, FORMS.index("sampled"),
+                        PREDECESSOR_MODELS.index(predecessor),
+                        LEADER_POLICIES.index(leader_policy))
+    _platoon_kernel(s, np.ascontiguousarray(v, dtype=float),
                     np.ascontiguousarray(gap, dtype=float),
                     np.ascontiguousarray(v_ahead, dtype=float),
                     math.ceil(horizon / p.dt), float(tol_v), float(tol_gap),
@@ -258,7 +255,7 @@ def _feasible_point(bounds, mask, cands, n_c, tol):
     for c in range(n_c):
         a = cands[c]
         ok = True
-        for r in range(9):
+        for r in range(K.N_ROWS):
             if not (mask >> r) & 1:
                 continue
             b = bounds[r]
@@ -275,22 +272,22 @@ def _feasible_point(bounds, mask, cands, n_c, tol):
 
 
 @numba.njit(cache=True, parallel=True)
-def bruteforce_kernel(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps,
-                      model_code, mp0, mp1, mp2, mp3, v, gap, v_ahead, a_ahead, has_dl,
-                      position, exit_position, deadline, t, n_grid, out_ctl_bits,
-                      out_brute_bits, out_brute_infeasible):
+def bruteforce_kernel(s, v, gap, v_ahead, a_ahead, has_dl, position, exit_position,
+                      deadline, t, n_grid, out_ctl_bits, out_brute_bits, out_brute_infeasible):
     """Per state: the controller's conflict bits, brute-force's, and brute feasibility."""
+    a_min = s.a_min
+    a_max = s.a_max
     tol = K.FEAS_TOL
     for i in numba.prange(v.shape[0]):
-        ratio = K.flow_ratio_builtin(model_code, mp0, mp1, mp2, mp3, v[i], gap[i])
-        bounds, g, h_d, passed = K.build_bounds_nb(
-            form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps, v[i],
-            True, gap[i], v_ahead[i], a_ahead[i], ratio, has_dl[i], position[i],
-            exit_position[i], deadline[i], t[i])
-        res = K.decide_nb(bounds, g, h_d, passed, True, has_dl[i], False, 0)
+        ratio = K.flow_ratio_builtin(s.drag_code, s.mp0, s.mp1, s.mp2, s.mp3, v[i], gap[i])
+        rows = K.build_rows_nb(s, K.Sample(v[i], True, gap[i], v_ahead[i], a_ahead[i],
+                                           ratio, has_dl[i], position[i], exit_position[i],
+                                           deadline[i], t[i]))
+        bounds = rows.bounds
+        res = K.decide_nb(rows, False, 0)
         out_ctl_bits[i] = res[5] & CONFLICT_BITS
         present = 0
-        for r in range(9):
+        for r in range(K.N_ROWS):
             b = bounds[r]
             if (K.LOWER_MASK >> r) & 1:
                 if b > -INF:
@@ -298,11 +295,11 @@ def bruteforce_kernel(form, pred_model, v_min, v_max, a_min, a_max, delta, dt, s
             elif b < INF:
                 present |= 1 << r
         present &= ~(1 << K.FLOW_LEADER)
-        cands = np.empty(n_grid + 9)
+        cands = np.empty(n_grid + K.N_ROWS)
         for c in range(n_grid):
             cands[c] = a_min + (a_max - a_min) * c / (n_grid - 1)
         n_c = n_grid
-        for r in range(9):
+        for r in range(K.N_ROWS):
             if (present >> r) & 1:
                 cands[n_c] = bounds[r]
                 n_c += 1
@@ -375,9 +372,9 @@ def check_infeasibility_bruteforce(params, drag, n, *, seed=0, n_grid=2001):
         ctl_bits = np.zeros(n, np.int64)
         brute_bits = np.zeros(n, np.int64)
         brute_inf = np.zeros(n, np.bool_)
-        bruteforce_kernel(FORMS.index(form), PREDECESSOR_MODELS.index("communicated"),
-                          p.v_min, p.v_max, p.a_min, p.a_max, p.delta, p.dt, p.safety_eps,
-                          drag.kernel_code, *drag.kernel_params(), v, gap, va, a_ahead,
+        bruteforce_kernel(K.make_settings(p, drag, FORMS.index(form),
+                                          PREDECESSOR_MODELS.index("communicated")),
+                          v, gap, va, a_ahead,
                           has_dl, position, exit_position, deadline, t, int(n_grid),
                           ctl_bits, brute_bits, brute_inf)
         verdict = (ctl_bits != 0) != brute_inf

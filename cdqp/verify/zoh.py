@@ -33,6 +33,7 @@ import math
 
 import numba
 import numpy as np
+from numba.cpython.unsafe.tuple import tuple_setitem
 from numba.extending import register_jitable
 
 from .. import kernel as K
@@ -88,17 +89,16 @@ SPEED_TOL = 1e-9
 
 #: compiled once (and cached) for every verify kernel that calls them: numba otherwise
 #: compiles a ``register_jitable`` function into each caller (``decide_filter`` alone
-#: takes minutes). ``build_bounds_ext_nb`` is cached with cdqp/kernel.py's entries.
-build_bounds_ext_nb = numba.njit(cache=True)(K.build_bounds_ext)
+#: takes minutes). ``build_rows_nb`` is cached with cdqp/kernel.py's entries.
+build_rows_nb = K.build_rows_nb
 
 
 @numba.njit(cache=True)
-def filter_decide_nb(bounds, g, has_ahead, nominal, oom):
+def filter_decide_nb(rows, nominal):
     """The safety filter of ``nominal`` [m/s^2] on built rows: hard rows only, no
     deadline (:func:`cdqp.kernel.decide_filter`, ``tasks = 0``), with the out-of-model
-    conditions ``oom`` folded in (:func:`cdqp.kernel.with_out_of_model`)."""
-    return K.with_out_of_model(K.decide_filter(bounds, g, -INF, False, has_ahead, False,
-                                               False, 0, nominal), oom)
+    conditions folded in (:func:`cdqp.kernel.with_out_of_model`)."""
+    return K.with_out_of_model(K.decide_filter(rows, False, 0, nominal), rows.oom)
 
 
 @register_jitable
@@ -273,8 +273,8 @@ def nominal_accel(policy, a_min, a_max, hi, g, seed, i, k):
 @register_jitable
 def _with_fault(bounds, variant, safety_offset, v, gap, vp, a_p, communicated, v_min,
                 brake, dt, delta):
-    b5 = bounds[5]
-    b6 = bounds[6]
+    b5 = bounds[K.SAFETY]
+    b6 = bounds[K.SAFETY_IN_STEP]
     if variant == VARIANT_PAPER_GS:
         disp, v_end = K.predecessor_step(vp, a_p, dt, v_min, brake, not communicated)
         b5 = paper_gs_bound(v, gap, disp, v_end, v_min, brake, dt, delta)
@@ -284,8 +284,7 @@ def _with_fault(bounds, variant, safety_offset, v, gap, vp, a_p, communicated, v
         b5 = INF
         b6 = INF
     b5 = b5 + safety_offset
-    return (bounds[0], bounds[1], bounds[2], bounds[3], bounds[4], b5, b6, bounds[7],
-            bounds[8])
+    return tuple_setitem(tuple_setitem(bounds, K.SAFETY, b5), K.SAFETY_IN_STEP, b6)
 
 
 @numba.njit(cache=True)
@@ -295,6 +294,8 @@ def _roll_one(i, form, pred_model, scenario, leader_policy, v_min, v_max, a_min,
               safety_offset, variant, nominal_policy):
     """One state's rollout (see :func:`rollout`); returns its record as a tuple."""
     filt = nominal_policy >= 0
+    st = K.Settings(form, pred_model, leader_policy, v_min, v_max, a_min, a_max, delta, dt,
+                    safety_eps, model_code, mp0, mp1, mp2, mp3)
     brake = -a_min
     communicated = pred_model == K.PRED_COMMUNICATED
     has_ahead = True
@@ -368,9 +369,10 @@ def _roll_one(i, form, pred_model, scenario, leader_policy, v_min, v_max, a_min,
             a2 = 0.0
             a_comm = math.nan
             ratio = 0.0
-        bounds, g, h_d, passed, oom = build_bounds_ext_nb(
-            form, pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps,
-            v, has_ahead, gap, vp, a_comm, ratio, False, 0.0, 0.0, 0.0, 0.0)
+        rows = build_rows_nb(st, K.sample(v, has_ahead, gap if has_ahead else 0.0,
+                                          vp if has_ahead else 0.0, a_comm, ratio))
+        bounds = rows.bounds
+        g = rows.g
         if has_ahead and (variant != VARIANT_CONTROLLER or safety_offset != 0.0):
             a_p = a_comm if communicated else a_min
             bounds = _with_fault(bounds, variant, safety_offset, v, gap, vp, a_p,
@@ -381,7 +383,7 @@ def _roll_one(i, form, pred_model, scenario, leader_policy, v_min, v_max, a_min,
         for r in range(K.N_ROWS):
             if not (K.HARD_MASK >> r) & 1:
                 continue
-            if not has_ahead and (r == K.SAFETY or r == K.SAFETY_IN_STEP):
+            if not has_ahead and (K.AHEAD_MASK >> r) & 1:
                 continue
             b = bounds[r]
             if (K.LOWER_MASK >> r) & 1:
@@ -400,14 +402,14 @@ def _roll_one(i, form, pred_model, scenario, leader_policy, v_min, v_max, a_min,
         if filt:
             nominal = nominal_accel(nominal_policy, a_min, a_max, hi_h,
                                     g if has_ahead else -INF, seed, i, k)
-            res = filter_decide_nb(bounds, g, has_ahead, nominal, oom)
+            res = filter_decide_nb(K.with_bounds(rows, bounds), nominal)
             a = res[0]
             status = res[1]
             if status != K.OPTIMAL and status != K.EMERGENCY:
                 step_flags |= FLAG_STATUS
         else:
             a, status, _role, _act, _dropped, _cond, _violated, _lo, _hi, _rel = \
-                K.decide_nb(bounds, g, h_d, passed, has_ahead, False, False, leader_policy)
+                K.decide_nb(K.with_bounds(rows, bounds), False, leader_policy)
             if a > 1e-12:
                 step_flags |= FLAG_LEMMA1
         if status == K.EMERGENCY:
