@@ -19,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import os
 from pathlib import Path
+from typing import Any
 
 __all__ = ["cache_dirs", "invalidate_stale_cache"]
 
@@ -34,9 +35,12 @@ def cache_dirs(module_file: str) -> tuple[Path, list[Path]]:
         from numba.core.caching import _CacheLocator
         from numba.misc.appdirs import AppDirs
 
+        # numba.core.config creates its settings at runtime, from the environment, so a
+        # type checker sees none of them: read them through an Any-typed name
+        cfg: Any = config
         sub = _CacheLocator.get_suitable_cache_subpath(str(src))
-        if config.CACHE_DIR:
-            configured = Path(config.CACHE_DIR) / sub
+        if cfg.CACHE_DIR:
+            configured = Path(cfg.CACHE_DIR) / sub
         user_dir = Path(AppDirs(appname="numba", appauthor=False).user_cache_dir) / sub
     except (ImportError, AttributeError, TypeError):  # pragma: no cover - numba changed
         pass

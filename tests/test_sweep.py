@@ -165,3 +165,24 @@ def test_cli_runs_a_sweep(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "executed 2" in text and "ok 2, failed 0" in text
     assert [r["params.delta"] for r in _table(tmp_path / "o")] == [2.5, 5.0]
+
+
+def test_table_and_runner_do_not_import_each_other():
+    """``table`` needs nothing of ``runner`` (flatten_summary lives in ``table``); ``runner``
+    imports ``table`` and keeps ``flatten_summary`` importable from itself."""
+    import ast
+    from pathlib import Path
+
+    from cdqp.sweep import runner, table
+
+    tree = ast.parse(Path(table.__file__).read_text("utf-8"))
+    imported = {(node.level, node.module) for node in ast.walk(tree)
+                if isinstance(node, ast.ImportFrom)}
+    imported |= {(0, a.name) for node in ast.walk(tree) if isinstance(node, ast.Import)
+                 for a in node.names}
+    assert (1, "runner") not in imported and (0, "cdqp.sweep.runner") not in imported
+    assert runner.flatten_summary is table.flatten_summary
+    assert table.flatten_summary({"config": {"x": 1}, "energy": {"total_J": 2.0},
+                                  "platoons": {"size_histogram_platoon_steps": {"2": 3}}}
+                                 ) == {"energy.total_J": 2.0,
+                                       "platoons.size_histogram_platoon_steps": '{"2": 3}'}

@@ -46,11 +46,15 @@ import tempfile
 import time
 from dataclasses import replace as dc_replace
 from pathlib import Path
-from typing import Any
+from types import ModuleType
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..errors import CdqpError
+
+if TYPE_CHECKING:
+    from ..sim.scenario import Candidates, Scenario
 
 __all__ = ["SumoBenchError", "format_table", "run_sumo_benchmark"]
 
@@ -74,7 +78,7 @@ def _steps_for(n: int, quick: bool) -> int:
 # ---- the shared road and population ----------------------------------------------------
 
 
-def _population(n: int, steps: int, seed: int = 0):
+def _population(n: int, steps: int, seed: int = 0) -> tuple[Scenario, Candidates]:
     """The scenario and candidates of ``n`` vehicles on a road long enough for ``steps``.
 
     Returns ``(scenario, candidates)``: the population sits in ``[0, L_pop)``; the road
@@ -100,7 +104,7 @@ def _population(n: int, steps: int, seed: int = 0):
     return sc, cand
 
 
-def _time_cdqp(sc, cand, steps: int) -> tuple[float, int]:
+def _time_cdqp(sc: Scenario, cand: Candidates, steps: int) -> tuple[float, int]:
     """Marginal stepping time [s] and vehicle-steps of ``steps`` periods (see module doc)."""
     from ..sim import simulate
 
@@ -118,7 +122,7 @@ def _time_cdqp(sc, cand, steps: int) -> tuple[float, int]:
 # ---- SUMO ------------------------------------------------------------------------------
 
 
-def _sumo():
+def _sumo() -> tuple[ModuleType, ModuleType]:
     try:
         import libsumo
         import sumolib
@@ -131,7 +135,7 @@ def _sumo():
 class _SumoRoad:
     """Network, vehicle type and population state file of one fleet size (in ``work``)."""
 
-    def __init__(self, sc, cand, work: Path) -> None:
+    def __init__(self, sc: Scenario, cand: Candidates, work: Path) -> None:
         libsumo, sumolib = _sumo()
         self.libsumo, self.sumolib = libsumo, sumolib
         p = sc.params

@@ -30,7 +30,11 @@ Exit status: 0 when SUMO reported no collision in the run of ``--mode``, 1 other
 from __future__ import annotations
 
 import argparse
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from ..sim.scenario import Scenario
+    from .sumo import SumoRun
 
 __all__ = ["add_arguments", "run", "split_sumo_config"]
 
@@ -60,8 +64,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-figures", action="store_true", help="skip the figures")
 
 
-def split_sumo_config(source: str, overrides: list[str]) -> tuple[Any, list[str],
-                                                                  dict[str, Any]]:
+def split_sumo_config(source: str, overrides: list[str]
+                      ) -> tuple[str | dict[str, Any], list[str], dict[str, Any]]:
     """Take the ``[sumo]`` table of a config file and the ``sumo.*`` overrides apart
     from the scenario's (the scenario itself rejects keys it does not know).
 
@@ -88,7 +92,7 @@ def split_sumo_config(source: str, overrides: list[str]) -> tuple[Any, list[str]
     from ..sim.config import BUILTIN_SCENARIOS, parse_override
 
     items: dict[str, Any] = {}
-    scenario_source: Any = source
+    scenario_source: str | dict[str, Any] = source
     path = Path(source)
     if source not in BUILTIN_SCENARIOS and path.is_file():
         import tomllib
@@ -139,7 +143,7 @@ def _backend(args: argparse.Namespace) -> str:
     return "traci" if (args.traci or args.gui) else "libsumo"
 
 
-def _run_control(args: argparse.Namespace, scenario: Any) -> int:
+def _run_control(args: argparse.Namespace, scenario: Scenario) -> int:
     import sys
     from pathlib import Path
 
@@ -188,14 +192,14 @@ def _run_control(args: argparse.Namespace, scenario: Any) -> int:
     return 1 if _collided(sumo_run) else 0
 
 
-def _collided(sumo_run: Any) -> bool:
+def _collided(sumo_run: SumoRun) -> bool:
     # any of SUMO's signals counts: colliding pairs, collision-output elements, or a
     # gap below delta in what SUMO reported
     return (sumo_run.n_collisions > 0 or sumo_run.collision_elements > 0
             or sumo_run.min_sumo_gap < sumo_run.scenario.params.delta - 1e-9)
 
 
-def _run_filter(args: argparse.Namespace, scenario: Any, items: dict[str, Any]) -> int:
+def _run_filter(args: argparse.Namespace, scenario: Scenario, items: dict[str, Any]) -> int:
     import sys
     from pathlib import Path
 

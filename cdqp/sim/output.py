@@ -27,6 +27,7 @@ from .. import kernel as K
 from .._outdir import staged_output
 from . import _kernel as SK
 from ._decide import ENTRY_REASONS
+from ._run import HasRecords
 from .config import scenario_to_toml
 from .engine import SimResult
 from .metrics import summarize
@@ -51,7 +52,7 @@ def _dict_column(codes: np.ndarray, names: tuple[str, ...]):
                                           pa.array(list(names)))
 
 
-def trajectories_table(result: SimResult):
+def trajectories_table(result: HasRecords):
     """The trajectory rows as a ``pyarrow.Table`` (None if recording was off)."""
     import pyarrow as pa
 

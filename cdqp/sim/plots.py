@@ -9,19 +9,28 @@ it drives alone. Plus speed and gap distributions. Matplotlib, Agg backend, PNG.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 
-from .engine import SimResult
+from ._run import RecordedRun
 
 __all__ = ["draw_all", "find_closeup_window", "platoon_heads"]
 
-_ONRAMP_STYLE = {"color": "0.35", "ls": "-.", "lw": 0.8}
-_OFFRAMP_STYLE = {"color": "0.35", "ls": ":", "lw": 1.0}
+
+class _LineStyle(TypedDict):
+    color: str
+    ls: str
+    lw: float
 
 
-def platoon_heads(records: dict[str, np.ndarray]) -> np.ndarray:
+_ONRAMP_STYLE: _LineStyle = {"color": "0.35", "ls": "-.", "lw": 0.8}
+_OFFRAMP_STYLE: _LineStyle = {"color": "0.35", "ls": ":", "lw": 1.0}
+
+
+def platoon_heads(records: Mapping[str, np.ndarray]) -> np.ndarray:
     """For each trajectory row, the id of the head of the physical platoon it is in.
 
     Rows of one period are stored front to back, so the head is the last row above
@@ -54,7 +63,7 @@ def _colour_for(head: np.ndarray, palette) -> np.ndarray:
     return np.asarray(palette)[(head * 7919) % len(palette)]
 
 
-def position_time(result: SimResult, t0: float, t1: float, path: Path, *,
+def position_time(result: RecordedRun, t0: float, t1: float, path: Path, *,
                   y_range: tuple[float, float] | None = None, title: str = "",
                   vehicles: np.ndarray | None = None, width: float = 7.0,
                   height: float = 4.2) -> None:
@@ -138,7 +147,7 @@ def position_time(result: SimResult, t0: float, t1: float, path: Path, *,
     plt.close(fig)
 
 
-def find_closeup_window(result: SimResult, ramp: float = 100.0, min_size: int = 4,
+def find_closeup_window(result: RecordedRun, ramp: float = 100.0, min_size: int = 4,
                         max_lag: float = 12.0) -> tuple[float, float, np.ndarray] | None:
     """A window where ``>= min_size`` vehicles that entered at ``ramp`` form one platoon.
 
@@ -195,7 +204,7 @@ def find_closeup_window(result: SimResult, ramp: float = 100.0, min_size: int = 
     return None
 
 
-def distributions(result: SimResult, path: Path) -> None:
+def distributions(result: RecordedRun, path: Path) -> None:
     """Histograms of speed and of gap (followers within 100 m)."""
     plt = _setup()
     r = result.records
@@ -226,7 +235,7 @@ def distributions(result: SimResult, path: Path) -> None:
     plt.close(fig)
 
 
-def draw_all(result: SimResult, out: Path) -> list[Path]:
+def draw_all(result: RecordedRun, out: Path) -> list[Path]:
     """Draw every figure of a run into directory ``out``; returns the paths."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -248,6 +257,7 @@ def draw_all(result: SimResult, out: Path) -> list[Path]:
         t0, t1, members = win
         p = out / "position_time_closeup.png"
         r = result.records
+        assert r is not None  # find_closeup_window found a window in the records
         top = r["position"][np.isin(r["vehicle_id"], members) & (r["t"] <= t1)].max()
         position_time(result, t0, t1, p,
                       y_range=(max(0.0, ramp - 30.0), min(sc.road_length, top + 40.0)),

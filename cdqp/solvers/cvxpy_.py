@@ -40,7 +40,19 @@ def _factor(P: np.ndarray) -> np.ndarray:
 
 
 class _Model:
+    """One cvxpy problem and its parameters (dense: ``L``, ``G`` parameters; sparse: ``L``
+    None and ``G`` a constant matrix; ``G``, ``h`` None without inequality rows)."""
+
     __slots__ = ("G", "L", "bounds", "h", "lb", "problem", "q", "ub", "x")
+    x: cp.Variable
+    L: cp.Parameter | None
+    q: cp.Parameter
+    lb: cp.Parameter
+    ub: cp.Parameter
+    G: cp.Parameter | sp.csc_matrix | None
+    h: cp.Parameter | None
+    bounds: list[cp.Constraint]
+    problem: cp.Problem
 
 
 class CvxpyBackend(Backend):
@@ -95,7 +107,9 @@ class CvxpyBackend(Backend):
         md.bounds = [md.x <= md.ub, md.x >= md.lb]
         md.problem = cp.Problem(
             cp.Minimize(0.5 * cp.sum_squares(md.L @ md.x) + md.q @ md.x), cons + md.bounds)
-        if not md.problem.is_dcp(dpp=True):  # pragma: no cover - modelling invariant
+        # a modelling invariant. The ignore: cvxpy annotates its @compute_once decorator as
+        # Callable[[T], R], which hides is_dcp's `dpp` keyword from type checkers
+        if not md.problem.is_dcp(dpp=True):  # type: ignore[call-arg]  # pragma: no cover
             raise BackendError("cvxpy model is not DPP; it would be re-canonicalised")
         return md
 
@@ -113,11 +127,13 @@ class CvxpyBackend(Backend):
         md.bounds = [md.x <= md.ub, md.x >= md.lb]
         obj = 0.5 * cp.quad_form(md.x, cp.psd_wrap(P)) + md.q @ md.x
         md.problem = cp.Problem(cp.Minimize(obj), cons + md.bounds)
-        if not md.problem.is_dcp(dpp=True):  # pragma: no cover - modelling invariant
+        # a modelling invariant (the ignore: see _dense_model)
+        if not md.problem.is_dcp(dpp=True):  # type: ignore[call-arg]  # pragma: no cover
             raise BackendError("cvxpy model is not DPP; it would be re-canonicalised")
         return md
 
     def _model(self, P, q, G, h, lb, ub, key) -> _Model:
+        k: tuple[Any, ...]
         if sp.issparse(G):
             k = ("sparse", key)
             md = self._models.get(k)
@@ -128,8 +144,10 @@ class CvxpyBackend(Backend):
         else:
             k = (q.shape[0], G.shape[0])
             md = self._models.get(k) or self._dense_model(*k)
+            assert md.L is not None  # a dense model: L, and G when m > 0, are parameters
             md.L.value = _factor(np.asarray(P, dtype=float))
             if G.shape[0]:
+                assert isinstance(md.G, cp.Parameter)
                 md.G.value = G
         self._models[k] = md
         md.q.value = q

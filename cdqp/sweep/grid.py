@@ -292,7 +292,7 @@ def load_grid(source: str | Path | Mapping[str, Any]) -> Grid:
     try:
         base_sc = load_scenario(base_src)
         base = scenario_to_dict(base_sc)
-        if tuple(base_sc.initial_speed) == (base_sc.params.v_min, base_sc.params.v_max):
+        if base_sc.initial_speed == (base_sc.params.v_min, base_sc.params.v_max):
             # the default (the speed bounds): leave it to follow a run's own params.v_min
             # and v_max, as `cdqp simulate --set params.v_min=...` does
             base.pop("initial_speed", None)

@@ -32,30 +32,9 @@ from typing import Any
 from .._outdir import make_dir
 from ..errors import ConfigError
 from .grid import Grid, RunSpec, apply_run_overrides, load_grid
+from .table import flatten_summary, write_table  # flatten_summary: still importable here
 
 __all__ = ["SweepResult", "execute_run", "flatten_summary", "run_sweep"]
-
-#: summary sections left out of the table (kept whole in the run file)
-_SKIP = ("config",)
-#: summary entries whose keys vary from run to run: stored as a JSON string column
-_AS_JSON = ("platoons.size_histogram_platoon_steps",)
-
-
-def flatten_summary(summary: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    """Flatten a run summary into dotted columns (``energy.saving_fraction``, ...)."""
-    out: dict[str, Any] = {}
-    for k, v in summary.items():
-        key = f"{prefix}{k}"
-        if not prefix and k in _SKIP:
-            continue
-        if key in _AS_JSON:
-            out[key] = json.dumps(v, sort_keys=True)
-        elif isinstance(v, Mapping):
-            out.update(flatten_summary(v, key + "."))
-        else:
-            out[key] = v
-    return out
-
 
 def execute_run(task: Mapping[str, Any]) -> dict[str, Any]:
     """Run one sweep run (in a worker) and return its record; never raises.
@@ -209,8 +188,6 @@ def run_sweep(grid: Grid | str | Path | Mapping[str, Any], out_dir: str | Path, 
                 own.close()
             if cluster is not None:
                 cluster.close()
-    from .table import write_table
-
     table_path = out / "results.parquet"
     rows = write_table([records[s.run_id] for s in specs if s.run_id in records], grid,
                        table_path)

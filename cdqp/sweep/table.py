@@ -13,18 +13,38 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 from .grid import Grid
 
-__all__ = ["records_to_rows", "write_table"]
+__all__ = ["flatten_summary", "records_to_rows", "write_table"]
+
+#: summary sections left out of the table (kept whole in the run file)
+_SKIP = ("config",)
+#: summary entries whose keys vary from run to run: stored as a JSON string column
+_AS_JSON = ("platoons.size_histogram_platoon_steps",)
+
+
+def flatten_summary(summary: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Flatten a run summary into dotted columns (``energy.saving_fraction``, ...)."""
+    out: dict[str, Any] = {}
+    for k, v in summary.items():
+        key = f"{prefix}{k}"
+        if not prefix and k in _SKIP:
+            continue
+        if key in _AS_JSON:
+            out[key] = json.dumps(v, sort_keys=True)
+        elif isinstance(v, Mapping):
+            out.update(flatten_summary(v, key + "."))
+        else:
+            out[key] = v
+    return out
 
 
 def records_to_rows(records: list[dict[str, Any]], grid: Grid) -> list[dict[str, Any]]:
     """Turn run records (see :func:`cdqp.sweep.runner.execute_run`) into flat rows."""
-    from .runner import flatten_summary
-
     rows = []
     for rec in records:
         row: dict[str, Any] = {"run_id": rec["run_id"], "status": rec["status"],
