@@ -523,8 +523,7 @@ class Controller:
     # ---- vectorised path -----------------------------------------------------------
     def solve_batch(self, v, gap=None, v_ahead=None, a_ahead=None, *, position=None,
                     exit_position=None, deadline=None, t=None,
-                    deadline_relaxed=None, out: BatchResult | None = None,
-                    _chain: bool = False, _closed: bool = False) -> BatchResult:
+                    deadline_relaxed=None, out: BatchResult | None = None) -> BatchResult:
         """Decide N vehicles' accelerations at once (compiled; on every core).
 
         The rows are built from the raw states inside the compiled kernel; nothing is
@@ -557,7 +556,7 @@ class Controller:
             (malformed numbers; with ``strict=True`` also states outside the model).
         """
         return self._batch(v, gap, v_ahead, a_ahead, position, exit_position, deadline, t,
-                           deadline_relaxed, out, _chain, _closed, -1, None)
+                           deadline_relaxed, out, None, False, -1, None)
 
     def filter_batch(self, a_nominal, v, gap=None, v_ahead=None, a_ahead=None, *,
                      tasks: str | tuple[str, ...] | list[str] = (), position=None,
@@ -589,12 +588,14 @@ class Controller:
         nominal = _as_1d("a_nominal", a_nominal)
         v = _as_1d("v", v, nominal.shape[0])
         return self._batch(v, gap, v_ahead, a_ahead, position, exit_position, deadline, t,
-                           deadline_relaxed, out, False, False, code, nominal)
+                           deadline_relaxed, out, None, False, code, nominal)
 
     def _batch(self, v, gap, v_ahead, a_ahead, position, exit_position, deadline, t,
-               deadline_relaxed, out, _chain, _closed, tasks, nominal) -> BatchResult:
+               deadline_relaxed, out, chain_ahead, _closed, tasks, nominal) -> BatchResult:
         """The batch entries' one body: the paper's controller (``tasks < 0``) or the
-        filter of ``nominal`` (shape (N,))."""
+        filter of ``nominal`` (shape (N,)); decided as a chain when ``chain_ahead`` (the
+        index of each vehicle's vehicle ahead, ``< i``, or -1) is given; no backend
+        re-solve when ``_closed``."""
         if out is not None and not isinstance(out, BatchResult):
             raise StateError("out", type(out).__name__,
                              "must be a BatchResult from an earlier solve_batch call")
@@ -608,7 +609,8 @@ class Controller:
             np.full(n, np.nan) if use_gap else dummy)
         use_a = a_ahead is not None
         a_ahead = _as_1d("a_ahead", a_ahead, n) if use_a else dummy
-        chain = _chain and not use_a and self._pred == K.PRED_COMMUNICATED
+        chain = (chain_ahead is not None and not use_a
+                 and self._pred == K.PRED_COMMUNICATED)
         use_dl = deadline is not None
         if use_dl:
             deadline = _as_1d("deadline", deadline, n)
@@ -643,7 +645,8 @@ class Controller:
         # previous result on error); chunks in index order, so the first error found in
         # the first failing chunk is the first in the batch
         ratio = dummy
-        inp = K.BatchInputs(v, use_gap, gap, v_ahead, use_a, a_ahead, chain, ratio, use_dl,
+        inp = K.BatchInputs(v, use_gap, gap, v_ahead, use_a, a_ahead, chain,
+                            chain_ahead if chain else np.zeros(1, np.int64), ratio, use_dl,
                             position, exit_position, deadline, t, use_rel, relaxed, use_nom,
                             nominal)
         found = _run_chunked(K.validate_batch, n, (self.settings, inp, self.strict))
@@ -795,21 +798,109 @@ class Controller:
             gap_in = _as_1d("gap", gap_in, n)
             gap[1:] = gap_in[1:]
         v_ahead[1:] = v[:-1]
+        return self._chain(v, gap, v_ahead, np.arange(-1, n - 1), position, exit_position,
+                           deadline, t, deadline_relaxed, tasks, nominal)
+
+    def solve_chain(self, v, gap, v_ahead, ahead, *, position=None, exit_position=None,
+                    deadline=None, t=None, deadline_relaxed=None) -> BatchResult:
+        """Decide N vehicles in the order of who follows whom (Assumption 3).
+
+        As :meth:`solve_batch`, but with the communicated predecessor model each vehicle
+        receives, as its ``a_ahead``, the action just decided for its vehicle ahead
+        ``ahead[i]`` — the paper's front-to-back decision, in one pass, for vehicles in
+        any order (a simulator's vehicle list, several lanes at once).
+
+        Parameters
+        ----------
+        v, gap, v_ahead : array_like, shape (N,)
+            Speeds [m/s], gaps [m] and speeds ahead [m/s] (``NaN`` gap = nobody ahead).
+        ahead : array_like of int, shape (N,)
+            Index of the vehicle ahead of vehicle ``i`` in this batch, or -1 (nobody
+            ahead, or one not in the batch: the worst case ``a_min`` is assumed for it).
+            Must not form a cycle.
+        position, exit_position, deadline, t, deadline_relaxed
+            As in :meth:`solve_batch` (``t`` may be one number).
+
+        Returns
+        -------
+        BatchResult
+            In the order given.
+
+        Raises
+        ------
+        StateError
+            On a malformed ``ahead`` (not integers, out of range, a cycle) or state,
+            naming the field and index as given.
+        """
+        v = _as_1d("v", v)
+        n = v.shape[0]
+        raw = np.asarray(ahead)
+        if raw.shape != (n,):
+            raise StateError("ahead", raw.shape, f"must have shape ({n},)")
+        if raw.dtype.kind not in "iu":
+            raise StateError("ahead", raw.dtype.name, "must be an array of integers "
+                             "(the index of the vehicle ahead, -1 for none)")
+        ahead_i = np.ascontiguousarray(raw, np.int64)
+        order, bad = K.chain_order(ahead_i)
+        if bad >= 0:
+            raise StateError(f"ahead[{bad}]", int(ahead_i[bad]),
+                             f"must be -1 or the index of another vehicle in [0, {n}) "
+                             "without a cycle of vehicles ahead of each other")
+        if t is not None and np.ndim(t) == 0:
+            t = np.full(n, check_finite("t", t, StateError), dtype=float)
+        if np.array_equal(order, np.arange(n)) and np.all(ahead_i < np.arange(n)):
+            return self._chain(v, gap, v_ahead, ahead_i, position, exit_position, deadline,
+                               t, deadline_relaxed, -1, None)
+        inv = np.empty(n, np.int64)
+        inv[order] = np.arange(n)
+        sel = ahead_i[order]
+        ahead_p = np.where(sel >= 0, inv[np.maximum(sel, 0)], -1)
+
+        def take(x):
+            return None if x is None else np.asarray(x)[order]
+
+        try:
+            res = self._chain(v[order], take(gap), take(v_ahead), ahead_p, take(position),
+                              take(exit_position), take(deadline), take(t),
+                              take(deadline_relaxed), -1, None)
+        except StateError as exc:  # name the index as given
+            f = exc.field
+            if f.endswith("]") and "[" in f:
+                name, idx = f[:-1].split("[", 1)
+                if idx.isdigit() and int(idx) < n:
+                    raise StateError(f"{name}[{int(order[int(idx)])}]", exc.value,
+                                     exc.rule) from None
+            raise
+        arrays = []
+        for arr in res.arrays():
+            back = np.empty_like(arr)
+            back[order] = arr
+            arrays.append(back)
+        return BatchResult(*arrays, backend=res.backend,  # type: ignore[arg-type, misc]
+                           messages={int(order[i]): m for i, m in res.messages.items()},
+                           a_nominal=None)
+
+    def _chain(self, v, gap, v_ahead, ahead, position, exit_position, deadline, t,
+               deadline_relaxed, tasks, nominal) -> BatchResult:
+        """Decide vehicles ordered so that ``ahead[i] < i`` (or -1) as a chain."""
+        n = v.shape[0]
         if self.backend.is_closed_form or n == 0:
             return self._batch(v, gap, v_ahead, None, position, exit_position, deadline, t,
-                               deadline_relaxed, None, True, False, tasks, nominal)
+                               deadline_relaxed, None, ahead, False, tasks, nominal)
         # a QP backend: one solve per vehicle, front to back, each given the backend's
         # own answer for the vehicle ahead
         first = self._batch(v, gap, v_ahead, None, position, exit_position, deadline, t,
-                            deadline_relaxed, None, False, True, tasks,
+                            deadline_relaxed, None, None, True, tasks,
                             nominal)  # validates all, no backend solve
+        gap = np.asarray(gap, float)
+        v_ahead = np.asarray(v_ahead, float)
         results: list[Result] = []
         for i in range(n):
             state: dict[str, Any] = {"v": float(v[i])}
-            if i > 0:
+            if not math.isnan(gap[i]):
                 state.update(gap=float(gap[i]), v_ahead=float(v_ahead[i]))
-                if self._pred == K.PRED_COMMUNICATED:
-                    state["a_ahead"] = results[-1].accel
+                if self._pred == K.PRED_COMMUNICATED and ahead[i] >= 0:
+                    state["a_ahead"] = results[int(ahead[i])].accel
             if deadline is not None and not math.isnan(float(np.asarray(deadline)[i])):
                 state.update(position=float(position[i]),
                              exit_position=float(np.asarray(exit_position)[i]),

@@ -34,6 +34,7 @@ import math
 from typing import Any, NamedTuple
 
 import numba
+import numpy as np
 from numba.extending import register_jitable
 
 from . import drag as _drag
@@ -1231,9 +1232,11 @@ class BatchInputs(NamedTuple):
     use_a: bool
     #: communicated accelerations ahead [m/s^2]
     a_ahead: Any
-    #: one lane, front to back: vehicle ``i``'s ``a_ahead`` is vehicle ``i - 1``'s
-    #: decided action (Assumption 3); the range must then be run in one piece
+    #: decide in a chain (Assumption 3): vehicle ``i``'s ``a_ahead`` is the action just
+    #: decided for vehicle ``ahead[i]`` (``< i``; -1: not in the batch, worst case); the
+    #: range must then be run in one piece
     chain: bool
+    ahead: Any
     #: flow ratios [1/s] of a Python drag model (``Settings.drag_code == 0``)
     ratio: Any
     use_dl: bool
@@ -1362,8 +1365,10 @@ def solve_batch_kernel(start, stop, s, inp, tasks, out):
         aa_i = math.nan
         if inp.use_a:
             aa_i = inp.a_ahead[i]
-        elif inp.chain and has_ahead and i > start:
-            aa_i = out.accel[i - 1]
+        elif inp.chain and has_ahead:
+            j = inp.ahead[i]
+            if 0 <= j < i:
+                aa_i = out.accel[j]
         r = 0.0
         if has_ahead and need_ratio:
             if s.drag_code == 0:
@@ -1413,6 +1418,38 @@ def solve_batch_kernel(start, stop, s, inp, tasks, out):
         out.g[i] = rows.g
 
 
+
+
+@numba.njit(cache=True)
+def chain_order(ahead):
+    """An order of the vehicles in which every vehicle comes after the one ahead of it
+    (``ahead[i]``: index of vehicle ``i``'s vehicle ahead, -1 for none): ``(order, bad)``
+    with ``bad = -1``, or ``bad`` the index of a vehicle on a cycle or pointing outside
+    ``[-1, N)`` (then ``order`` is meaningless). O(N)."""
+    n = ahead.shape[0]
+    depth = np.full(n, -1, np.int64)
+    stack = np.empty(n, np.int64)
+    for i in range(n):
+        j = ahead[i]
+        if j < -1 or j >= n or j == i:
+            return np.empty(0, np.int64), i
+    for i in range(n):
+        if depth[i] >= 0:
+            continue
+        top = 0
+        j = i
+        while j >= 0 and depth[j] < 0:  # walk up to a decided vehicle (or the front)
+            if top >= n:
+                return np.empty(0, np.int64), i  # longer than N: a cycle
+            stack[top] = j
+            top += 1
+            j = ahead[j]
+        d = depth[j] if j >= 0 else -1
+        while top > 0:
+            top -= 1
+            d += 1
+            depth[stack[top]] = d
+    return np.argsort(depth, kind="mergesort"), -1
 
 
 _ROW_NAME_TABLE: dict[int, tuple[str, ...]] = {}

@@ -92,8 +92,8 @@ def test_sumo_reports_collisions_of_an_unsafe_controller(tmp_path, monkeypatch):
     """The zero-collision bar can fail: full throttle for every follower crashes."""
 
     class Reckless(S.Controller):
-        def solve_batch(self, v, gap=None, *args, **kwargs):
-            res = super().solve_batch(v, gap, *args, **kwargs)
+        def solve_chain(self, v, gap, *args, **kwargs):
+            res = super().solve_chain(v, gap, *args, **kwargs)
             p = self.params
             follower = ~np.isnan(np.asarray(gap, float))
             gas = np.minimum(p.a_max, (p.v_max - np.asarray(v)) / p.dt)

@@ -39,7 +39,7 @@ from numba.extending import register_jitable
 
 from .. import kernel as _kernel
 from .._numba_cache import invalidate_stale_cache
-from ..errors import CdqpError, ParameterError
+from ..errors import CdqpError, ParameterError, VariantNotSupportedError
 from ..kernel import FEAS_TOL
 from ..problem import QP
 
@@ -346,6 +346,17 @@ def rows_interval(g_rows, h_rows, lo: float, hi: float) -> tuple[float, float, b
     return lo, hi, empty
 
 
+def interval_of(qp: QP) -> tuple[float, float]:
+    """``(lo, hi)`` of a one-variable QP's feasible set (``lo > hi``: infeasible)."""
+    if qp.n != 1:
+        raise VariantNotSupportedError(
+            f"the closed form solves one-variable problems; this one has {qp.n} "
+            f"variables {list(qp.var_names)}: choose a QP backend")
+    lo, hi, empty = rows_interval(qp.G.ravel().tolist(), qp.h.tolist(), qp.lb.item(0),
+                                  qp.ub.item(0))
+    return (math.inf, -math.inf) if empty else (lo, hi)
+
+
 @numba.njit(cache=True)
 def _check_scalar(p, qv, G, h, lo_b, hi_b, a, z, has_z, zb, tol, interval):
     """The KKT (and interval) check of one variable ``a`` with rows ``G[:, 0] a <= h``.
@@ -532,8 +543,6 @@ class Backend:
             primal, dual, comp, failure = check_kkt(qp.P, qp.q, G, qp.h, qp.lb, qp.ub, x,
                                                     raw.z, raw.z_box, tol)
             if not failure and qp.n == 1:
-                from .closed_form import interval_of
-
                 lo, hi = interval_of(qp)
                 a = float(x[0])
                 if not (lo - tol * (1 + abs(lo)) <= a <= hi + tol * (1 + abs(hi))):

@@ -47,7 +47,9 @@ class ClarabelBackend(Backend):
     Parameters
     ----------
     tolerance : float
-        Mapped to ``tol_gap_abs``/``tol_gap_rel`` (``tolerance**2``) and ``tol_feas``.
+        Mapped to ``tol_feas`` and ``tol_ktratio`` (``tolerance``) and to
+        ``tol_gap_abs``/``tol_gap_rel`` (``max(1e-6 tolerance, 1e-16)``: near a degenerate
+        optimum an interior point's error in ``a`` is about the square root of the gap).
     **options
         Further ``DefaultSettings`` attributes (override the tolerance's).
     """

@@ -14,7 +14,6 @@ in ``QP.meta["variant"]`` (:mod:`cdqp.variants`), are refused
 
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
@@ -22,23 +21,12 @@ import numpy as np
 from ..errors import VariantNotSupportedError
 from ..kernel import FEAS_TOL
 from ..problem import QP
-from .base import Backend, Solution, rows_interval
+from .base import Backend, Solution, interval_of
 
 __all__ = ["KNOWN_VARIANTS", "ClosedFormBackend", "interval_of"]
 
 #: ``QP.meta["variant"]`` values the closed form serves: only Problem 1 itself
 KNOWN_VARIANTS = frozenset({"problem1"})
-
-
-def interval_of(qp: QP) -> tuple[float, float]:
-    """``(lo, hi)`` of a one-variable QP's feasible set (``lo > hi``: infeasible)."""
-    if qp.n != 1:
-        raise VariantNotSupportedError(
-            f"the closed form solves one-variable problems; this one has {qp.n} "
-            f"variables {list(qp.var_names)}: choose a QP backend")
-    lo, hi, empty = rows_interval(qp.G.ravel().tolist(), qp.h.tolist(), qp.lb.item(0),
-                                  qp.ub.item(0))
-    return (math.inf, -math.inf) if empty else (lo, hi)
 
 
 class ClosedFormBackend(Backend):

@@ -88,7 +88,6 @@ class _FilterLoop(_Loop):
         self.apparent_decel: dict[str, float] = {}
         self.chain = self._lane_chain()
         self.chain_index = {lane: j for j, (lane, _, _) in enumerate(self.chain)}
-        self.counters.pop("decision_passes_max")
         self.counters.update(modified=0, emergency=0, recovery=0, first_periods=0,
                              overlaps=0)
         cf = car_following

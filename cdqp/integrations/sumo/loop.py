@@ -18,13 +18,9 @@ the ``filter`` and ``sumo`` modes change steps 3 and 4, :mod:`.filter_loop`):
 3. **Decisions, front to back.** Every vehicle's speed, leader and gap are read from
    SUMO (subscriptions). The gap is SUMO's ``getLeader`` distance (lane geometry); the
    communicated ``a_ahead`` is the decision of the vehicle ahead in the same period. All
-   vehicles are decided with :meth:`cdqp.Controller.solve_batch`, iterated to the fixed
-   point of the front-to-back chain (:meth:`_Loop._solve_batch_fixed_point`): pass ``m``
-   uses the ``a_ahead`` of pass ``m - 1``; the chain is triangular (vehicle ``i``
-   depends only on vehicles ahead), so once a pass reproduces the previous one exactly,
-   every vehicle has the answer of a sequential front-to-back solve. It takes at most
-   ``N + 1`` passes, in practice the length of the longest run of vehicles whose safety
-   rows bind, plus one.
+   vehicles are decided in one call of :meth:`cdqp.Controller.solve_chain`
+   (:meth:`_Loop._solve_chain`), given each vehicle's SUMO leader: the compiled kernel
+   decides them front to back, each after the one ahead of it.
 4. **Actuation.** ``vehicle.setSpeed(id, v + a dt)`` under speed mode 32 (every SUMO
    check off) and lane-change mode 0, with ``--step-method.ballistic``: SUMO then
    advances ``x += v dt + a dt^2/2``, the exact zero-order hold the sampled-data safe
@@ -119,8 +115,7 @@ class _Loop:
         self.pending: dict[int, tuple[float, float]] = {}      # added, not yet in SUMO
         self.next_pid = 0
         self.counters = {"entered": 0, "discarded": 0, "exited": 0, "splits": 0,
-                         "merges": 0, "leader_mismatches": 0, "gaps_from_positions": 0,
-                         "decision_passes_max": 0}
+                         "merges": 0, "leader_mismatches": 0, "gaps_from_positions": 0}
         self.just_removed: set[int] = set()
         self.collisions: dict[tuple[str, str], dict[str, Any]] = {}
         self.min_gap = math.inf
@@ -334,43 +329,23 @@ class _Loop:
         exit_pos = np.array([self.cand.exit_position[i] for i in ids])
         deadline = self.deadline[ids]
         relaxed = np.array([self.relaxed[i] for i in ids], dtype=bool)
-        res = self._solve_batch_fixed_point(v, gap_ctl, v_ahead, ahead, pos, exit_pos,
-                                            deadline, t, relaxed)
+        res = self._solve_chain(v, gap_ctl, v_ahead, ahead, pos, exit_pos, deadline, t,
+                                relaxed)
         a = res.accel
         role, pid, in_pl = self._platoons(ids, res, has, gap, v, v_ahead, ahead)
         self._command(ids, newcomers, pos, v, a)
         self.prev_rows = self._rows(t, ids, pos, v, a, has, gap, res, role, pid, in_pl)
         self._advance()
 
-    def _solve_batch_fixed_point(self, v: np.ndarray, gap: np.ndarray, v_ahead: np.ndarray,
-                                 ahead: np.ndarray, pos: np.ndarray, exit_pos: np.ndarray,
-                                 deadline: np.ndarray, t: float, relaxed: np.ndarray
-                                 ) -> BatchResult:
-        """solve_batch iterated to the fixed point of the front-to-back chain.
-
-        The loop's only call of :meth:`cdqp.Controller.solve_batch` (step 3 of the module
-        docstring), kept in this one method so that it can be swapped for a controller
-        entry that solves the front-to-back chain itself.
-        """
-        n = v.size
-        has = ahead >= 0
-        a_prev = np.full(n, np.nan)
-        tt = np.full(n, t)
-        for m in range(n + 2):
-            a_ahead = (np.where(has, a_prev[np.maximum(ahead, 0)], np.nan)
-                       if self.communicated else None)
-            if self.communicated and m == 0:
-                a_ahead = np.full(n, np.nan)  # first pass: worst case everywhere
-            res = self.ctl.solve_batch(v, gap, v_ahead, a_ahead, position=pos,
-                                       exit_position=exit_pos, deadline=deadline, t=tt,
-                                       deadline_relaxed=relaxed)
-            if not self.communicated or (m > 0 and np.array_equal(res.accel, a_prev)):
-                self.counters["decision_passes_max"] = max(
-                    self.counters["decision_passes_max"], m + 1)
-                return res
-            a_prev = res.accel
-        raise SumoError("the front-to-back decision chain did not reach its fixed point "
-                        f"in {n + 2} passes")  # impossible for a triangular chain
+    def _solve_chain(self, v: np.ndarray, gap: np.ndarray, v_ahead: np.ndarray,
+                     ahead: np.ndarray, pos: np.ndarray, exit_pos: np.ndarray,
+                     deadline: np.ndarray, t: float, relaxed: np.ndarray) -> BatchResult:
+        """The loop's one decision call: :meth:`cdqp.Controller.solve_chain` over the
+        vehicles, each given the action just decided for its SUMO leader ``ahead[i]``
+        (front to back, Assumption 3), in one pass."""
+        return self.ctl.solve_chain(v, gap, v_ahead, ahead, position=pos,
+                                    exit_position=exit_pos, deadline=deadline, t=t,
+                                    deadline_relaxed=relaxed)
 
     def _close_previous(self, obs: Observed, t: float) -> None:
         """Fill ``accel_applied`` of the last rows from SUMO; remove exited vehicles."""

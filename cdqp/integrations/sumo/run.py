@@ -86,8 +86,7 @@ class SumoRun:
         ``discard_reason`` (str).
     counters : dict of str -> int
         ``entered``, ``discarded``, ``exited``, ``splits``, ``merges``,
-        ``leader_mismatches`` (SUMO's leader differed from the main-line order),
-        ``decision_passes_max`` (fixed-point passes of the batch solve).
+        ``leader_mismatches`` (SUMO's leader differed from the main-line order).
     collisions : list of dict
         One entry per distinct (collider, victim) pair SUMO reported (first time, lane,
         position, speeds).
