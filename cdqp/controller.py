@@ -47,14 +47,18 @@ from .drag import DragModel, ZabatDrag, check_assumption1
 from .errors import ParameterError, StateError
 from .params import FORMS, LEADER_POLICIES, PREDECESSOR_MODELS, Params, check_finite
 from .problem import Problem1
-from .state import VehicleState, as_state
+from .state import VehicleState, as_state, kernel_fields
 
 __all__ = ["BatchResult", "Controller", "Result"]
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True, unsafe_hash=True)
 class Result:
     """The controller's answer for one vehicle, explaining itself.
+
+    A plain slots dataclass (hashable, compared by value): a frozen dataclass costs about
+    1.5 µs more per :meth:`Controller.solve` to build, more than the decision itself.
+    Treat it as read-only.
 
     Attributes
     ----------
@@ -200,6 +204,25 @@ class BatchResult:
         return (self.conditions >> K.COND_NAMES.index(name)) & 1 == 1
 
 
+_SOLVE_ONE: Any = None
+
+
+def _solve_one() -> Any:
+    """The compiled :func:`cdqp.kernel.solve_one` for the scalar path's one signature,
+    as its native entry point (no type dispatch: about half of a call's cost)."""
+    global _SOLVE_ONE
+    if _SOLVE_ONE is None:
+        from numba.core import types as nt
+
+        f, b = nt.float64, nt.boolean
+        sig = (nt.Array(f, 1, "C"), f, b, f, f, f, f, b, f, f, f, f, b, nt.int64, f)
+        try:
+            _SOLVE_ONE = K.solve_one.compile(sig)  # (loaded from numba's cache if there)
+        except Exception:  # pragma: no cover - a numba without compile(): dispatch
+            _SOLVE_ONE = K.solve_one
+    return _SOLVE_ONE
+
+
 def _code(value: str, allowed: tuple[str, ...], field_name: str) -> int:
     if value not in allowed:
         raise ParameterError(field_name, value, f"must be one of {list(allowed)}")
@@ -285,6 +308,8 @@ class Controller:
         #: the packed settings every compiled kernel reads (built once)
         self.settings: K.Settings = K.make_settings(self.params, self.drag, self._form,
                                                     self._pred, self._leader)
+        self._packed = K.pack_settings(self.settings)
+        self._drag_code = self.settings.drag_code
 
     def __repr__(self) -> str:
         return (f"Controller(params={self.params!r}, drag={type(self.drag).__name__}, "
@@ -429,36 +454,41 @@ class Controller:
 
     def _decide_one(self, state, tasks: int, nominal: float | None) -> Result:
         """:meth:`solve` (``tasks < 0``) or :meth:`filter` of ``nominal``."""
-        s = as_state(state)
-        if self.strict:
-            s.check(self.params, self._form == K.FORM_SAMPLED)
-        rows = self.rows(s, tasks < 0 or bool(tasks & (K.TASK_FLOW | K.TASK_PAPER)))
-        bounds = rows.bounds
-        g = rows.g
-        if tasks < 0:
-            res = K.decide(rows, s.deadline_relaxed, self._leader)
-        else:
-            res = K.decide_filter(rows, s.deadline_relaxed, tasks, nominal)
-        a, status, role, act, dropped, cond, violated, lo, hi, relaxed = \
-            K.with_out_of_model(res, rows.oom)
-        p = self.params
-        a = min(max(a, p.a_min), p.a_max)  # (an interval empty by rounding: an ulp)
+        f = None if self.strict else kernel_fields(state)  # a plain dict: no dataclass
+        if f is None:
+            s = as_state(state)
+            if self.strict:
+                s.check(self.params, self._form == K.FORM_SAMPLED)
+            has_ahead = s.gap is not None
+            has_dl = s.deadline is not None
+            f = (s.v, has_ahead, s.gap if has_ahead else 0.0, s.v_ahead if has_ahead else 0.0,
+                 s.a_ahead if s.a_ahead is not None else math.nan, has_dl,
+                 s.position if has_dl else 0.0, s.exit_position if has_dl else 0.0,
+                 s.deadline if has_dl else 0.0, s.t if has_dl else 0.0, s.deadline_relaxed)
+        v, has_ahead, gap, v_ahead, a_ahead, has_dl, pos, exit_pos, deadline, t, rel_in = f
+        ratio = 0.0
+        if (has_ahead and self._drag_code == 0
+                and (tasks < 0 or tasks & (K.TASK_FLOW | K.TASK_PAPER))):
+            ratio = self._ratio(v, gap)
+        nom = math.nan if nominal is None else nominal
+        # one compiled call: rows, policy or filter, out-of-model conditions, clamp
+        a, status, role, act, dropped, cond, violated, lo, hi, relaxed, g = _solve_one()(
+            self._packed, v, has_ahead, gap, v_ahead, a_ahead, ratio, has_dl, pos,
+            exit_pos, deadline, t, rel_in, tasks, nom)
         message = ""
         solve_time = 0.0
         if not self.backend.is_closed_form and status != K.EMERGENCY:
-            problem, target = self._final(
-                rows, res, tasks, math.nan if nominal is None else nominal)
+            s = as_state(state)
+            rows = self.rows(s, tasks < 0 or bool(tasks & (K.TASK_FLOW | K.TASK_PAPER)))
+            res = (a, status, role, act, dropped, cond, violated, lo, hi, relaxed)
+            problem, target = self._final(rows, res, tasks, nom)
             a, act, status, message, solve_time = self._solve_with_backend(
-                bounds, problem, target, lo, hi, status)
-        return Result(
-            accel=a, status=K.STATUS_NAMES[status], role=K.ROLE_NAMES[role],
-            active=K.bits_to_names(act, K.ROW_NAMES),
-            dropped=K.bits_to_names(dropped, K.ROW_NAMES),
-            conditions=K.bits_to_names(cond, K.COND_NAMES),
-            violated=K.bits_to_names(violated, K.ROW_NAMES), lo=lo, hi=hi,
-            deadline_relaxed=relaxed, safety_value=g, backend=self.backend_name,
-            message=message, solve_time=solve_time, a_nominal=nominal,
-            modified=nominal is not None and a != nominal)
+                rows.bounds, problem, target, lo, hi, status)
+        rows_of = K.ROW_NAMES_OF
+        return Result(a, K.STATUS_NAMES[status], K.ROLE_NAMES[role], rows_of[act],
+                      rows_of[dropped], K.COND_NAMES_OF[cond], rows_of[violated], lo, hi,
+                      relaxed, g, self.backend_name, message, solve_time, nominal,
+                      nominal is not None and a != nominal)
 
     def final_problem(self, state: VehicleState | Mapping[str, Any], a_nominal=None, *,
                       tasks: str | tuple[str, ...] | list[str] = ()) -> tuple[Problem1, float]:

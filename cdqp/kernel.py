@@ -1420,6 +1420,48 @@ def solve_batch_kernel(start, stop, s, inp, tasks, out):
 
 
 
+def pack_settings(s: Settings) -> Any:
+    """``s`` as a float64 array (the fastest argument to pass into compiled code from
+    Python; :func:`unpack_settings` restores it inside)."""
+    return np.array(tuple(s), dtype=np.float64)
+
+
+@register_jitable
+def unpack_settings(p):
+    """:class:`Settings` from :func:`pack_settings`'s array (compiled code too)."""
+    return Settings(int(p[0]), int(p[1]), int(p[2]), p[3], p[4], p[5], p[6], p[7], p[8],
+                    p[9], int(p[10]), p[11], p[12], p[13], p[14])
+
+
+@numba.njit(cache=True)
+def solve_one(packed, v, has_ahead, gap, v_ahead, a_ahead, ratio, has_deadline, position,
+              exit_position, deadline, t, relaxed, tasks, nominal):
+    """One vehicle's decision in one compiled call (:meth:`cdqp.Controller.solve` and
+    :meth:`~cdqp.Controller.filter`): rows, the policy or the filter (``tasks >= 0``, of
+    ``nominal``), the out-of-model conditions, the answer clamped to the acceleration
+    bounds. ``packed``: :func:`pack_settings`; ``ratio`` is used only with a Python drag
+    model (``drag_code == 0``). Returns ``(a, status, role, active, dropped, cond,
+    violated, lo, hi, relaxed, g)``."""
+    s = unpack_settings(packed)
+    if has_ahead and s.drag_code != 0 and (tasks < 0 or (tasks & (TASK_FLOW | TASK_PAPER))
+                                           != 0):
+        ratio = flow_ratio_builtin(s.drag_code, s.mp0, s.mp1, s.mp2, s.mp3, v,
+                                   gap if gap > 0.0 else 0.0)
+    rows = build_rows(s, Sample(v, has_ahead, gap, v_ahead, a_ahead, ratio, has_deadline,
+                                position, exit_position, deadline, t))
+    if tasks < 0:
+        res = decide(rows, relaxed, s.leader_policy)
+    else:
+        res = decide_filter(rows, relaxed, tasks, nominal)
+    a, status, role, act, dropped, cond, violated, lo, hi, rel = with_out_of_model(
+        res, rows.oom)
+    if a < s.a_min:  # (an interval empty by rounding: an ulp)
+        a = s.a_min
+    elif a > s.a_max:
+        a = s.a_max
+    return a, status, role, act, dropped, cond, violated, lo, hi, rel, rows.g
+
+
 @numba.njit(cache=True)
 def chain_order(ahead):
     """An order of the vehicles in which every vehicle comes after the one ahead of it
@@ -1452,8 +1494,25 @@ def chain_order(ahead):
     return np.argsort(depth, kind="mergesort"), -1
 
 
-_ROW_NAME_TABLE: dict[int, tuple[str, ...]] = {}
-_COND_NAME_TABLE: dict[int, tuple[str, ...]] = {}
+class _NameCache(dict):
+    """``cache[bits]``: the names of the set bits of ``bits`` in ``names`` (computed once
+    per mask; a plain dict lookup on the hot path)."""
+
+    def __init__(self, names: tuple[str, ...]) -> None:
+        super().__init__()
+        self.names = names
+
+    def __missing__(self, bits: int) -> tuple[str, ...]:
+        out = tuple(name for k, name in enumerate(self.names) if (bits >> k) & 1)
+        self[bits] = out
+        return out
+
+
+#: ``ROW_NAMES_OF[mask]`` / ``COND_NAMES_OF[mask]``: the names of a mask's bits
+ROW_NAMES_OF = _NameCache(ROW_NAMES)
+COND_NAMES_OF = _NameCache(COND_NAMES)
+_ROW_NAME_TABLE = ROW_NAMES_OF
+_COND_NAME_TABLE = COND_NAMES_OF
 
 
 def bits_to_names(bits: int, names: tuple[str, ...]) -> tuple[str, ...]:
@@ -1464,9 +1523,4 @@ def bits_to_names(bits: int, names: tuple[str, ...]) -> tuple[str, ...]:
         table = _COND_NAME_TABLE
     else:  # any other table: not cached (a cache per table would mix them up)
         return tuple(name for k, name in enumerate(names) if (bits >> k) & 1)
-    try:
-        return table[bits]
-    except KeyError:
-        out = tuple(name for k, name in enumerate(names) if (bits >> k) & 1)
-        table[bits] = out
-        return out
+    return table[bits]

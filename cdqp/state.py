@@ -40,6 +40,7 @@ __all__ = ["SPEED_TOL", "VehicleState", "as_state"]
 #: (floating-point rounding in ``v + a dt``); it never admits a state further out.
 SPEED_TOL = _kernel.SPEED_TOL
 
+_NAN = float("nan")
 _OPTIONAL_FLOATS = ("gap", "v_ahead", "a_ahead", "position", "exit_position", "deadline", "t")
 _DEADLINE_FIELDS = ("position", "exit_position", "deadline", "t")
 
@@ -185,6 +186,61 @@ class VehicleState:
 
 
 _FIELD_NAMES = frozenset(f.name for f in fields(VehicleState))
+
+
+_INF = float("inf")
+
+
+def kernel_fields(state: Any) -> tuple | None:
+    """The fields the compiled scalar path reads, ``(v, has_ahead, gap, v_ahead, a_ahead,
+    has_deadline, position, exit_position, deadline, t, deadline_relaxed)`` with absent
+    parts as 0 (``a_ahead`` NaN), straight from a plain ``dict`` of finite Python floats
+    that :class:`VehicleState` would accept; ``None`` for anything else (the caller then
+    goes through :func:`as_state`, which normalises or names the error). Equivalent to
+    ``as_state`` for the states it accepts, without building a frozen dataclass."""
+    if type(state) is not dict or not state.keys() <= _FIELD_NAMES:
+        return None
+    get = state.get
+    v = get("v")
+    if type(v) is not float or not (0.0 <= v < _INF):
+        return None
+    gap = get("gap")
+    v_ahead = get("v_ahead")
+    a_ahead = get("a_ahead")
+    if gap is None:
+        if v_ahead is not None or a_ahead is not None:
+            return None
+        has_ahead = False
+        gap = v_ahead = 0.0
+        a_ahead = _NAN
+    else:
+        if (type(gap) is not float or type(v_ahead) is not float
+                or not (-_INF < gap < _INF) or not (0.0 <= v_ahead < _INF)):
+            return None
+        has_ahead = True
+        if a_ahead is None:
+            a_ahead = _NAN
+        elif type(a_ahead) is not float or not (-_INF < a_ahead < _INF):
+            return None
+    deadline = get("deadline")
+    if deadline is None:
+        if "position" in state or "exit_position" in state or "t" in state:
+            return None
+        has_dl = False
+        position = exit_position = deadline = t = 0.0
+    else:
+        position = get("position")
+        exit_position = get("exit_position")
+        t = get("t")
+        for x in (deadline, position, exit_position, t):
+            if type(x) is not float or not (-_INF < x < _INF):
+                return None
+        has_dl = True
+    relaxed = get("deadline_relaxed", False)
+    if type(relaxed) is not bool:
+        return None
+    return (v, has_ahead, gap, v_ahead, a_ahead, has_dl, position, exit_position, deadline,
+            t, relaxed)
 
 
 def as_state(state: VehicleState | Mapping[str, Any]) -> VehicleState:

@@ -117,9 +117,11 @@ def _breakdown(ctl: Controller, rng: np.random.Generator, repeat: int = 9,
     out = K.BatchOutputs(*ctl.solve_batch(v, gap, va, aa).arrays())
 
     def inputs(gap_, va_, aa_, nom):
-        return K.BatchInputs(v, True, gap_, va_, True, aa_, False, dummy, False, dummy,
-                             dummy, dummy, dummy, False, np.zeros(1, np.bool_),
-                             nom is not dummy, nom)
+        return K.BatchInputs(
+            v=v, use_gap=True, gap=gap_, v_ahead=va_, use_a=True, a_ahead=aa_, chain=False,
+            ahead=np.zeros(1, np.int64), ratio=dummy, use_dl=False, position=dummy,
+            exit_position=dummy, deadline=dummy, t=dummy, use_relaxed=False,
+            relaxed=np.zeros(1, np.bool_), use_nominal=nom is not dummy, nominal=nom)
 
     def kernel_args(gap_, va_, aa_, tasks, nom):
         return (ctl.settings, inputs(gap_, va_, aa_, nom), tasks, out)
