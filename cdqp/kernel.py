@@ -717,67 +717,10 @@ def _hi(b, mask, k, hi):
     return hi
 
 
-# The functions over all rows loop over the table: ``N_ROWS`` and ``ROW_IS_UPPER`` are
-# compile-time constants, so numba/LLVM unroll the loop and fold the sense tests away
-# (the same code as a hand-unrolled one; ``tests/test_rows.py`` checks it bit for bit).
-# They are not IR-inlined: numba's inliner mis-scopes loop variables.
-
-
-@register_jitable
-def interval(bounds, mask):
-    """``[lo, hi]`` of the rows selected by bit ``mask`` (absent rows are ``+-inf``;
-    NaN is never taken)."""
-    lo = -INF
-    hi = INF
-    for k in range(N_ROWS):
-        if (mask >> k) & 1:
-            b = bounds[k]
-            if ROW_IS_UPPER[k]:
-                if b < hi:
-                    hi = b
-            elif b > lo:
-                lo = b
-    return lo, hi
-
-
-@register_jitable
-def present_rows(bounds):
-    """Bit mask of the rows that apply (finite bound)."""
-    m = 0
-    for k in range(N_ROWS):
-        b = bounds[k]
-        if (b < INF) if ROW_IS_UPPER[k] else (b > -INF):
-            m |= 1 << k
-    return m
-
-
 @register_jitable(inline="always")
 def closest_to_zero(lo, hi):
     """The point of ``[lo, hi]`` closest to 0 (Problem 1's minimiser of ``a^2/2``)."""
     return min(max(0.0, lo), hi)
-
-
-@register_jitable  # not inlined: numba's inliner mis-scopes its loop variables
-def conflicts(bounds, mask):
-    """Bit mask of the named conditions behind an empty interval of rows ``mask``.
-
-    Every pair (lower row, upper row) with ``lower > upper`` names the condition of
-    :data:`PAIR_CONDITION`, i.e. of the rows' groups (:data:`CONFLICT_CONDITIONS`):
-    (speed_min, flow) -> infeasible1, (accel_min, flow) -> infeasible2,
-    (deadline, flow or flow_leader) -> infeasible3, (deadline, safety) -> infeasible4,
-    (deadline, accel_max or speed_max) -> deadline_unreachable; a conflict between two
-    hard rows -> hard_infeasible.
-    """
-    cond = 0
-    for lo_k in range(N_ROWS):
-        if ROW_IS_UPPER[lo_k] or not (mask >> lo_k) & 1:
-            continue
-        for hi_k in range(N_ROWS):
-            if not ROW_IS_UPPER[hi_k] or not (mask >> hi_k) & 1:
-                continue
-            if bounds[lo_k] > bounds[hi_k] + FEAS_TOL:
-                cond |= 1 << PAIR_CONDITION[lo_k * N_ROWS + hi_k]
-    return cond
 
 
 @register_jitable(inline="always")
@@ -787,31 +730,104 @@ def _act(b, mask, k, a, tol):
     return 0
 
 
-@register_jitable
-def active_rows(bounds, mask, a):
-    """Bit mask of the rows of ``mask`` whose bound equals ``a`` (to rounding)."""
-    tol = FEAS_TOL * (1.0 + abs(a))
-    act = 0
-    for k in range(N_ROWS):
-        act |= _act(bounds[k], mask, k, a, tol)
-    return act
+# ---- the functions over all rows, generated from the table ------------------------------
+# Written out row by row with constant indices (the code the hand-written nine-row kernel
+# had): a loop over a tuple indexed by a variable costs numba a switch per access, and
+# is not reliably unrolled (measured: 5x slower per vehicle). ``tests/test_rows.py``
+# checks the generated functions against the hand-written ones bit for bit.
 
 
-@register_jitable  # not IR-inlined: its conditional updates trip numba's inliner
-def active_rows_at(bounds, mask, a, lo, hi):
-    """:func:`active_rows` when ``[lo, hi]`` is the interval of ``mask`` and ``a`` its
-    chosen point: only lower rows can be active at ``lo`` and upper rows at ``hi``
-    (a lower row ``b <= lo`` with ``|b - a| <= tol`` forces ``|a - lo| <= tol``, and
-    likewise above), so an interior ``a`` needs no row test at all."""
-    tol = FEAS_TOL * (1.0 + abs(a))
-    at_lo = abs(a - lo) <= tol
-    at_hi = abs(a - hi) <= tol
-    act = 0
-    if at_lo or at_hi:
-        for k in range(N_ROWS):
-            if at_hi if ROW_IS_UPPER[k] else at_lo:
-                act |= _act(bounds[k], mask, k, a, tol)
-    return act
+def _row_function_sources(rows: tuple[Row, ...]) -> dict[str, str]:
+    """Python source of :func:`interval`, :func:`present_rows`, :func:`conflicts`,
+    :func:`active_rows` and :func:`active_rows_at` for a row table."""
+    n = len(rows)
+    up = [k for k, r in enumerate(rows) if r.upper]
+    low = [k for k, r in enumerate(rows) if not r.upper]
+    out = {}
+    body = ["    lo = -INF", "    hi = INF"]
+    for k, r in enumerate(rows):
+        if r.upper:
+            body.append(f"    if (mask >> {k}) & 1 and bounds[{k}] < hi:\n"
+                        f"        hi = bounds[{k}]")
+        else:
+            body.append(f"    if (mask >> {k}) & 1 and bounds[{k}] > lo:\n"
+                        f"        lo = bounds[{k}]")
+    out["interval"] = ("def interval(bounds, mask):\n" + "\n".join(body)
+                       + "\n    return lo, hi\n")
+    body = ["    m = 0"]
+    for k, r in enumerate(rows):
+        test = f"bounds[{k}] < INF" if r.upper else f"bounds[{k}] > -INF"
+        body.append(f"    if {test}:\n        m |= {1 << k}")
+    out["present_rows"] = ("def present_rows(bounds):\n" + "\n".join(body)
+                           + "\n    return m\n")
+    body = ["    cond = 0"]
+    for lo_k in low:
+        body.append(f"    if (mask >> {lo_k}) & 1:")
+        for hi_k in up:
+            c = _pair_condition(rows, lo_k, hi_k)
+            body.append(f"        if (mask >> {hi_k}) & 1 and bounds[{lo_k}] > bounds[{hi_k}]"
+                        f" + FEAS_TOL:\n            cond |= {1 << c}")
+    out["conflicts"] = ("def conflicts(bounds, mask):\n" + "\n".join(body)
+                        + "\n    return cond\n")
+    terms = " | ".join(f"_act(bounds[{k}], mask, {k}, a, tol)" for k in range(n))
+    out["active_rows"] = ("def active_rows(bounds, mask, a):\n"
+                          "    tol = FEAS_TOL * (1.0 + abs(a))\n"
+                          f"    return {terms}\n")
+    lo_terms = " | ".join(f"_act(bounds[{k}], mask, {k}, a, tol)" for k in low) or "0"
+    hi_terms = " | ".join(f"_act(bounds[{k}], mask, {k}, a, tol)" for k in up) or "0"
+    out["active_rows_at"] = ("def active_rows_at(bounds, mask, a, lo, hi):\n"
+                             "    tol = FEAS_TOL * (1.0 + abs(a))\n"
+                             "    act = 0\n"
+                             "    if abs(a - lo) <= tol:\n"
+                             f"        act |= {lo_terms}\n"
+                             "    if abs(a - hi) <= tol:\n"
+                             f"        act |= {hi_terms}\n"
+                             "    return act\n")
+    return out
+
+
+def _pair_condition(rows: tuple[Row, ...], lo_k: int, hi_k: int) -> int:
+    """The condition named when lower row ``lo_k`` exceeds upper row ``hi_k``."""
+    return CONFLICT_CONDITIONS.get((rows[lo_k].group, rows[hi_k].group), HARD_INFEASIBLE)
+
+
+_DOCS = {
+    "interval": "``[lo, hi]`` of the rows selected by bit ``mask`` (absent rows are "
+                "``+-inf``; NaN is never taken).",
+    "present_rows": "Bit mask of the rows that apply (finite bound).",
+    "conflicts": "Bit mask of the named conditions behind an empty interval of rows "
+                 "``mask``: every pair (lower row, upper row) with ``lower > upper`` "
+                 "names the condition of :data:`PAIR_CONDITION` (from the rows' groups, "
+                 ":data:`CONFLICT_CONDITIONS`): (speed_min, flow) -> infeasible1, "
+                 "(accel_min, flow) -> infeasible2, (deadline, flow or flow_leader) -> "
+                 "infeasible3, (deadline, safety) -> infeasible4, (deadline, accel_max or "
+                 "speed_max) -> deadline_unreachable; two hard rows -> hard_infeasible.",
+    "active_rows": "Bit mask of the rows of ``mask`` whose bound equals ``a`` (to "
+                   "rounding).",
+    "active_rows_at": ":func:`active_rows` when ``[lo, hi]`` is the interval of ``mask`` "
+                      "and ``a`` its chosen point: only lower rows can be active at "
+                      "``lo`` and upper rows at ``hi``, so an interior ``a`` needs no row "
+                      "test at all.",
+}
+
+
+def _make_row_functions(rows: tuple[Row, ...]) -> dict[str, Any]:
+    ns: dict[str, Any] = {"INF": INF, "FEAS_TOL": FEAS_TOL, "_act": _act}
+    for name, src in _row_function_sources(rows).items():
+        exec(compile(src, f"<cdqp.kernel.{name}>", "exec"), ns)
+        ns[name].__doc__ = _DOCS[name]
+        ns[name].__module__ = __name__
+    # (not IR-inlined: numba's inliner trips over their conditional updates; LLVM
+    # inlines them anyway)
+    return {name: register_jitable(ns[name]) for name in _DOCS}
+
+
+_ROW_FUNCTIONS = _make_row_functions(ROWS)
+interval = _ROW_FUNCTIONS["interval"]
+present_rows = _ROW_FUNCTIONS["present_rows"]
+conflicts = _ROW_FUNCTIONS["conflicts"]
+active_rows = _ROW_FUNCTIONS["active_rows"]
+active_rows_at = _ROW_FUNCTIONS["active_rows_at"]
 
 
 @register_jitable(inline="always")
@@ -823,7 +839,7 @@ def clip(x, lo, hi):
 
 @register_jitable
 def decide(rows, relaxed, leader_policy):
-    """The paper's policy on top of Problem 1 (paper §III and §IV; DESIGN.md §3).
+    """The paper's policy on top of Problem 1 (paper §III and §IV; docs/derivation.md).
 
     1. A state outside the safe set (``g > 0``), or whose hard rows conflict, gets an
        ``emergency``: maximum braking within the speed bounds.
@@ -1286,18 +1302,33 @@ def validate_batch(start, stop, s, inp, strict):
     a_hi = s.a_max
     dt = s.dt
     sampled = s.form == FORM_SAMPLED
+    # the arrays as locals: reading them from the tuple in the loop costs a reference
+    # count update per access (5x the whole kernel)
+    v = inp.v
+    gap = inp.gap
+    v_ahead = inp.v_ahead
+    a_ahead = inp.a_ahead
+    position = inp.position
+    exit_position = inp.exit_position
+    deadline = inp.deadline
+    t = inp.t
+    nominal = inp.nominal
+    use_nom = inp.use_nominal
+    use_gap = inp.use_gap
+    use_a = inp.use_a
+    use_dl = inp.use_dl
     for i in range(start, stop):
-        vi = inp.v[i]
+        vi = v[i]
         if not math.isfinite(vi) or vi < 0.0:
             return 1, i
-        if inp.use_nominal and not math.isfinite(inp.nominal[i]):
+        if use_nom and not math.isfinite(nominal[i]):
             return 16, i
         if strict and (vi < v_lo or vi > v_hi):
             return 2, i
         ahead = False
-        if inp.use_gap:
-            g = inp.gap[i]
-            va = inp.v_ahead[i]
+        if use_gap:
+            g = gap[i]
+            va = v_ahead[i]
             ahead = not math.isnan(g)
             if ahead == math.isnan(va):
                 return 3, i
@@ -1310,8 +1341,8 @@ def validate_batch(start, stop, s, inp, strict):
                     return 6, i
                 if strict and (va < v_lo or va > v_hi):
                     return 7, i
-        if inp.use_a:
-            aa = inp.a_ahead[i]
+        if use_a:
+            aa = a_ahead[i]
             if not math.isnan(aa):
                 if not ahead:
                     return 8, i
@@ -1319,17 +1350,17 @@ def validate_batch(start, stop, s, inp, strict):
                     return 9, i
                 if strict and (aa < a_lo - 1e-9 or aa > a_hi + 1e-9):
                     return 10, i
-                vn = inp.v_ahead[i] + aa * dt
+                vn = v_ahead[i] + aa * dt
                 if strict and sampled and (vn < v_lo - 1e-9 or vn > v_hi + 1e-9):
                     return 11, i
-        if inp.use_dl:
-            d = inp.deadline[i]
+        if use_dl:
+            d = deadline[i]
             if not math.isnan(d):
-                if not math.isfinite(inp.position[i]):
+                if not math.isfinite(position[i]):
                     return 12, i
-                if not math.isfinite(inp.exit_position[i]):
+                if not math.isfinite(exit_position[i]):
                     return 13, i
-                if not math.isfinite(inp.t[i]):
+                if not math.isfinite(t[i]):
                     return 14, i
                 if not math.isfinite(d):
                     return 15, i
@@ -1349,54 +1380,83 @@ def solve_batch_kernel(start, stop, s, inp, tasks, out):
     """
     a_min = s.a_min
     a_max = s.a_max
+    # the arrays as locals (see validate_batch)
+    v = inp.v
+    gap = inp.gap
+    v_ahead = inp.v_ahead
+    a_ahead = inp.a_ahead
+    ahead = inp.ahead
+    ratio_in = inp.ratio
+    position = inp.position
+    exit_position = inp.exit_position
+    deadline = inp.deadline
+    t = inp.t
+    relaxed_in = inp.relaxed
+    nominal = inp.nominal
+    use_gap = inp.use_gap
+    use_a = inp.use_a
+    chain = inp.chain
+    use_dl = inp.use_dl
+    use_relaxed = inp.use_relaxed
+    out_a = out.accel
+    out_status = out.status
+    out_role = out.role
+    out_active = out.active
+    out_dropped = out.dropped
+    out_cond = out.conditions
+    out_violated = out.violated
+    out_lo = out.lo
+    out_hi = out.hi
+    out_relaxed = out.relaxed
+    out_g = out.g
     # the flow ratio only where a flow row can be used (the filter without "flow" never)
     need_ratio = tasks < 0 or (tasks & (TASK_FLOW | TASK_PAPER)) != 0
     for i in range(start, stop):
         has_ahead = False
         g_i = 0.0
         va_i = 0.0
-        if inp.use_gap:
-            g_i = inp.gap[i]
+        if use_gap:
+            g_i = gap[i]
             if not math.isnan(g_i):
                 has_ahead = True
-                va_i = inp.v_ahead[i]
+                va_i = v_ahead[i]
             else:
                 g_i = 0.0
         aa_i = math.nan
-        if inp.use_a:
-            aa_i = inp.a_ahead[i]
-        elif inp.chain and has_ahead:
-            j = inp.ahead[i]
+        if use_a:
+            aa_i = a_ahead[i]
+        elif chain and has_ahead:
+            j = ahead[i]
             if 0 <= j < i:
-                aa_i = out.accel[j]
+                aa_i = out_a[j]
         r = 0.0
         if has_ahead and need_ratio:
             if s.drag_code == 0:
-                r = inp.ratio[i]
+                r = ratio_in[i]
             else:  # (the drag of an overlap is that of touching: no NaN from a model)
-                r = flow_ratio_builtin(s.drag_code, s.mp0, s.mp1, s.mp2, s.mp3, inp.v[i],
+                r = flow_ratio_builtin(s.drag_code, s.mp0, s.mp1, s.mp2, s.mp3, v[i],
                                        g_i if g_i > 0.0 else 0.0)
         has_dl = False
         p_i = 0.0
         s_i = 0.0
         d_i = 0.0
         t_i = 0.0
-        if inp.use_dl:
-            d_i = inp.deadline[i]
+        if use_dl:
+            d_i = deadline[i]
             if not math.isnan(d_i):
                 has_dl = True
-                p_i = inp.position[i]
-                s_i = inp.exit_position[i]
-                t_i = inp.t[i]
+                p_i = position[i]
+                s_i = exit_position[i]
+                t_i = t[i]
         rel = False
-        if inp.use_relaxed:
-            rel = inp.relaxed[i]
-        rows = build_rows(s, Sample(inp.v[i], has_ahead, g_i, va_i, aa_i, r, has_dl, p_i,
+        if use_relaxed:
+            rel = relaxed_in[i]
+        rows = build_rows(s, Sample(v[i], has_ahead, g_i, va_i, aa_i, r, has_dl, p_i,
                                     s_i, d_i, t_i))
         if tasks < 0:
             res = decide(rows, rel, s.leader_policy)
         else:
-            res = decide_filter(rows, rel, tasks, inp.nominal[i])
+            res = decide_filter(rows, rel, tasks, nominal[i])
         a, status, role, act, dropped, cond, violated, lo, hi, rel_out = \
             with_out_of_model(res, rows.oom)
         # an interval empty by rounding (< FEAS_TOL) answers its hi, which may lie
@@ -1405,17 +1465,17 @@ def solve_batch_kernel(start, stop, s, inp, tasks, out):
             a = a_min
         elif a > a_max:
             a = a_max
-        out.accel[i] = a
-        out.status[i] = status
-        out.role[i] = role
-        out.active[i] = act
-        out.dropped[i] = dropped
-        out.conditions[i] = cond
-        out.violated[i] = violated
-        out.lo[i] = lo
-        out.hi[i] = hi
-        out.relaxed[i] = rel_out
-        out.g[i] = rows.g
+        out_a[i] = a
+        out_status[i] = status
+        out_role[i] = role
+        out_active[i] = act
+        out_dropped[i] = dropped
+        out_cond[i] = cond
+        out_violated[i] = violated
+        out_lo[i] = lo
+        out_hi[i] = hi
+        out_relaxed[i] = rel_out
+        out_g[i] = rows.g
 
 
 

@@ -1,8 +1,8 @@
-"""Vehicle and controller parameters (paper §II, DESIGN.md §2 and §5).
+"""Vehicle and controller parameters (paper §II; defaults: docs/design.md §2).
 
 Units are SI throughout: metres [m], seconds [s], metres per second [m/s], metres per
 second squared [m/s^2]. The paper gives no numeric values; the defaults below are the
-documented choices of DESIGN.md §5.
+documented choices of docs/design.md §2.
 """
 
 from __future__ import annotations

@@ -222,7 +222,10 @@ def kernel_fields(state: Any) -> tuple | None:
             a_ahead = _NAN
         elif type(a_ahead) is not float or not (-_INF < a_ahead < _INF):
             return None
-    deadline = get("deadline")
+    deadline: Any = get("deadline")
+    position: Any
+    exit_position: Any
+    t: Any
     if deadline is None:
         if "position" in state or "exit_position" in state or "t" in state:
             return None

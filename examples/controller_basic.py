@@ -5,7 +5,7 @@ Run: ``python examples/controller_basic.py``
 
 from cdqp import Controller, Params, VehicleState
 
-ctl = Controller(Params())  # defaults of DESIGN.md §5, Zabat drag, sampled-time form
+ctl = Controller(Params())  # defaults of docs/design.md §2, Zabat drag, sampled-time form
 
 states = {
     "free road": VehicleState(v=30.0),

@@ -112,7 +112,7 @@ def test_zabat_matches_fit_and_ratio_formula():
     eta = 0.42537 * np.exp(-0.86798 * d / 4.445)
     np.testing.assert_allclose(m.coefficient(d), 1 - eta)
     v = 25.0
-    # |F_p|/F_v = v |eta'(d)| / (2 (1 - eta(d))) (DESIGN.md §2)
+    # |F_p|/F_v = v |eta'(d)| / (2 (1 - eta(d))) (cdqp/drag.py, ZabatDrag)
     expected = v * (0.86798 / 4.445) * eta / (2 * (1 - eta))
     np.testing.assert_allclose(m.flow_ratio(v, d), expected)
     np.testing.assert_allclose(m.flow_ratio(v, d),

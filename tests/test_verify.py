@@ -381,7 +381,7 @@ def test_filter_continuous_form_control_experiment_fails():
 
 def test_verify_report_has_the_filter_checks_and_a_silent_control_fails_the_run(
         monkeypatch):
-    from cdqp.verify import runner
+    from cdqp.verify import checks
 
     rep = run_verification(_tiny(dts=(0.5,), samples=256))
     names = [c["name"] for c in rep["checks"]]
@@ -400,16 +400,23 @@ def test_verify_report_has_the_filter_checks_and_a_silent_control_fails_the_run(
                for f in rep["findings"])
 
     # a control experiment that finds nothing means the checks could not have failed
-    real = runner._filter_checks
+    real = next(c for c in checks.CHECKS if c.name == "control/filter")
 
-    def silent(cfg, drag, base, dts, fault, checks, controls, findings, prog):
-        real(cfg, drag, base, dts, fault, checks, controls, findings, prog)
-        controls.append(dict(controls[-1], name="control/silent", violations=0))
+    def silent(ctx):
+        last = None
+        for result in real.run(ctx):
+            last = result
+            yield result
+        assert last is not None
+        yield checks.CheckResult("control", dict(last.entry, name="control/silent",
+                                                 violations=0))
 
-    monkeypatch.setattr(runner, "_filter_checks", silent)
+    monkeypatch.setattr(checks, "CHECKS", (checks.Check("control/filter", silent, "x"),))
     rep = run_verification(_tiny(dts=(0.5,), samples=256))
     assert not rep["summary"]["passed"]
     assert rep["summary"]["control_experiments_not_failing"] == ["control/silent"]
+    assert rep["summary"]["control_experiments"] == 5 and rep["summary"]["checks"] == 0
+    assert rep["summary"]["violations"] == 0  # only the silent control fails the run
 
 
 def test_low_speed_counterexamples_are_caught():
@@ -439,3 +446,107 @@ def test_low_speed_counterexamples_are_caught():
               math.nan, -5.378686673084198, K.EMERGENCY,
               ("unsafe_state", "hard_infeasible", "speed_above_max"))
     assert a == SF.O_WORSE
+
+
+# ---- the check registry (cdqp.verify.checks.CHECKS) ----------------------------------------
+
+
+def test_runner_runs_what_the_checks_registry_lists(monkeypatch, tmp_path, capsys):
+    import time
+
+    from cdqp.verify import checks
+
+    lemma1 = next(c for c in checks.CHECKS if c.name == "lemma1")
+    seen = []
+
+    def injected(ctx):  # a list, not a generator: any iterable of results will do
+        seen.append(ctx)
+        time.sleep(0.05)
+        return [checks.CheckResult("check", checks.entry(
+            "injected/broken", "a planted failure", 7, {"planted": 3})),
+            checks.CheckResult("finding", checks.entry(
+                "injected/finding", "reported, not counted", 7, {"noted": 2}))]
+
+    def control_ok(ctx):
+        yield checks.CheckResult("control", checks.entry(
+            "control/injected", "finds its violations", 5, {"planted": 5}))
+
+    monkeypatch.setattr(checks, "CHECKS", (
+        lemma1, checks.Check("injected", injected, "a planted failure"),
+        checks.Check("control/injected", control_ok, "a control experiment")))
+    cfg = _tiny(dts=(0.5,), samples=256)
+    rep = run_verification(cfg)
+    assert len(seen) == 1 and seen[0].config is cfg and seen[0].dt0 == 0.5
+    assert [c["name"] for c in rep["checks"]] == ["lemma1", "injected/broken"]
+    assert [c["name"] for c in rep["findings"]] == ["injected/finding"]
+    assert [c["name"] for c in rep["control_experiments"]] == ["control/injected"]
+    assert rep["control_experiments"][0]["expected_violations"] is True
+    assert "expected_violations" not in rep["checks"][1]
+    s = rep["summary"]
+    assert s["checks"] == 2 and s["violations"] == 3 and not s["passed"]
+    assert s["failed_checks"] == ["injected/broken"]
+    assert s["control_experiments_failing_as_expected"] == 1
+    assert not s["control_experiments_not_failing"]
+    # the runner times each row: the injected check slept before returning its rows
+    broken, finding = rep["checks"][1], rep["findings"][0]
+    assert broken["time_s"] >= 0.05 and finding["time_s"] < 0.05
+    # and the command line follows: exit 1, the planted row in the table and the report
+    rc = main(["verify", "--quick", "--samples", "256", "--dt", "0.5",
+               "--continuous-samples", "0", "--no-progress", "--report", str(tmp_path)])
+    assert rc == 1
+    out = capsys.readouterr().out
+    assert "FAILED: 3 violating states in 2 checks (injected/broken)" in out
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert [c["name"] for c in report["checks"]] == ["lemma1", "injected/broken"]
+    assert "`injected/broken`" in (tmp_path / "report.md").read_text()
+    # without the injected check the same registry passes
+    monkeypatch.setattr(checks, "CHECKS", (lemma1, checks.CHECKS[2]))
+    assert run_verification(cfg)["summary"]["passed"]
+
+
+def test_removing_a_check_from_the_registry_removes_its_rows(monkeypatch):
+    from cdqp.verify import checks
+
+    by_name = {c.name: c for c in checks.CHECKS}
+    assert len(by_name) == len(checks.CHECKS)  # names are unique
+    cfg = _tiny(dts=(0.5,), samples=256)
+    keep = ("lemma1", "theorem2", "infeasibility/paper_conditions")
+    monkeypatch.setattr(checks, "CHECKS", tuple(by_name[k] for k in keep))
+    full = run_verification(cfg)
+    names = [c["name"] for c in full["checks"]]
+    assert names[0] == "lemma1" and names[-1] == "infeasibility/paper_conditions/continuous"
+    assert {n for n in names if n.startswith("theorem2/")} == {
+        "theorem2/leader=brake/communicated", "theorem2/leader=brake/worst_case",
+        "theorem2/leader=cruise/communicated"}
+    assert [f["name"] for f in full["findings"]] == ["theorem2/leader=cruise/worst_case"]
+    monkeypatch.setattr(checks, "CHECKS", (by_name["lemma1"],
+                                           by_name["infeasibility/paper_conditions"]))
+    less = run_verification(cfg)
+    assert [c["name"] for c in less["checks"]] == [
+        "lemma1", "infeasibility/paper_conditions/continuous"]
+    assert less["findings"] == [] and less["summary"]["checks"] == 2
+    # the rows that stay are the same rows (same states, same counts)
+    def strip(e):
+        return {k: v for k, v in e.items() if k != "time_s"}
+
+    kept = {c["name"]: strip(c) for c in full["checks"]}
+    assert all(strip(c) == kept[c["name"]] for c in less["checks"])
+
+
+def test_check_registry_switches_and_order(monkeypatch):
+    from cdqp.verify import checks
+
+    names = [c.name for c in checks.CHECKS]
+    assert names[0] == "theorem1/sampled" and names[-2:] == ["control/filter",
+                                                            "control/theorem1"]
+    cont = next(c for c in checks.CHECKS if c.name == "theorem1/continuous")
+    assert cont.requires == ("continuous_samples",)
+    assert not cont.enabled(_tiny()) and cont.enabled(_tiny(continuous_samples=3))
+    assert all(c.enabled(_tiny()) for c in checks.CHECKS if c is not cont)
+    assert all(c.verifies and callable(c.run) for c in checks.CHECKS)
+    # the runner obeys the switch: no continuous-time states, no continuous row
+    monkeypatch.setattr(checks, "CHECKS", (cont,))
+    assert run_verification(_tiny(dts=(0.5,)))["checks"] == []
+    rep = run_verification(_tiny(dts=(0.5,), continuous_samples=2))
+    assert [(c["name"], c["states"]) for c in rep["checks"]] == [
+        ("theorem1/continuous/worst_case", 2)]

@@ -10,8 +10,8 @@ order that alternates between repeats, so a slow moment of a shared machine hits
   mapping, closed form; the ratio filter/solve per call (ratio of the medians, and the
   median and min-max of the per-repeat ratios);
 * ns per vehicle of ``Controller.solve_batch`` and ``Controller.filter_batch`` at
-  N = 10^3, 10^5, 10^6 (both cores), *including* validating the raw states and building
-  all nine rows in the kernel, with output buffers reused (``out=``) and freshly
+  N = 10^3, 10^5, 10^6 (all cores: os.cpu_count()), *including* validating the raw
+  states and building all the rows in the kernel, with output buffers reused (``out=``) and freshly
   allocated; the ratio filter_batch/solve_batch per vehicle (buffers reused);
 * beside it, a numpy copy of the same number of bytes the batch path reads and writes
   (inputs ``v, gap, v_ahead, a_ahead``: 32 B, plus ``a_nominal`` for the filter: 8 B;

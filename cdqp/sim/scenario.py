@@ -198,7 +198,7 @@ class Scenario:
     initial_gap_extra : float
         See ``initial_vehicles`` [m].
     params : Params
-        Vehicle parameters (defaults of DESIGN.md §5).
+        Vehicle parameters (defaults of docs/design.md §2).
     drag : DragModel
         Drag model of the gradient-flow row and of the energy report (a shipped model:
         the simulator's kernel needs its compiled ratio).

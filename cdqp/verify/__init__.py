@@ -6,6 +6,9 @@ Lemma 1, Theorem 2, the infeasibility conditions eq. infeasible1-4 against a bru
 search, random and open-system predecessors, the safety filter (Theorem F for any
 nominal, the exact projection, out-of-model states: ``safety_filter``), and control
 experiments that show the checks can fail. See ``docs/verification.md``.
+
+Each check is a function of :mod:`cdqp.verify.checks`, registered in order in
+``checks.CHECKS``; :func:`cdqp.verify.runner.run_verification` runs the registry.
 """
 
 from __future__ import annotations

@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -247,7 +248,7 @@ def run_continuous(params, v, gap, v_ahead, *, drag_name="zabat", backend="close
                 rows.extend(res)
                 if progress:
                     progress(len(job[3]))
-    cols = list(zip(*rows, strict=True)) if rows else [[]] * 10
+    cols: list[tuple[Any, ...]] = list(zip(*rows, strict=True)) if rows else [()] * 10
     min_margin = np.array(cols[0], dtype=float)
     max_g = np.array(cols[1], dtype=float)
     return ContinuousOutcome(

@@ -1,0 +1,583 @@
+"""The checks of ``cdqp verify``, one function per theorem or family, and their registry.
+
+Every check has the same signature, ``check(ctx: VerifyContext) -> Iterable[CheckResult]``:
+it reads what it needs from the :class:`VerifyContext` (the configuration and what is
+derived from it once per run) and yields one :class:`CheckResult` per report row, tagged
+with the list it belongs to (``"check"``, ``"control"`` or ``"finding"``). It does not
+time itself, touch the progress bar or decide the verdict: :func:`cdqp.verify.runner.
+run_verification` loops over :data:`CHECKS` in order and does all of that in one place.
+
+A row is the report's entry dict (see :mod:`cdqp.verify.runner`), built with
+:func:`entry` or :func:`rollout_entry`; its ``time_s`` is filled in by the runner.
+
+Sizes below are in terms of ``n = config.samples``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from ..drag import DragModel, get_drag_model
+from ..errors import ParameterError
+from ..params import Params
+from . import safety_filter as SF
+from . import theorems as T
+from . import zoh
+from .continuous import run_continuous
+from .runner import VerifyConfig
+from .sampling import StateSample, sample_safe_states
+
+__all__ = ["CHECKS", "Check", "CheckResult", "Entry", "Kind", "VerifyContext", "entry",
+           "rollout_entry"]
+
+#: one row of the report (the keys are listed in :mod:`cdqp.verify.runner`)
+Entry = dict[str, Any]
+
+#: which list of the report a row goes to: ``checks`` (count towards the exit status),
+#: ``control_experiments`` (must find violations) or ``findings`` (reported, not counted)
+Kind = Literal["check", "control", "finding"]
+
+
+@dataclass(frozen=True)
+class CheckResult:
+    """One row of the report and the list it belongs to."""
+
+    kind: Kind
+    entry: Entry
+
+
+@dataclass(frozen=True)
+class VerifyContext:
+    """What every check reads: the configuration and what one run derives from it.
+
+    Attributes
+    ----------
+    config : VerifyConfig
+    drag : DragModel
+        The drag model named by ``config.drag`` (one with a compiled flow ratio).
+    base : Params
+        ``config.params`` (each check replaces ``dt``).
+    n : int
+        ``config.samples``.
+    fault : float
+        ``config.safety_offset`` (the planted bug of ``--inject-safety-offset``; applied
+        to the checks, never to the control experiments).
+    dt0 : float
+        The period of the single-period checks: 0.1 if among ``config.dts``, else the
+        first period.
+    p0 : Params
+        ``base`` at ``dt0``.
+    filter_dts : tuple of float
+        The periods of the filter invariance check: ``dt0`` and the largest period.
+    """
+
+    config: VerifyConfig
+    drag: DragModel
+    base: Params
+    n: int
+    fault: float
+    dt0: float
+    p0: Params
+    filter_dts: tuple[float, ...]
+
+    @classmethod
+    def from_config(cls, config: VerifyConfig) -> VerifyContext:
+        """The context of a run of ``config``.
+
+        Raises
+        ------
+        ParameterError
+            On an unknown drag model, or one without a compiled flow ratio.
+        """
+        drag = get_drag_model(config.drag)
+        if drag.kernel_code == 0 and config.drag != "quadratic":
+            raise ParameterError("drag", config.drag, "the compiled checks need a drag "
+                                 "model with a compiled flow ratio (zabat, hussein_rakha, "
+                                 "quadratic)")
+        dt0 = 0.1 if 0.1 in config.dts else config.dts[0]
+        dt_hi = max(config.dts)
+        return cls(config=config, drag=drag, base=config.params, n=int(config.samples),
+                   fault=config.safety_offset, dt0=dt0, p0=config.params.replace(dt=dt0),
+                   filter_dts=(dt0,) if dt_hi == dt0 else (dt0, dt_hi))
+
+
+@dataclass(frozen=True)
+class Check:
+    """A registered check.
+
+    Attributes
+    ----------
+    name : str
+        Its name (the rows it yields start with it, except the control experiments').
+    run : callable
+        ``run(ctx) -> Iterable[CheckResult]``.
+    verifies : str
+        What it verifies, in one line.
+    requires : tuple of str
+        :class:`VerifyConfig` fields that must all be truthy for it to run (its switches;
+        empty: it always runs).
+    """
+
+    name: str
+    run: Callable[[VerifyContext], Iterable[CheckResult]]
+    verifies: str
+    requires: tuple[str, ...] = ()
+
+    def enabled(self, config: VerifyConfig) -> bool:
+        """Whether ``config`` switches this check on."""
+        return all(getattr(config, field) for field in self.requires)
+
+
+# ---- rows ------------------------------------------------------------------------------
+
+
+def _f(x: Any) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def entry(name: str, claim: str, states: int, by_type: Mapping[str, Any], *,
+          min_margin: float = math.nan, max_g: float = math.nan,
+          worst: dict[str, Any] | None = None, details: dict[str, Any] | None = None,
+          violations: int | None = None) -> Entry:
+    """A report row; ``violations`` defaults to the largest count of ``by_type``."""
+    counts = {k: int(v) for k, v in by_type.items()}
+    return {"name": name, "claim": claim, "states": int(states),
+            "violations": int(violations if violations is not None
+                              else max(counts.values(), default=0)),
+            "by_type": counts, "min_margin": _f(min_margin), "max_g": _f(max_g),
+            "worst": worst, "time_s": 0.0, "details": details or {}}
+
+
+def _worst(sample: StateSample, idx: Any,
+           extra: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    i = int(idx)
+    w = {"v": float(sample.v[i]), "gap": float(sample.gap[i]),
+         "v_ahead": float(sample.v_ahead[i])}
+    if extra:
+        w.update({k: float(v[i]) if np.ndim(v) else v for k, v in extra.items()})
+    return w
+
+
+def rollout_entry(name: str, claim: str, sample: StateSample, res: Mapping[str, Any],
+                  details: Mapping[str, Any], mask: int | None = None) -> Entry:
+    """A row for rollouts ``res`` (:func:`cdqp.verify.zoh.rollout`) from ``sample``;
+    ``mask`` selects the flags that are violations (default ``zoh.VIOLATION_MASK``)."""
+    flags = res["flags"]
+    if mask is None:
+        mask = zoh.VIOLATION_MASK
+    by_type = {n: int(np.count_nonzero((flags >> k) & 1))
+               for k, n in enumerate(zoh.FLAG_NAMES) if (mask >> k) & 1}
+    i = int(np.argmin(res["min_margin"]))
+    info = dict(details)
+    info.update({"steps_total": int(res["steps"].sum()),
+                 "settled": int(res["settled"].sum()),
+                 "min_hard_interval_width": _f(np.min(res["min_hard_width"]))})
+    if res["events"].any():
+        ev = res["events"].sum(axis=0)
+        info.update({"exits": int(ev[0]), "cut_ins": int(ev[1]),
+                     "entries_discarded": int(ev[2]), "entries": int(ev[3])})
+    bad = (flags & mask) != 0
+    return entry(name, claim, len(sample), by_type, min_margin=res["min_margin"].min(),
+                 max_g=res["max_g"].max(), violations=int(bad.sum()),
+                 worst=_worst(sample, i, {"first_violation_step": res["first"]}),
+                 details=info)
+
+
+def _concat_samples(samples: Iterable[StateSample]) -> StateSample:
+    parts = list(samples)
+    return StateSample(*(np.concatenate([getattr(s, f) for s in parts])
+                         for f in ("v", "gap", "v_ahead", "margin")))
+
+
+def _check(e: Entry) -> CheckResult:
+    return CheckResult("check", e)
+
+
+# ---- Theorem 1, Lemma 1, Theorem 2 -------------------------------------------------------
+
+
+def check_theorem1_sampled(ctx: VerifyContext) -> Iterator[CheckResult]:
+    """Theorem 1 in sampled time under the paper's worst case: ``n`` states per period,
+    each in both predecessor models."""
+    cfg = ctx.config
+    for dt in cfg.dts:
+        p = ctx.base.replace(dt=dt)
+        sample = sample_safe_states(ctx.n, p, seed=cfg.seed, min_margin=p.safety_eps)
+        for pred in ("communicated", "worst_case"):
+            res = zoh.rollout(p, ctx.drag, sample.v, sample.gap, sample.v_ahead,
+                              predecessor=pred, scenario="worst_case", horizon=cfg.horizon,
+                              safety_offset=ctx.fault, variant=zoh.VARIANT_CONTROLLER)
+            yield _check(rollout_entry(
+                f"theorem1/sampled/dt={dt:g}/{pred}",
+                "Theorem 1 (sampled): from g_dt <= -eps the hard rows stay feasible, "
+                "the backup action is feasible, gap >= delta between samples, under "
+                "the paper's worst-case predecessor", sample, res,
+                {"dt": dt, "predecessor": pred, "horizon_s": cfg.horizon}))
+
+
+def check_boundary_band(ctx: VerifyContext) -> Iterator[CheckResult]:
+    """Theorem 1 in sampled time from ``max(256, n // 100)`` states in the band
+    ``-eps < g_dt <= 0`` at ``dt0``."""
+    cfg = ctx.config
+    p0 = ctx.p0
+    nb = max(256, ctx.n // 100)
+    band = sample_safe_states(nb, p0, seed=cfg.seed + 7, max_margin=p0.safety_eps)
+    res = zoh.rollout(p0, ctx.drag, band.v, band.gap, band.v_ahead, predecessor="worst_case",
+                      horizon=cfg.horizon, safety_offset=ctx.fault)
+    yield _check(rollout_entry(
+        f"theorem1/sampled/dt={ctx.dt0:g}/boundary_band",
+        "Theorem 1 (sampled) from states within safety_eps of the boundary "
+        "(0 >= g_dt > -eps): every flag counts", band, res,
+        {"dt": ctx.dt0, "predecessor": "worst_case", "max_margin_m": p0.safety_eps}))
+
+
+def check_theorem1_continuous(ctx: VerifyContext) -> Iterator[CheckResult]:
+    """Theorem 1 in continuous time: ``config.continuous_samples`` states integrated
+    (:mod:`cdqp.verify.continuous`)."""
+    cfg = ctx.config
+    cs = sample_safe_states(int(cfg.continuous_samples), ctx.base, seed=cfg.seed + 1,
+                            kind="paper")
+    out = run_continuous(ctx.base, cs.v, cs.gap, cs.v_ahead, drag_name=cfg.drag,
+                         backend=cfg.backend, horizon=cfg.horizon, workers=cfg.workers)
+    by = {"safe_set_empty": out.empty.sum(), "gap_below_delta": out.gap_violation.sum(),
+          "status_emergency": out.emergency.sum(), "left_safe_set": out.g_violation.sum(),
+          "integration_failed": out.integration_failed.sum(),
+          "speed_out_of_bounds": out.speed_violation.sum()}
+    bad = (out.empty | out.gap_violation | out.emergency | out.g_violation
+           | out.integration_failed | out.speed_violation)
+    yield _check(entry(
+        "theorem1/continuous/worst_case",
+        "Theorem 1 (continuous, Definition 1 verbatim, solve_ivp with events): the "
+        "safe set stays non-empty and g_s <= 0 under the worst-case predecessor",
+        len(cs), by, min_margin=out.min_margin.min(), max_g=out.max_g.max(),
+        violations=int(bad.sum()), worst=_worst(cs, np.argmin(out.min_margin)),
+        details={"settled": int(out.settled.sum()), "slide_entries": int(out.slides.sum()),
+                 "max_segments": int(out.segments.max(initial=0)),
+                 "horizon_s": cfg.horizon, "workers": cfg.workers, "tolerance_m": 1e-6}))
+
+
+def check_lemma1(ctx: VerifyContext) -> Iterator[CheckResult]:
+    """Lemma 1 on ``max(256, n // 20)`` states at ``dt0``."""
+    cfg = ctx.config
+    lem = T.check_lemma1(ctx.p0, ctx.drag, max(256, ctx.n // 20), seed=cfg.seed,
+                         backend=cfg.backend)
+    yield _check(entry("lemma1", "Lemma 1: a <= 0 for followers without a deadline "
+                       "and for leaders", lem["states"], {"positive_accel": lem["violations"]},
+                       details={"max_accel": lem["max_accel"], **lem["cases"]}))
+
+
+def check_theorem2(ctx: VerifyContext) -> Iterator[CheckResult]:
+    """Theorem 2 (platoon formation) on ``max(256, n // 20)`` closing states at ``dt0``,
+    leader braking or cruising, both predecessor models; the cruising leader without
+    communication is a finding (the theorem's premise does not hold)."""
+    cfg = ctx.config
+    p0 = ctx.p0
+    s2 = sample_safe_states(max(256, ctx.n // 20), p0, seed=cfg.seed + 2, closing=True,
+                            min_closing=0.2, max_margin=40.0, min_margin=p0.safety_eps)
+    for lp in ("brake", "cruise"):
+        for pred in ("communicated", "worst_case"):
+            r = T.check_theorem2(p0, ctx.drag, s2.v, s2.gap, s2.v_ahead, predecessor=pred,
+                                 leader_policy=lp, horizon=cfg.theorem2_horizon,
+                                 tol_v=cfg.platoon_tol_v, tol_gap=cfg.platoon_tol_gap)
+            formed = r["formed"] >= 0
+            safety_bad = (r["flags"] & zoh.VIOLATION_MASK) != 0
+            by = {"no_platoon": int((~formed).sum()), "safety_flags": int(safety_bad.sum()),
+                  "vhat_negative": int((r["min_vhat"] < -1e-9).sum())}
+            t_form = r["formed"][formed] * p0.dt
+            e = entry(
+                f"theorem2/leader={lp}/{pred}",
+                "Theorem 2: v > v_ahead, no deadline => |v_hat| <= tol_v and gap -> "
+                "delta + m(x) within the horizon", len(s2), by,
+                min_margin=r["min_margin"].min(),
+                violations=int((~formed | safety_bad).sum()),
+                worst=_worst(s2, np.argmax(np.where(formed, r["formed"], 10**9))),
+                details={"horizon_s": cfg.theorem2_horizon, "tol_v": cfg.platoon_tol_v,
+                         "tol_gap": cfg.platoon_tol_gap, "dt": p0.dt,
+                         "time_to_platoon_max_s": _f(t_form.max()) if t_form.size else None,
+                         "time_to_platoon_median_s": _f(np.median(t_form))
+                         if t_form.size else None,
+                         "min_vhat": _f(r["min_vhat"].min())})
+            if pred == "worst_case" and lp == "cruise":
+                e["claim"] = ("Theorem 2 without communication, leader cruising above "
+                              "v_min: the follower's row guards against a predecessor "
+                              "braking at a_min it never sees, so it falls behind "
+                              "(v_hat < 0) and the flow row then keeps it behind; the "
+                              "theorem's premise (Assumption 3) does not hold")
+                yield CheckResult("finding", e)
+            else:
+                yield _check(e)
+
+
+# ---- infeasibility conditions ------------------------------------------------------------
+
+
+def check_infeasibility_bruteforce(ctx: VerifyContext) -> Iterator[CheckResult]:
+    """The Controller's 'infeasible' verdicts and named conditions against a brute force
+    on ``max(256, n // 20)`` states at ``dt0``, per form."""
+    bf = T.check_infeasibility_bruteforce(ctx.p0, ctx.drag, max(256, ctx.n // 20),
+                                          seed=ctx.config.seed)
+    for form, rec in bf.items():
+        yield _check(entry(
+            f"infeasibility/bruteforce/{form}",
+            "Controller verdict 'infeasible' == brute force (grid of 2001 points over "
+            "[a_min, a_max] + bounds) finds no feasible a; named conditions == "
+            "conflicting row pairs", rec["states"],
+            {"verdict_mismatch": rec["verdict_mismatch"],
+             "name_mismatch": rec["name_mismatch"]},
+            violations=max(rec["verdict_mismatch"], rec["name_mismatch"]),
+            worst=rec.get("example"),
+            details={"infeasible_states": rec["infeasible"], **rec["by_condition"]}))
+
+
+def check_paper_conditions(ctx: VerifyContext) -> Iterator[CheckResult]:
+    """States on eq. infeasible1-4 (``max(256, n // 50)`` per condition) are reported by
+    that name."""
+    pc = T.check_paper_conditions(ctx.base, ctx.drag, max(256, ctx.n // 50),
+                                  seed=ctx.config.seed)
+    yield _check(entry(
+        "infeasibility/paper_conditions/continuous",
+        "States on eq. infeasible1-4 are reported by that name (continuous form)",
+        sum(r["states"] for r in pc.values()), {k: r["misses"] for k, r in pc.items()},
+        violations=sum(r["misses"] for r in pc.values()), details=pc))
+
+
+# ---- beyond the worst case -----------------------------------------------------------------
+
+
+def check_beyond_worst_case(ctx: VerifyContext) -> Iterator[CheckResult]:
+    """Random and open-system predecessors: ``max(256, n // 4)`` states at ``dt0``, four
+    scenarios, both predecessor models."""
+    cfg = ctx.config
+    p0 = ctx.p0
+    rs = sample_safe_states(max(256, ctx.n // 4), p0, seed=cfg.seed + 3,
+                            min_margin=p0.safety_eps)
+    scen: list[tuple[str, float, dict[str, float]]] = [
+        ("random_held", 0.0, {}), ("random_switching", 0.0, {}),
+        ("random_held", ctx.base.a_max, {}),
+        ("open_system", 0.0, {"p_exit": 0.01, "p_cut": 0.02, "p_enter": 0.05})]
+    for sc, amax, probs in scen:
+        for pred in ("communicated", "worst_case"):
+            res = zoh.rollout(p0, ctx.drag, rs.v, rs.gap, rs.v_ahead, predecessor=pred,
+                              scenario=sc, horizon=cfg.random_horizon, seed=cfg.seed + 11,
+                              pred_accel_max=amax, safety_offset=ctx.fault, **probs)
+            yield _check(rollout_entry(
+                f"beyond_worst_case/{sc}/a<={amax:g}/{pred}",
+                "Sampled safety under random predecessors (a in [a_min, a_hi], held per "
+                "period or switching mid-period; communicated: the announced value is "
+                "a floor) and vehicles leaving/entering (entry discard rule)", rs, res,
+                {"dt": p0.dt, "predecessor": pred, "scenario": sc,
+                 "pred_accel_max": amax, "horizon_s": cfg.random_horizon, **probs}))
+
+
+# ---- the safety filter (docs/filter.md) ----------------------------------------------------
+
+_PREDS = ("communicated", "worst_case")
+
+
+def check_filter_invariance(ctx: VerifyContext) -> Iterator[CheckResult]:
+    """Theorem F: ``max(256, n // 100)`` initial states per (period of ``filter_dts``,
+    nominal policy), each rolled out against 5 predecessor scenarios in both predecessor
+    models for ``config.random_horizon`` seconds."""
+    cfg = ctx.config
+    n_inv = max(256, ctx.n // 100)
+    theorem_f = ("Theorem F (docs/filter.md): the filter of any nominal keeps gap >= delta "
+                 "between samples, g_dt <= 0 at every sample, the hard rows non-empty (no "
+                 "emergency) and the speeds in bounds, under the verifier's predecessors")
+    for dt in ctx.filter_dts:
+        p = ctx.base.replace(dt=dt)
+        s = sample_safe_states(n_inv, p, seed=cfg.seed + 21, min_margin=p.safety_eps)
+        for nom in zoh.NOMINAL_NAMES:
+            res, tiled, cases = SF.check_invariance(
+                p, ctx.drag, s, nominal=nom, predecessors=_PREDS, horizon=cfg.random_horizon,
+                seed=cfg.seed + 23, safety_offset=ctx.fault)
+            yield _check(rollout_entry(
+                f"filter/invariance/dt={dt:g}/nominal={nom}", theorem_f, tiled, res,
+                {"dt": dt, "nominal": nom, "initial_states": n_inv,
+                 "horizon_s": cfg.random_horizon, "cases": cases}, mask=zoh.FILTER_MASK))
+
+
+def check_filter_projection(ctx: VerifyContext) -> Iterator[CheckResult]:
+    """(F2), the exact projection: ``max(256, n // 100)`` states per (period, predecessor
+    model) against a brute-force minimiser."""
+    cfg = ctx.config
+    n_proj = max(256, ctx.n // 100)
+    for dt in cfg.dts:
+        p = ctx.base.replace(dt=dt)
+        recs = {pred: SF.check_projection(p, n_proj, predecessor=pred, seed=cfg.seed + 31)
+                for pred in _PREDS}
+        by = {k: sum(r["by_type"][k] for r in recs.values()) for k in SF.PROJECTION_NAMES}
+        r0 = recs[_PREDS[0]]
+        yield _check(entry(
+            f"filter/projection/dt={dt:g}",
+            "(F2): the filter's answer is the point of the hard rows closest to the "
+            "nominal: equal, up to the grid spacing, to a brute-force minimiser over a grid "
+            "of [a_min, a_max] whose points are tested row by row (end speed; exact ZOH "
+            "period, end state in the sampled safe set, in-period minimum gap), and the "
+            "nominal itself whenever it is feasible", sum(r["states"] for r in recs.values()),
+            by, violations=sum(r["violations"] for r in recs.values()),
+            worst=next((r["example"] for r in recs.values() if r["example"]), None),
+            details={"dt": dt, "grid_points": 2001, "grid_spacing": r0["grid_spacing"],
+                     **{pred: {k: v for k, v in r.items() if k != "example"}
+                        for pred, r in recs.items()}}))
+
+
+def check_filter_out_of_model(ctx: VerifyContext) -> Iterator[CheckResult]:
+    """docs/filter.md §3, states outside the model: ``max(256, n // 20)`` states per
+    (period, predecessor model), the first ``max(64, n // 2000)`` also through the Python
+    path; then the finding ``emergency_keeps_speed_min`` over all of them."""
+    cfg = ctx.config
+    n_oom = max(256, ctx.n // 20)
+    n_py = max(64, ctx.n // 2000)
+    keep_total = 0
+    keep_states = 0
+    keep_by: dict[str, int] = {}
+    keep_worst: dict[str, Any] | None = None
+    keep_margin = math.inf
+    for dt in cfg.dts:
+        p = ctx.base.replace(dt=dt)
+        recs = {pred: SF.check_out_of_model(p, ctx.drag, n_oom, predecessor=pred,
+                                            seed=cfg.seed + 41, n_python=n_py)
+                for pred in _PREDS}
+        names = [k for k in SF.OOM_NAMES if k != "emergency_keeps_speed_min"]
+        by = {k: sum(r["by_type"][k] for r in recs.values()) for k in names}
+        mins = [r["min_margin"] for r in recs.values() if math.isfinite(r["min_margin"])]
+        yield _check(entry(
+            f"filter/out_of_model/dt={dt:g}",
+            "docs/filter.md §3: on states outside the model (speeds outside their bounds, "
+            "gap below delta or negative, vehicle ahead outside its bounds, announcements "
+            "outside the model) the filter never raises (compiled and Python paths, which "
+            "agree), returns a finite action in [a_min, a_max] with the prescribed status "
+            "and conditions, is never worse than maximum braking over the coming period "
+            "(the documented emergency answer for in-model speeds, see the finding), and a "
+            "decided (non-emergency) action keeps gap >= delta and the safe set",
+            sum(r["states"] for r in recs.values()), by,
+            violations=sum(r["violations"] for r in recs.values()),
+            min_margin=min(mins) if mins else math.nan,
+            worst=next((e for r in recs.values() for k, e in r["examples"].items()
+                        if k != "emergency_keeps_speed_min"), None),
+            details={"dt": dt, **{pred: {k: v for k, v in r.items() if k != "examples"}
+                                  for pred, r in recs.items()}}))
+        for pred, r in recs.items():
+            keep_states += r["states"]
+            keep_total += r["emergency_keeps_speed_min"]
+            keep_by[f"dt={dt:g}/{pred}"] = r["emergency_keeps_speed_min"]
+            wm = r["worst_finding_margin"]
+            if wm is not None and wm < keep_margin:
+                keep_margin = wm
+                keep_worst = dict(r["examples"]["emergency_keeps_speed_min"], dt=dt,
+                                  predecessor=pred)
+    yield CheckResult("finding", entry(
+        "filter/out_of_model/emergency_keeps_speed_min",
+        "An emergency with the own speed in [v_min, v_max] (and the vehicle ahead's floor "
+        "at v_min) answers max(a_min, (v_min - v)/dt), maximum braking within the speed "
+        "bounds (docs/filter.md §3), not maximum braking max(a_min, -v/dt): within "
+        "|a_min| dt of v_min the gap can fall below delta over the period although braking "
+        "harder would keep it", keep_states, keep_by, violations=keep_total,
+        min_margin=keep_margin, worst=keep_worst,
+        details={"reference": "max(a_min, -v/dt) keeps gap >= delta over the period, the "
+                              "filter's action does not"}))
+
+
+# ---- control experiments: the guarantee broken on purpose ------------------------------------
+
+_FAIL = "Expected to fail: "
+
+
+def control_filter(ctx: VerifyContext) -> Iterator[CheckResult]:
+    """The safety filter broken on purpose: ``max(256, n // 200)`` states per rollout."""
+    cfg = ctx.config
+    n_fc = max(256, ctx.n // 200)
+    two = SF.SCENARIOS[:1] + SF.SCENARIOS[2:3]
+    noms = ("uniform", "max", "boundary")
+    for dt in (0.5, 0.1):
+        p = ctx.base.replace(dt=dt)
+        s = sample_safe_states(n_fc, p, seed=cfg.seed + 51, min_margin=p.safety_eps)
+        parts = [SF.check_invariance(p, ctx.drag, s, nominal=nom, predecessors=_PREDS,
+                                     scenarios=two, horizon=cfg.random_horizon,
+                                     seed=cfg.seed + 53, form="continuous")
+                 for nom in noms]
+        res = {k: np.concatenate([q[0][k] for q in parts]) for k in parts[0][0]}
+        tiled = _concat_samples(q[1] for q in parts)
+        yield CheckResult("control", rollout_entry(
+            f"control/filter_continuous_form/dt={dt:g}",
+            _FAIL + "the nominal clipped onto the continuous-form interval (Definition 1 "
+            "verbatim) applied once per period (ZOH)", tiled, res,
+            {"dt": dt, "form": "continuous", "nominals": list(noms),
+             "cases": {f"{nom}/{k}": v for nom, q in zip(noms, parts, strict=True)
+                       for k, v in q[2].items()}}, mask=zoh.FILTER_MASK))
+    for name, variant, dt, what in (
+            ("filter_without_safety_rows", zoh.VARIANT_NO_SAFETY, 0.1,
+             "the nominal clipped onto the hard rows without the safety rows"),
+            ("filter_paper_gs_without_margin", zoh.VARIANT_PAPER_GS, 0.5,
+             "the filter with the safety row of the paper's set g_s <= 0 (no margin m)")):
+        p = ctx.base.replace(dt=dt)
+        s = sample_safe_states(n_fc, p, seed=cfg.seed + 55, min_margin=p.safety_eps)
+        res, tiled, cases = SF.check_invariance(
+            p, ctx.drag, s, nominal="boundary", predecessors=_PREDS, scenarios=two,
+            horizon=cfg.random_horizon, seed=cfg.seed + 57, variant=variant)
+        yield CheckResult("control", rollout_entry(
+            f"control/{name}/dt={dt:g}", _FAIL + what, tiled, res,
+            {"dt": dt, "nominal": "boundary", "cases": cases}, mask=zoh.FILTER_MASK))
+
+
+def control_theorem1(ctx: VerifyContext) -> Iterator[CheckResult]:
+    """The paper's controller broken on purpose: ``max(256, n // 20)`` states per
+    rollout under the worst-case predecessor."""
+    cfg = ctx.config
+    cx = [("continuous_form_in_sampled_time", "continuous", zoh.VARIANT_CONTROLLER, 0.5),
+          ("continuous_form_in_sampled_time", "continuous", zoh.VARIANT_CONTROLLER, 0.1),
+          ("paper_gs_without_margin", "sampled", zoh.VARIANT_PAPER_GS, 0.5),
+          ("paper_gs_without_margin", "sampled", zoh.VARIANT_PAPER_GS, 0.2)]
+    for name, form, variant, dt in cx:
+        p = ctx.base.replace(dt=dt)
+        cs = sample_safe_states(max(256, ctx.n // 20), p, seed=cfg.seed + 5,
+                                min_margin=p.safety_eps)
+        res = zoh.rollout(p, ctx.drag, cs.v, cs.gap, cs.v_ahead, form=form,
+                          predecessor="worst_case", horizon=cfg.horizon, variant=variant)
+        yield CheckResult("control", rollout_entry(
+            f"control/{name}/dt={dt:g}",
+            _FAIL + ("Definition 1's boundary implications applied once per period (ZOH)"
+                     if form == "continuous" else
+                     "the safety row keeps the end-of-period state in the paper's g_s <= 0 "
+                     "(no margin m)"), cs, res,
+            {"dt": dt, "form": form, "predecessor": "worst_case"}))
+
+
+# ---- the registry ----------------------------------------------------------------------------
+
+#: every check of ``cdqp verify``, in the order they run and are reported
+CHECKS: tuple[Check, ...] = (
+    Check("theorem1/sampled", check_theorem1_sampled,
+          "Theorem 1 in sampled time from the sampled safe set, paper's worst case, every "
+          "period and predecessor model"),
+    Check("theorem1/boundary_band", check_boundary_band,
+          "Theorem 1 in sampled time from states within safety_eps of the boundary"),
+    Check("theorem1/continuous", check_theorem1_continuous,
+          "Theorem 1 in continuous time (Definition 1 verbatim, ODE with events)",
+          requires=("continuous_samples",)),
+    Check("lemma1", check_lemma1, "Lemma 1: no acceleration without a deadline"),
+    Check("theorem2", check_theorem2,
+          "Theorem 2: platoon formation (and the finding without communication)"),
+    Check("infeasibility/bruteforce", check_infeasibility_bruteforce,
+          "Infeasibility verdicts and named conditions against a brute force"),
+    Check("infeasibility/paper_conditions", check_paper_conditions,
+          "States on eq. infeasible1-4 are reported by that name"),
+    Check("beyond_worst_case", check_beyond_worst_case,
+          "Sampled safety under random and open-system predecessors"),
+    Check("filter/invariance", check_filter_invariance,
+          "Theorem F: the safety filter of any nominal keeps the state safe"),
+    Check("filter/projection", check_filter_projection,
+          "(F2): the filter's answer is the exact projection of the nominal"),
+    Check("filter/out_of_model", check_filter_out_of_model,
+          "The filter's answers on states outside the model (and the finding)"),
+    Check("control/filter", control_filter,
+          "Control experiments: the safety filter broken on purpose must be caught"),
+    Check("control/theorem1", control_theorem1,
+          "Control experiments: the paper's controller broken on purpose must be caught"),
+)
