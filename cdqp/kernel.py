@@ -38,7 +38,7 @@ import numpy as np
 from numba.extending import register_jitable
 
 from . import drag as _drag
-from ._numba_cache import invalidate_stale_cache
+from ._infra.numba_cache import invalidate_stale_cache
 from .drag import compiled_flow_ratio
 
 #: source files the compiled kernels are built from (for cache invalidation)

@@ -8,7 +8,7 @@ import pytest
 from numba.core import caching, config
 
 from cdqp import kernel as K
-from cdqp._numba_cache import cache_dirs, invalidate_stale_cache
+from cdqp._infra.numba_cache import cache_dirs, invalidate_stale_cache
 
 
 def _module(tmp_path: Path) -> tuple[Path, Path]:

@@ -7,7 +7,7 @@ from collections import Counter
 
 import pytest
 
-from cdqp._stdio import captured_report, captured_solver_output
+from cdqp._infra.stdio import captured_report, captured_solver_output
 from cdqp.cli import main
 
 

@@ -337,7 +337,7 @@ def test_filter_settings_are_checked(tmp_path):
 
 
 def test_sumo_config_table_and_overrides(tmp_path):
-    from cdqp.integrations.sumo_cli import split_sumo_config
+    from cdqp.integrations.sumo.cli import split_sumo_config
 
     cfg = tmp_path / "s.toml"
     cfg.write_text('duration = 5.0\n[sumo]\ncar_following = "idm"\ntau = 0.5\n')

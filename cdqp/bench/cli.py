@@ -59,7 +59,7 @@ def run_benchmark(name: str, quick: bool, out: Path) -> dict[str, Any]:
     dict
         The benchmark's result (as written to its JSON file).
     """
-    from .._outdir import make_dir
+    from .._infra.outdir import make_dir
 
     make_dir(out)
     json_name, png_name = BENCHMARKS[name]

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .._stdio import captured_report, captured_solver_output
+from .._infra.stdio import captured_report, captured_solver_output
 from ..controller import Controller
 from ..params import Params
 from ..problem import QP

@@ -12,7 +12,7 @@ import math
 import numba
 
 from .. import kernel as K
-from .._numba_cache import invalidate_stale_cache
+from .._infra.numba_cache import invalidate_stale_cache
 
 invalidate_stale_cache(__file__, *K.SOURCES)
 

@@ -33,7 +33,7 @@ import numba
 import numpy as np
 
 from .. import kernel as K
-from .._numba_cache import invalidate_stale_cache
+from .._infra.numba_cache import invalidate_stale_cache
 from ..drag import compiled_coefficient
 from . import _decide
 from ._decide import decide_vehicle, entry_code, filter_vehicle, idm_accel

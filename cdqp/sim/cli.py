@@ -43,8 +43,8 @@ def run(args: argparse.Namespace) -> int:
     from collections import Counter
     from pathlib import Path
 
-    from .._outdir import check_out_dir
-    from .._stdio import captured_report, captured_solver_output
+    from .._infra.outdir import check_out_dir
+    from .._infra.stdio import captured_report, captured_solver_output
     from ..errors import ConfigError
     from .config import load_scenario
     from .engine import simulate

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from .. import kernel as K
-from .._outdir import staged_output
+from .._infra.outdir import staged_output
 from . import _kernel as SK
 from ._decide import ENTRY_REASONS
 from ._run import HasRecords

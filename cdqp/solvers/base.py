@@ -38,7 +38,7 @@ import scipy.sparse as sp
 from numba.extending import register_jitable
 
 from .. import kernel as _kernel
-from .._numba_cache import invalidate_stale_cache
+from .._infra.numba_cache import invalidate_stale_cache
 from ..errors import CdqpError, ParameterError, VariantNotSupportedError
 from ..kernel import FEAS_TOL
 from ..problem import QP

@@ -38,7 +38,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from .. import kernel as K
-from .._numba_cache import invalidate_stale_cache
+from .._infra.numba_cache import invalidate_stale_cache
 from ..problem import QP
 
 # the compiled bounds kernel below compiles cdqp.kernel in: keep its cache honest

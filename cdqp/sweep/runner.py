@@ -29,7 +29,7 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from .._outdir import make_dir
+from .._infra.outdir import make_dir
 from ..errors import ConfigError
 from .grid import Grid, RunSpec, apply_run_overrides, load_grid
 from .table import flatten_summary, write_table  # flatten_summary: still importable here

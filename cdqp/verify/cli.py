@@ -56,11 +56,11 @@ def run(args: argparse.Namespace) -> int:
         progress=False if args.no_progress or not sys.stderr.isatty() else None)
     from collections import Counter
 
-    from .._stdio import captured_report, captured_solver_output
+    from .._infra.stdio import captured_report, captured_solver_output
     from .runner import run_verification
 
     if args.report:
-        from .._outdir import check_out_dir
+        from .._infra.outdir import check_out_dir
 
         check_out_dir(args.report, "--report")  # before the run, not after it
     printed: Counter = Counter()

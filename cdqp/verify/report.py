@@ -189,7 +189,7 @@ def write_report(report: dict, directory: str | Path, command: str = "cdqp verif
     Path
         The directory.
     """
-    from .._outdir import staged_output
+    from .._infra.outdir import staged_output
 
     with staged_output(directory, "--report") as d:
         (d / "report.json").write_text(json.dumps(report, indent=2, allow_nan=False) + "\n")

@@ -41,7 +41,7 @@ import numpy as np
 from numba.extending import register_jitable
 
 from .. import kernel as K
-from .._numba_cache import invalidate_stale_cache
+from .._infra.numba_cache import invalidate_stale_cache
 from . import zoh
 from .zoh import piece_min
 

@@ -26,7 +26,7 @@ import numba
 import numpy as np
 
 from .. import kernel as K
-from .._numba_cache import invalidate_stale_cache
+from .._infra.numba_cache import invalidate_stale_cache
 from .zoh import (
     FLAG_EMERGENCY,
     FLAG_EMPTY,

@@ -37,7 +37,7 @@ from numba.cpython.unsafe.tuple import tuple_setitem
 from numba.extending import register_jitable
 
 from .. import kernel as K
-from .._numba_cache import invalidate_stale_cache
+from .._infra.numba_cache import invalidate_stale_cache
 
 # numba's cache does not see changes in the functions a kernel calls from other modules;
 # drop this module's cache when cdqp/kernel.py (or this file) changed since it was built

@@ -13,7 +13,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-from .errors import CdqpError
+from ..errors import CdqpError
 
 __all__ = ["main"]
 
@@ -22,9 +22,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("cdqp.sim.cli", "run a scenario (the paper's open highway: 'paper')"),
     "verify": ("cdqp.verify.cli", "check the paper's theorems numerically"),
     "bench": ("cdqp.bench.cli", "benchmarks: solvers, controller, simulator, sumo"),
-    "sumo": ("cdqp.integrations.sumo_cli", "co-simulate a scenario in Eclipse SUMO"),
+    "sumo": ("cdqp.integrations.sumo.cli", "co-simulate a scenario in Eclipse SUMO"),
     "sweep": ("cdqp.sweep.cli", "parameter/seed sweeps on Dask"),
-    "solve": ("cdqp.solve_cli", "solve Problem 1 for one state given on the command line"),
+    "solve": ("cdqp.cli.solve", "solve Problem 1 for one state given on the command line"),
 }
 
 
@@ -49,7 +49,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser, modules = _build_parser()
     args = parser.parse_args(argv)
     if args.version:
-        from . import __version__
+        from .. import __version__
 
         print(__version__)
         return 0

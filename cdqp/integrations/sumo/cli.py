@@ -33,16 +33,16 @@ import argparse
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from ..sim.scenario import Scenario
-    from .sumo import SumoRun
+    from ...sim.scenario import Scenario
+    from . import SumoRun
 
 __all__ = ["add_arguments", "run", "split_sumo_config"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the ``sumo`` options on ``parser``."""
-    from ..sim.cli import add_scenario_arguments
-    from .sumo import CAR_FOLLOWING_MODELS, MODES
+    from ...sim.cli import add_scenario_arguments
+    from . import CAR_FOLLOWING_MODELS, MODES
 
     add_scenario_arguments(parser, "runs/sumo-<scenario>-seed<N>[-<mode>]")
     parser.add_argument("--mode", choices=MODES, default="control",
@@ -88,8 +88,8 @@ def split_sumo_config(source: str, overrides: list[str]
     """
     from pathlib import Path
 
-    from ..errors import ConfigError
-    from ..sim.config import BUILTIN_SCENARIOS, parse_override
+    from ...errors import ConfigError
+    from ...sim.config import BUILTIN_SCENARIOS, parse_override
 
     items: dict[str, Any] = {}
     scenario_source: str | dict[str, Any] = source
@@ -120,8 +120,8 @@ def split_sumo_config(source: str, overrides: list[str]
 
 def run(args: argparse.Namespace) -> int:
     """Run ``cdqp sumo``; returns the exit status (0 ok, 1 SUMO reported collisions)."""
-    from ..errors import ConfigError
-    from ..sim import load_scenario
+    from ...errors import ConfigError
+    from ...sim import load_scenario
 
     if args.seed < 0:
         raise ConfigError("--seed", args.seed, "must be >= 0")
@@ -147,9 +147,9 @@ def _run_control(args: argparse.Namespace, scenario: Scenario) -> int:
     import sys
     from pathlib import Path
 
-    from .._outdir import staged_output
-    from ..sim import simulate, write_run
-    from .sumo import compare_runs, cosimulate, write_sumo_run
+    from ..._infra.outdir import staged_output
+    from ...sim import simulate, write_run
+    from . import compare_runs, cosimulate, write_sumo_run
 
     out = (Path(args.out) if args.out
            else Path("runs") / f"sumo-{scenario.name}-seed{args.seed}")
@@ -203,9 +203,9 @@ def _run_filter(args: argparse.Namespace, scenario: Scenario, items: dict[str, A
     import sys
     from pathlib import Path
 
-    from .._outdir import staged_output
-    from ..errors import ConfigError
-    from .sumo import (
+    from ..._infra.outdir import staged_output
+    from ...errors import ConfigError
+    from . import (
         CarFollowing,
         check_filter_tasks,
         compare_filter_runs,

@@ -52,10 +52,10 @@ def run(args: argparse.Namespace) -> int:
     import math
     from collections import Counter
 
-    from ._stdio import captured_solver_output
-    from .controller import Controller
-    from .errors import ConfigError
-    from .params import Params
+    from .._infra.stdio import captured_solver_output
+    from ..controller import Controller
+    from ..errors import ConfigError
+    from ..params import Params
 
     changes = {}
     for item in args.overrides:
