@@ -329,6 +329,7 @@ def run_sumo_benchmark(quick: bool = False, out_dir: str | Path | None = None, *
                   "sumo_step_method": "ballistic",
                   "sumo_version": getattr(_sumo_pkg, "__version__", "unknown"),
                   "cdqp": "closed_form, compiled kernel, record_every=0",
+                  "threads": dict(THREADS),
                   "timed": "stepping only (population loaded/admitted before)"},
         "machine": {"python": platform.python_version(), "platform": platform.platform(),
                     "processor": platform.processor()},
@@ -341,8 +342,14 @@ def run_sumo_benchmark(quick: bool = False, out_dir: str | Path | None = None, *
     return result
 
 
+#: threads each side steps with: cdqp's fleet step is one sequential pass (vehicles are
+#: decided front to back, Assumption 3); SUMO's simulation loop is single-threaded
+#: (its ``--threads`` parallelises routing only, which this road has none of)
+THREADS = {"cdqp": 1, "sumo": 1}
+
 _HEAD = (f"{'N on road':>9} {'steps':>6} {'cdqp veh-steps/s':>17} {'(min-max)':>19} "
-         f"{'SUMO veh-steps/s':>17} {'(min-max)':>19} {'cdqp/SUMO':>10} {'(min-max)':>13}")
+         f"{'SUMO veh-steps/s':>17} {'(min-max)':>19} {'cdqp/SUMO':>10} {'(min-max)':>13} "
+         f"{'threads c/S':>11} {'per core':>9}")
 
 
 def _row(c: dict[str, Any]) -> str:
@@ -350,7 +357,9 @@ def _row(c: dict[str, Any]) -> str:
     return (f"{c['n']:>9} {c['steps']:>6} {cv['median']:>17.3e} "
             f"{cv['min']:>9.2e}-{cv['max']:<9.2e} {sv['median']:>17.3e} "
             f"{sv['min']:>9.2e}-{sv['max']:<9.2e} {r['median']:>10.1f} "
-            f"{r['min']:>6.1f}-{r['max']:<6.1f}")
+            f"{r['min']:>6.1f}-{r['max']:<6.1f} "
+            f"{THREADS['cdqp']:>5d}/{THREADS['sumo']:<5d} "
+            f"{r['median'] * THREADS['sumo'] / THREADS['cdqp']:>9.1f}")
 
 
 def format_table(result: dict[str, Any]) -> str:
