@@ -1,17 +1,20 @@
 r"""The one implementation of Problem 1's rows, its closed form and the paper's policy.
 
 Everything here is a plain scalar function of floats, written so that it runs unchanged
-as pure Python (the scalar path of :meth:`cdqp.Controller.solve`) and compiled by numba
-(the vectorised :meth:`cdqp.Controller.solve_batch` and the fleet simulator). One source
-of the math, two speeds. The derivations are in ``docs/derivation.md``; the equation
-labels below are the paper's.
+as pure Python and compiled by numba (:meth:`cdqp.Controller.solve` through
+:func:`solve_one`, the vectorised :meth:`cdqp.Controller.solve_batch`, the fleet
+simulator, the verifier). One source of the math. The derivations are in
+``docs/derivation.md``; the equation labels below are the paper's. How the code is
+organised (the row table, the packed :class:`Settings`, adding a row) is in
+``docs/design.md``.
 
 Rows
 ----
 Problem 1 has one decision variable, the acceleration ``a`` [m/s^2]. Every constraint is
 a row ``a <= bound`` (an *upper* row) or ``a >= bound`` (a *lower* row, i.e. the QP row
 ``-a <= -bound``); a row that does not apply to the current state has bound ``+inf``
-(upper) or ``-inf`` (lower) here and is dropped before any QP solver sees it.
+(upper) or ``-inf`` (lower) here and is dropped before any QP solver sees it. The rows
+are the table :data:`ROWS`; everything about them but their formulas is derived from it.
 
 ====  ==================  =====  =====  =====================================
  k    name                sense  kind   source

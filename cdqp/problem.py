@@ -184,11 +184,11 @@ class QP:
 
 
 class Problem1:
-    """Problem 1 for one vehicle: the nine rows of :mod:`cdqp.kernel`, some present.
+    """Problem 1 for one vehicle: the rows of :data:`cdqp.kernel.ROWS`, some present.
 
     Parameters
     ----------
-    bounds : sequence of 9 floats
+    bounds : sequence of ``N_ROWS`` floats
         Row bounds in the order of ``cdqp.kernel.ROW_NAMES`` (``+-inf`` = absent).
     mask : int
         Bit mask of the rows that are part of this problem (the policy's choice).
@@ -228,7 +228,7 @@ class Problem1:
 
     @property
     def bounds(self) -> tuple[float, ...]:
-        """All nine bounds (absent rows ``+-inf``)."""
+        """All the row bounds (absent rows ``+-inf``)."""
         return self._bounds
 
     @property
