@@ -122,6 +122,13 @@ class Result:
     a_nominal: float | None = None
     modified: bool = False
 
+    def to_dict(self) -> dict[str, Any]:
+        """The result as a plain dict (JSON-ready: row and condition names as lists)."""
+        d = {f: getattr(self, f) for f in self.__dataclass_fields__}
+        for k in ("active", "dropped", "conditions", "violated"):
+            d[k] = list(d[k])
+        return d
+
 
 @dataclass(frozen=True)
 class BatchResult:
@@ -194,6 +201,50 @@ class BatchResult:
             safety_value=float(self.safety_value[i]), backend=self.backend,
             message=self.messages.get(i, ""), a_nominal=nominal,
             modified=nominal is not None and float(self.accel[i]) != nominal)
+
+    def to_arrow(self):
+        """The answers as a ``pyarrow.Table``, one row per vehicle: ``accel``,
+        ``status``/``role`` as names (dictionary-encoded), ``active``/``dropped``/
+        ``conditions``/``violated`` as lists of names, ``lo``, ``hi``,
+        ``deadline_relaxed``, ``safety_value``, ``a_nominal`` and ``modified`` (when
+        filtered), ``message``."""
+        import pyarrow as pa
+
+        def names(masks: np.ndarray, table) -> pa.Array:
+            uniq, inv = np.unique(np.asarray(masks, np.int64), return_inverse=True)
+            lists = [list(table[int(m)]) for m in uniq]
+            return pa.array([lists[i] for i in inv], type=pa.list_(pa.string()))
+
+        def coded(codes: np.ndarray, labels: tuple[str, ...]) -> pa.Array:
+            return pa.DictionaryArray.from_arrays(
+                pa.array(np.asarray(codes, np.int8)), pa.array(list(labels)))
+
+        cols = {
+            "accel": pa.array(self.accel),
+            "status": coded(self.status, K.STATUS_NAMES),
+            "role": coded(self.role, K.ROLE_NAMES),
+            "active": names(self.active, K.ROW_NAMES_OF),
+            "dropped": names(self.dropped, K.ROW_NAMES_OF),
+            "conditions": names(self.conditions, K.COND_NAMES_OF),
+            "violated": names(self.violated, K.ROW_NAMES_OF),
+            "lo": pa.array(self.lo), "hi": pa.array(self.hi),
+            "deadline_relaxed": pa.array(self.deadline_relaxed),
+            "safety_value": pa.array(self.safety_value),
+        }
+        if self.a_nominal is not None:
+            cols["a_nominal"] = pa.array(self.a_nominal)
+            cols["modified"] = pa.array(self.modified)
+        cols["message"] = pa.array([self.messages.get(i, "") for i in range(len(self))])
+        return pa.table(cols, metadata={"backend": self.backend})
+
+    def to_pandas(self):
+        """:meth:`to_arrow` as a ``pandas.DataFrame`` (needs pandas)."""
+        try:
+            import pandas  # noqa: F401
+        except ImportError:  # pragma: no cover - pandas comes with the extras
+            raise ImportError('BatchResult.to_pandas needs pandas: pip install pandas') \
+                from None
+        return self.to_arrow().to_pandas()
 
     def has(self, row: str, which: str = "active") -> np.ndarray:
         """Boolean array: whether row ``row`` is set in ``which`` (active/dropped/violated)."""

@@ -69,16 +69,24 @@ def test_verify_values(capsys, args, needle):
 
 
 def test_verify_report_replaces_its_directory_as_a_whole(tmp_path):
+    from cdqp._infra.outdir import MANIFEST
+    from cdqp.errors import ConfigError
     from cdqp.verify.report import write_report
     from cdqp.verify.runner import VerifyConfig, run_verification
 
     d = tmp_path / "r"
     d.mkdir()
-    (d / "stale.txt").write_text("from an older run")
+    (d / "notes.txt").write_text("the user's, not a run")
     report = run_verification(VerifyConfig.quick(samples=256, continuous_samples=2,
                                                  dts=(0.5,), progress=False))
-    write_report(report, d)
-    assert sorted(p.name for p in d.iterdir()) == ["report.json", "report.md",
+    with pytest.raises(ConfigError, match="did not write"):  # somebody's files: refused
+        write_report(report, d)
+    assert sorted(p.name for p in d.iterdir()) == ["notes.txt"]
+    (d / "notes.txt").unlink()
+    write_report(report, d)  # empty: written
+    (d / "stale.txt").write_text("left in an older run")
+    write_report(report, d)  # a cdqp run: replaced as a whole
+    assert sorted(p.name for p in d.iterdir()) == [MANIFEST, "report.json", "report.md",
                                                    "report.png"]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]  # no staging left
 

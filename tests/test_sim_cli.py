@@ -93,9 +93,11 @@ def test_bad_config_exits_2_before_running(tmp_path, capsys, args, needle):
 
 def test_failed_run_leaves_no_partial_output(tmp_path, monkeypatch):
     import cdqp.sim.plots as plots
+    from cdqp._infra.outdir import MANIFEST
 
     out = tmp_path / "run"
     out.mkdir()
+    (out / MANIFEST).write_text('{"tool": "cdqp"}')  # a previous cdqp run
     (out / "keep.txt").write_text("previous run")
 
     def boom(*a, **k):
@@ -106,4 +108,4 @@ def test_failed_run_leaves_no_partial_output(tmp_path, monkeypatch):
         main(["simulate", "paper", "--out", str(out), "--set", "duration=5",
               "--no-progress"])
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]  # no temp dirs left
-    assert sorted(p.name for p in out.iterdir()) == ["keep.txt"]  # old run untouched
+    assert sorted(p.name for p in out.iterdir()) == [MANIFEST, "keep.txt"]  # untouched

@@ -61,6 +61,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except CdqpError as exc:
         print(f"cdqp {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C: one line, the shell's convention (128 + SIGINT)
+        print(f"cdqp {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

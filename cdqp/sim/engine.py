@@ -96,6 +96,28 @@ class SimResult:
     info: dict[str, Any] = field(default_factory=dict)
     reference: SimResult | None = None
 
+    #: the tables :meth:`to_arrow` gives (the run's parquet files)
+    TABLES = ("trajectories", "vehicles", "events")
+
+    def to_arrow(self, table: str = "trajectories"):
+        """One of the run's tables as a ``pyarrow.Table``: ``"trajectories"`` (None when
+        recording was off), ``"vehicles"`` or ``"events"`` — the contents of the
+        parquet files :func:`cdqp.sim.write_run` writes."""
+        from . import output
+
+        makers = {"trajectories": output.trajectories_table,
+                  "vehicles": output.vehicles_table, "events": output.events_table}
+        if table not in makers:
+            from ..errors import ParameterError
+
+            raise ParameterError("table", table, f"must be one of {list(self.TABLES)}")
+        return makers[table](self)
+
+    def to_pandas(self, table: str = "trajectories"):
+        """:meth:`to_arrow` as a ``pandas.DataFrame`` (needs pandas)."""
+        t = self.to_arrow(table)
+        return None if t is None else t.to_pandas()
+
 
 def _config(sc: Scenario, record_every: int) -> SK.SimConfig:
     """The compiled simulator's configuration: the controller's packed kernel settings
