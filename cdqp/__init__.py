@@ -12,8 +12,9 @@ Quick start
 
 from __future__ import annotations
 
-from .controller import BatchResult, Controller, Result
-from .drag import DragModel, HusseinRakhaDrag, QuadraticDrag, ZabatDrag, get_drag_model
+import importlib
+from typing import Any
+
 from .errors import (
     BackendError,
     CdqpError,
@@ -24,10 +25,37 @@ from .errors import (
     UnknownBackendError,
     VariantNotSupportedError,
 )
-from .params import Params
-from .problem import QP, Problem1, Row
-from .solvers import available_backends
-from .state import VehicleState
+
+#: public names imported on first use (``import cdqp`` stays light: the command line's
+#: ``--help``/``--version`` and code that only needs the errors import no numba)
+_LAZY = {
+    "BatchResult": ".controller", "Controller": ".controller", "Result": ".controller",
+    "DragModel": ".drag", "HusseinRakhaDrag": ".drag", "QuadraticDrag": ".drag",
+    "ZabatDrag": ".drag", "get_drag_model": ".drag",
+    "Params": ".params",
+    "QP": ".problem", "Problem1": ".problem", "Row": ".problem",
+    "available_backends": ".solvers",
+    "VehicleState": ".state",
+}
+
+
+def __getattr__(name: str) -> Any:
+    """Import a public name (or a submodule) on first use (PEP 562)."""
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name], __name__), name)
+        globals()[name] = value
+        return value
+    try:
+        return importlib.import_module(f".{name}", __name__)
+    except ModuleNotFoundError as exc:
+        if exc.name != f"{__name__}.{name}":
+            raise
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}") from None
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
+
 
 __version__ = "0.1.0"
 

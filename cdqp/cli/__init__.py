@@ -28,25 +28,38 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
-def _build_parser() -> tuple[argparse.ArgumentParser, dict]:
+def _build_parser(wanted: str | None = None) -> tuple[argparse.ArgumentParser, dict]:
+    """The parser; only the sub-command ``wanted`` gets its module imported and its
+    options added (the others are listed by name and help), so ``cdqp --help`` and
+    ``cdqp --version`` import none of them."""
     parser = argparse.ArgumentParser(
         prog="cdqp", description="Constraint-driven QP control of automated vehicles.")
     parser.add_argument("--version", action="store_true", help="print the version")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     modules = {}
     for name, (module_name, help_text) in COMMANDS.items():
-        # every sub-command ships with cdqp; optional dependencies are imported inside
-        # run(), so an import error here is a packaging bug and must not be hidden
-        module = importlib.import_module(module_name)
         p = sub.add_parser(name, help=help_text, description=help_text)
-        module.add_arguments(p)
-        modules[name] = module
+        if name == wanted:
+            # every sub-command ships with cdqp; optional dependencies are imported
+            # inside run(), so an import error here is a packaging bug, not hidden
+            module = importlib.import_module(module_name)
+            module.add_arguments(p)
+            modules[name] = module
     return parser, modules
+
+
+def _command_of(argv: Sequence[str]) -> str | None:
+    """The sub-command named in ``argv`` (the first word that is not an option)."""
+    for word in argv:
+        if not word.startswith("-"):
+            return word if word in COMMANDS else None
+    return None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``cdqp`` console script; returns the exit status."""
-    parser, modules = _build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser, modules = _build_parser(_command_of(argv))
     args = parser.parse_args(argv)
     if args.version:
         from .. import __version__

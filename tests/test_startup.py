@@ -1,0 +1,52 @@
+"""Start-up: ``import cdqp``, ``cdqp --help`` and ``cdqp --version`` import nothing heavy
+(numba, scipy, the QP backends); a sub-command imports only its own module."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+HEAVY = ("numba", "numpy", "scipy", "cvxpy", "osqp", "clarabel", "matplotlib", "pyarrow")
+
+
+def _loaded_after(code: str) -> list[str]:
+    probe = (f"{code}\nimport sys\n"
+             f"print('LOADED:' + ','.join(m for m in {HEAVY!r} if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                         check=True).stdout.splitlines()
+    line = next(x for x in reversed(out) if x.startswith("LOADED:"))
+    return [m for m in line[len("LOADED:"):].split(",") if m]
+
+
+def test_import_cdqp_is_light_and_names_load_on_use():
+    assert _loaded_after("import cdqp") == []
+    assert _loaded_after("import cdqp\nassert cdqp.__version__") == []
+    loaded = _loaded_after("import cdqp\nc = cdqp.Controller()\nassert c.solve({'v': 25.0})")
+    assert "numba" in loaded and "cvxpy" not in loaded and "osqp" not in loaded
+
+
+def test_help_and_version_import_no_sub_command(capsys):
+    assert _loaded_after("from cdqp.cli import main\nmain(['--version'])") == []
+    assert _loaded_after("from cdqp.cli import main\ntry:\n    main(['--help'])\n"
+                         "except SystemExit:\n    pass") == []
+    from cdqp.cli import COMMANDS, main
+
+    try:
+        main(["--help"])
+    except SystemExit as exc:
+        assert exc.code == 0
+    text = capsys.readouterr().out
+    assert all(name in text for name in COMMANDS)
+
+
+def test_unknown_attributes_and_submodules():
+    import cdqp
+
+    assert cdqp.kernel.N_ROWS >= 9  # a submodule by attribute
+    try:
+        cdqp.no_such_name  # noqa: B018
+    except AttributeError as exc:
+        assert "no_such_name" in str(exc)
+    else:
+        raise AssertionError("no AttributeError")
+    assert "Controller" in dir(cdqp)
