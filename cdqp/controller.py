@@ -145,6 +145,10 @@ class BatchResult:
         Bit mask over ``COND_NAMES``.
     lo, hi, safety_value : ndarray of float, shape (N,)
     deadline_relaxed : ndarray of bool, shape (N,)
+    backend : str
+        The backend that answered.
+    messages : dict of int -> str
+        Per-vehicle messages (a QP backend's failure, by index).
     a_nominal : ndarray of float, shape (N,), or None
         The nominal accelerations filtered (``None`` from the ``solve_*`` entries).
     """
@@ -247,11 +251,25 @@ class BatchResult:
         return self.to_arrow().to_pandas()
 
     def has(self, row: str, which: str = "active") -> np.ndarray:
-        """Boolean array: whether row ``row`` is set in ``which`` (active/dropped/violated)."""
+        """Boolean array: whether row ``row`` is set in ``which``.
+
+        Parameters
+        ----------
+        row : str
+            A row name (:data:`cdqp.kernel.ROW_NAMES`).
+        which : {"active", "dropped", "violated"}
+            Which mask to read.
+        """
         return (getattr(self, which) >> K.ROW_NAMES.index(row)) & 1 == 1
 
     def condition(self, name: str) -> np.ndarray:
-        """Boolean array: whether condition ``name`` was found."""
+        """Boolean array: whether condition ``name`` was found.
+
+        Parameters
+        ----------
+        name : str
+            A condition name (:data:`cdqp.kernel.COND_NAMES`).
+        """
         return (self.conditions >> K.COND_NAMES.index(name)) & 1 == 1
 
 
@@ -382,10 +400,22 @@ class Controller:
 
     def rows(self, state: VehicleState | Mapping[str, Any],
              need_ratio: bool = True) -> K.Rows:
-        """Problem 1's rows for ``state`` (:func:`cdqp.kernel.build_rows`): every bound
-        of :data:`cdqp.kernel.ROWS`, the safety and deadline functions and the
-        out-of-model conditions. ``need_ratio=False``: the flow row's drag ratio is not
-        computed (its bound is then 0 and must not be used)."""
+        """Problem 1's rows for ``state`` (:func:`cdqp.kernel.build_rows`).
+
+        Parameters
+        ----------
+        state : VehicleState or mapping
+            See :class:`~cdqp.state.VehicleState`.
+        need_ratio : bool
+            ``False``: the flow row's drag ratio is not computed (its bound is then 0
+            and must not be used).
+
+        Returns
+        -------
+        cdqp.kernel.Rows
+            Every bound of :data:`cdqp.kernel.ROWS`, the safety and deadline functions
+            and the out-of-model conditions.
+        """
         s = as_state(state)
         has_ahead = s.gap is not None
         has_dl = s.deadline is not None
@@ -403,6 +433,15 @@ class Controller:
 
         For a vehicle with somebody ahead this is the follower problem (hard rows,
         ``flow`` and ``deadline``); alone, the leader problem (``flow_leader``).
+
+        Parameters
+        ----------
+        state : VehicleState or mapping
+            See :class:`~cdqp.state.VehicleState`.
+
+        Returns
+        -------
+        Problem1
         """
         s = as_state(state)
         if self.strict:
@@ -553,6 +592,20 @@ class Controller:
         its conflicting rows (no backend is asked to solve it). The QP backends solve
         exactly this (:meth:`solve`, :meth:`solve_batch`); the closed form's answer is
         its solution (:func:`cdqp.kernel.final_rows` is the one rule).
+
+        Parameters
+        ----------
+        state : VehicleState or mapping
+            See :class:`~cdqp.state.VehicleState`.
+        a_nominal : float, optional
+            The filter's nominal acceleration [m/s^2]; ``None``: the paper's controller.
+        tasks : {(), "paper"} or tuple of {"flow", "deadline"}
+            As in :meth:`filter`.
+
+        Returns
+        -------
+        (Problem1, float)
+            The rows kept and the objective's target [m/s^2].
         """
         s = as_state(state)
         if a_nominal is None:

@@ -339,6 +339,17 @@ class QuadraticDrag(DragModel):
 
     The flow ratio is 0, so a follower's gradient-flow row is ``a <= 0``. This is the
     no-drafting baseline used for energy comparisons.
+
+    Parameters
+    ----------
+    mass : float
+        Vehicle mass [kg] (energy accounting).
+    area : float
+        Frontal area [m^2].
+    cd0 : float
+        Drag coefficient alone (no vehicle ahead).
+    rho : float
+        Air density [kg/m^3].
     """
 
     mass: float = 1500.0
@@ -372,6 +383,17 @@ _MODELS: dict[str, type[DragModel]] = {
 
 def get_drag_model(name: str, **kwargs: Any) -> DragModel:
     """Build a shipped drag model by name (``zabat``, ``hussein_rakha``, ``quadratic``).
+
+    Parameters
+    ----------
+    name : str
+        ``"zabat"``, ``"hussein_rakha"`` or ``"quadratic"``.
+    **kwargs
+        The model's own fields (e.g. ``mass``, ``area``).
+
+    Returns
+    -------
+    DragModel
 
     Raises
     ------

@@ -47,15 +47,45 @@ class ParameterError(CdqpError, ValueError):
 
 
 class StateError(ParameterError):
-    """A malformed vehicle state (non-finite number, negative gap, speed out of bounds...)."""
+    """A malformed vehicle state (non-finite number, negative gap, speed out of bounds...).
+
+    Parameters
+    ----------
+    field : str
+        Name of the offending field.
+    value : object
+        The value that was given.
+    rule : str
+        The rule the value broke, in words.
+    """
 
 
 class ConfigError(ParameterError):
-    """A malformed configuration file or override (unknown key, wrong type, bad value)."""
+    """A malformed configuration file or override (unknown key, wrong type, bad value).
+
+    Parameters
+    ----------
+    field : str
+        Name of the offending field.
+    value : object
+        The value that was given.
+    rule : str
+        The rule the value broke, in words.
+    """
 
 
 class DragModelError(ParameterError):
-    """A drag model that breaks Assumption 1 of the paper over the parameter box."""
+    """A drag model that breaks Assumption 1 of the paper over the parameter box.
+
+    Parameters
+    ----------
+    field : str
+        Name of the offending field.
+    value : object
+        The value that was given.
+    rule : str
+        The rule the value broke, in words.
+    """
 
 
 class BackendError(CdqpError):

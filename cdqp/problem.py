@@ -101,6 +101,8 @@ class QP:
         Name of each row of ``G``.
     var_names : tuple of str, length n
         Name of each decision variable.
+    meta : dict
+        Free-form tags (``meta["variant"]``: which problem this is; not compared).
     """
 
     P: np.ndarray

@@ -102,8 +102,8 @@ zero-order hold the sampled safe set is proven for, at every simulation step, an
 simulation step of each period (``info["cdqp"]["min_gap_period"]``,
 ``["min_gap_model_period"]``) so that all of this can be checked.
 
-Example
--------
+Examples
+--------
 >>> import gymnasium as gym
 >>> import highway_env  # noqa: F401  (registers the environments)
 >>> env = gym.make("highway-v0", config={  # doctest: +SKIP

@@ -40,14 +40,36 @@ __all__ = [
 
 
 def summarize(result: SimResult) -> dict:
-    """The run's summary (``summary.json``); see :func:`cdqp.sim.metrics.summarize`."""
+    """The run's summary (``summary.json``); see :func:`cdqp.sim.metrics.summarize`.
+
+    Parameters
+    ----------
+    result : SimResult
+        A finished run.
+
+    Returns
+    -------
+    dict
+        JSON-able; timing under ``"timing"``, everything else a deterministic function
+        of the scenario and seed.
+    """
     from .metrics import summarize as _summarize
 
     return _summarize(result)
 
 
 def write_run(result: SimResult, out_dir, **kwargs):
-    """Write a run's outputs atomically; see :func:`cdqp.sim.output.write_run`."""
+    """Write a run's outputs atomically; see :func:`cdqp.sim.output.write_run`.
+
+    Parameters
+    ----------
+    result : SimResult
+        A finished run.
+    out_dir : path
+        The run directory (created, or replaced as a whole if it is a cdqp run).
+    **kwargs
+        ``figures``, ``extra_summary`` (:func:`cdqp.sim.output.write_run`).
+    """
     from .output import write_run as _write_run
 
     return _write_run(result, out_dir, **kwargs)

@@ -77,6 +77,8 @@ class SimResult:
     reference : SimResult or None
         With the IDM nominal driver: the paper's controller on the same candidates and
         seed (recording off), for the comparison in the summary.
+    vehicle_steps : int
+        Vehicle-steps simulated (vehicles on the road summed over the steps).
     """
 
     scenario: Scenario

@@ -79,6 +79,11 @@ def summarize(result: SimResult) -> dict[str, Any]:
     """Build the run summary of ``result`` (JSON-able; timing under ``"timing"``).
 
     Everything except ``timing`` is a deterministic function of the scenario and seed.
+
+    Parameters
+    ----------
+    result : SimResult
+        A finished run.
     """
     sc = result.scenario
     veh = result.vehicles
