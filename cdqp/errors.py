@@ -49,43 +49,29 @@ class ParameterError(CdqpError, ValueError):
 class StateError(ParameterError):
     """A malformed vehicle state (non-finite number, negative gap, speed out of bounds...).
 
-    Parameters
-    ----------
-    field : str
-        Name of the offending field.
-    value : object
-        The value that was given.
-    rule : str
-        The rule the value broke, in words.
+    Raised as :class:`ParameterError` is (its ``field``, ``value``, ``rule``).
     """
 
 
 class ConfigError(ParameterError):
     """A malformed configuration file or override (unknown key, wrong type, bad value).
 
-    Parameters
-    ----------
-    field : str
-        Name of the offending field.
-    value : object
-        The value that was given.
-    rule : str
-        The rule the value broke, in words.
+    Raised as :class:`ParameterError` is (its ``field``, ``value``, ``rule``).
     """
 
 
 class DragModelError(ParameterError):
     """A drag model that breaks Assumption 1 of the paper over the parameter box.
 
-    Parameters
-    ----------
-    field : str
-        Name of the offending field.
-    value : object
-        The value that was given.
-    rule : str
-        The rule the value broke, in words.
+    Raised as :class:`ParameterError` is (its ``field``, ``value``, ``rule``).
     """
+
+
+# the subclasses take ParameterError's arguments: one text for their Parameters section
+for _cls in (StateError, ConfigError, DragModelError):
+    _cls.__doc__ = (_cls.__doc__ or "") + "\n" + ParameterError.__doc__.split(  # type: ignore[union-attr]
+        "\n\n", 1)[1]
+del _cls
 
 
 class BackendError(CdqpError):
