@@ -50,3 +50,31 @@ def test_unknown_attributes_and_submodules():
     else:
         raise AssertionError("no AttributeError")
     assert "Controller" in dir(cdqp)
+
+
+def test_the_first_run_says_it_compiles(monkeypatch, capsys):
+    """A run whose kernel is not cached yet says so on stderr (one line, updated in
+    place with the seconds elapsed); a cached run, or compile_notice=False, says
+    nothing."""
+    import cdqp.sim.engine as engine
+    from cdqp.sim import load_scenario
+
+    sc = load_scenario("paper", ["duration=2"])
+    monkeypatch.setattr(engine, "_kernel_cached", lambda d: False)
+    engine.simulate(sc, 0, compile_notice=True)
+    err = capsys.readouterr().err
+    assert "compiling the simulator (first run only" in err and "done in" in err
+    engine.simulate(sc, 0, compile_notice=False)
+    assert capsys.readouterr().err == ""
+    monkeypatch.setattr(engine, "_kernel_cached", lambda d: True)
+    engine.simulate(sc, 0, compile_notice=True)
+    assert capsys.readouterr().err == ""
+
+
+def test_kernel_cache_probe_reads_numba_index():
+    import cdqp.sim._kernel as SK
+    from cdqp.sim import load_scenario, simulate
+    from cdqp.sim.engine import _kernel_cached
+
+    simulate(load_scenario("paper", ["duration=2"]), 0)  # compiled (and cached) now
+    assert _kernel_cached(SK.run_chunk)

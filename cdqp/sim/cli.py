@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     with captured_solver_output(printed):  # OSQP prints on solves with no active row
         result = simulate(scenario, args.seed, record_every=args.record_every,
                           progress=long_run and not args.no_progress
-                          and sys.stderr.isatty())
+                          and sys.stderr.isatty(), compile_notice=not args.no_progress)
     summary = write_run(result, out, figures=not args.no_figures)
     print(summary_table(summary))
     if "comparison" in summary:  # IDM runs: beside the paper's controller, same traffic

@@ -20,7 +20,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -192,7 +195,8 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
              record_every: int = 1, progress: bool = False, chunk_steps: int = 100,
              candidates: Candidates | None = None,
              python_decisions: bool | None = None,
-             compare: bool | None = None) -> SimResult:
+             compare: bool | None = None,
+             compile_notice: bool | None = None) -> SimResult:
     """Simulate ``scenario`` (paper §IV) and return everything it produced.
 
     Parameters
@@ -217,6 +221,9 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
         recording off, into ``SimResult.reference``; default: exactly when
         ``scenario.nominal != "paper"``. Its time is in neither ``wall_time`` nor
         ``sim_time`` (``info["reference_wall_time"]``).
+    compile_notice : bool, optional
+        Say on stderr when the simulator compiles (a first run, or the first after the
+        kernel changed), with the seconds elapsed; default: as ``progress``.
 
     Returns
     -------
@@ -267,8 +274,10 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
                          predecessor=scenario.predecessor,
                          leader_policy=scenario.leader_policy, backend=scenario.backend)
     # compile / load from cache outside the timed region
-    SK.run_chunk(0, 0, vf, vi, sf, si, cnt, gl, c, cand, buf.ev_f, buf.ev_i,
-                 buf.rec_f, buf.rec_i, buf.bufn, xf, xi)
+    notice = progress if compile_notice is None else compile_notice
+    with _compile_notice(notice and not _kernel_cached(SK.run_chunk)):
+        SK.run_chunk(0, 0, vf, vi, sf, si, cnt, gl, c, cand, buf.ev_f, buf.ev_i,
+                     buf.rec_f, buf.rec_i, buf.bufn, xf, xi)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -320,6 +329,48 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
         info = {**result.info, "reference_wall_time": time.perf_counter() - w0}
         result = dataclasses.replace(result, reference=ref, info=info)
     return result
+
+
+def _kernel_cached(dispatcher: Any) -> bool:
+    """Whether numba has an on-disk cache index for ``dispatcher`` (a first run, or one
+    after the kernel's source changed, has none and compiles)."""
+    try:
+        cache = dispatcher._cache
+        return os.path.exists(os.path.join(cache._cache_path,
+                                           cache._cache_file._index_name))
+    except AttributeError:  # a numba without these internals: say nothing
+        return True
+
+
+@contextmanager
+def _compile_notice(show: bool) -> Iterator[None]:
+    """One line on stderr while the simulator compiles (first run only), with the
+    seconds elapsed updated in place, and the time it took at the end."""
+    if not show:
+        yield
+        return
+    import sys
+    import threading
+
+    t0 = time.perf_counter()
+    done = threading.Event()
+    msg = "compiling the simulator (first run only; cached for the next runs)"
+
+    def tick() -> None:
+        while not done.wait(1.0):
+            print(f"\r{msg} ... {time.perf_counter() - t0:4.0f} s", end="",
+                  file=sys.stderr, flush=True)
+
+    print(f"{msg} ...", end="", file=sys.stderr, flush=True)
+    th = threading.Thread(target=tick, daemon=True)
+    th.start()
+    try:
+        yield
+    finally:
+        done.set()
+        th.join()
+        print(f"\r{msg}: done in {time.perf_counter() - t0:.0f} s", file=sys.stderr,
+              flush=True)
 
 
 def _python_chunk(ctl: Controller, k0: int, k1: int, vf: np.ndarray, vi: np.ndarray,
