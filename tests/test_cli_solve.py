@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from cdqp.cli import main
 
 
@@ -43,3 +45,28 @@ def test_version_and_help(capsys):
     assert main(["--version"]) == 0
     assert capsys.readouterr().out.strip()
     assert main([]) == 2
+
+
+def test_one_set_grammar_and_fixed_choices(capsys):
+    """cdqp solve takes --set params.X=... like cdqp simulate (and the bare name), and
+    refuses other tables; --form/--predecessor are fixed choices shown in --help, and
+    --help lists the installed backends."""
+    from cdqp.cli import main
+
+    base = ["solve", "--v", "25", "--gap", "30", "--v-ahead", "24", "--json"]
+    assert main([*base, "--set", "params.dt=0.2"]) == 0
+    a = json.loads(capsys.readouterr().out)
+    assert main([*base, "--set", "dt=0.2"]) == 0
+    assert json.loads(capsys.readouterr().out) == a
+    assert main([*base]) == 0
+    assert json.loads(capsys.readouterr().out)["safety_value"] != a["safety_value"]  # dt
+    assert main([*base, "--set", "idm.v0=30"]) == 2
+    assert "params.* overrides only" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main([*base, "--form", "sampledd"])
+    assert exc.value.code == 2 and "invalid choice" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["solve", "--help"])
+    text = capsys.readouterr().out
+    assert "{sampled,continuous}" in text and "{communicated,worst_case}" in text
+    assert "closed_form" in text and "installed here" in text

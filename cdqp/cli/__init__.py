@@ -28,6 +28,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def backend_help(default: str) -> str:
+    """``--backend``'s help: the backends installed here (listed without importing a
+    solver; a known one that is not installed is refused with its install hint)."""
+    from ..solvers import available_backends
+
+    return f"QP backend (default {default}); installed here: {', '.join(available_backends())}"
+
+
 def _build_parser(wanted: str | None = None) -> tuple[argparse.ArgumentParser, dict]:
     """The parser; only the sub-command ``wanted`` gets its module imported and its
     options added (the others are listed by name and help), so ``cdqp --help`` and

@@ -29,12 +29,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                             required=name == "v", help=help_text)
     parser.add_argument("--deadline-relaxed", action="store_true",
                         help="the deadline was relaxed at the previous step")
-    parser.add_argument("--form", default="sampled", help="sampled | continuous")
-    parser.add_argument("--predecessor", default="communicated",
-                        help="communicated | worst_case")
-    parser.add_argument("--backend", default="closed_form", help="QP backend name")
+    from ..params import FORMS, PREDECESSOR_MODELS
+    from . import backend_help
+
+    parser.add_argument("--form", default="sampled", choices=FORMS,
+                        help="safe-set form (default sampled)")
+    parser.add_argument("--predecessor", default="communicated", choices=PREDECESSOR_MODELS,
+                        help="predecessor model (default communicated)")
+    parser.add_argument("--backend", default="closed_form", help=backend_help("closed_form"))
     parser.add_argument("--set", dest="overrides", action="append", default=[],
-                        metavar="NAME=VALUE", help="a Params field, e.g. --set dt=0.05")
+                        metavar="KEY=VALUE",
+                        help="a parameter, as in cdqp simulate: --set params.dt=0.05 "
+                             "(params.* only; the bare field name, dt=0.05, works too)")
     parser.add_argument("--nominal", type=float, default=None, metavar="A",
                         help="filter this nominal acceleration [m/s^2] "
                              "(Controller.filter) instead of solving Problem 1")
@@ -61,7 +67,13 @@ def run(args: argparse.Namespace) -> int:
     for item in args.overrides:
         key, sep, value = item.partition("=")
         if not sep:
-            raise ConfigError("--set", item, "must look like NAME=VALUE")
+            raise ConfigError("--set", item, "must look like KEY=VALUE (params.dt=0.05)")
+        key = key.strip()
+        if "." in key:
+            table, _, key = key.partition(".")
+            if table != "params":
+                raise ConfigError("--set", item, "cdqp solve takes params.* overrides "
+                                  "only (the other tables configure a scenario)")
         try:
             changes[key.strip()] = float(value)
         except ValueError:

@@ -30,8 +30,10 @@ def add_scenario_arguments(parser: argparse.ArgumentParser, default_out: str) ->
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Register the ``simulate`` options on ``parser``."""
     add_scenario_arguments(parser, "runs/<scenario>-seed<N>")
+    from ..cli import backend_help
+
     parser.add_argument("--backend", default=None,
-                        help="QP backend (default: the scenario's, closed_form)")
+                        help=backend_help("the scenario's, closed_form"))
     parser.add_argument("--record-every", type=int, default=1, metavar="K",
                         help="record trajectories every K periods (0: off; default 1)")
     parser.add_argument("--no-figures", action="store_true", help="skip the figures")

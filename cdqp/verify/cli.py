@@ -24,13 +24,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="control periods [s] (default 0.05 0.1 0.2 0.5)")
     parser.add_argument("--continuous-samples", type=int, default=None, metavar="N",
                         help="states integrated in continuous time (default 2000)")
+    from ..cli import backend_help
+
     parser.add_argument("--backend", default=None,
-                        help="controller backend for the Controller-level checks")
+                        help=backend_help("closed_form") + "; for the Controller-level "
+                        "checks")
     parser.add_argument("--drag", default=None, help="drag model (default zabat)")
     parser.add_argument("--config", default=None, metavar="FILE",
                         help="TOML/JSON file with [params] and [verify] tables")
-    parser.add_argument("--report", default=None, metavar="DIR",
-                        help="write report.md, report.json, report.png there")
+    parser.add_argument("--out", "--report", dest="report", default=None, metavar="DIR",
+                        help="write report.md, report.json, report.png there (--report: "
+                             "the older name)")
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--workers", type=int, default=None,
                         help="processes for the ODE part (default 2)")
