@@ -137,3 +137,28 @@ def test_solve_json_is_strict_json(capsys):
     assert main(["solve", "--v", "28", "--json"]) == 0
     data = json.loads(capsys.readouterr().out)  # no -Infinity
     assert data["safety_value"] is None and data["accel"] == -3.0
+
+
+@pytest.mark.parametrize(("args", "field"), [
+    (["simulate", "paper", *SHORT, "--set", "params.dt=1e-320"], "duration"),
+    (["simulate", "paper", *SHORT, "--record-every", "99999999999999999999"],
+     "--record-every"),
+    (["simulate", "paper", *SHORT, "--record-every", "-1"], "--record-every"),
+    (["simulate", "paper", *SHORT, "--out", "/proc/cdqp-nope"], "--out"),
+    (["simulate", "paper", *SHORT, "--set", "name=../../escape"], "name"),
+    (["simulate", "paper", *SHORT, "--set", "name=/tmp/cdqp-abs"], "name"),
+    (["simulate", "paper", *SHORT, "--set", "name=two\nlines"], "name"),
+    (["simulate", "paper", *SHORT, "--set", "name=.hidden"], "name"),
+    (["simulate", "paper", *SHORT, "--out", ""], "--out"),
+    (["simulate", "paper", *SHORT, "--backend", ""], "--backend"),
+    (["verify", "--quick", "--out", ""], "--out"),
+    (["sumo", "paper", "--set", "duration=1", "--out", ""], "--out"),
+    (["bench", "controller", "--out", ""], "--out"),
+    (["solve", "--v", "25", "--set", "idm.v0=30"], "--set"),
+])
+def test_cli_table_of_bad_input(tmp_path, capsys, monkeypatch, args, field):
+    """Each case: exit 2, one line naming the field, no traceback, nothing written."""
+    monkeypatch.chdir(tmp_path)
+    err = _fails(args, capsys, field)
+    assert len([line for line in err.splitlines() if line.strip()]) == 1, err
+    assert list(tmp_path.iterdir()) == []  # (the default out dir runs/ is not made)

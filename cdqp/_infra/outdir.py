@@ -149,6 +149,11 @@ def check_out_dir(out_dir, field: str = "--out") -> Path:
             from None
     if not os.access(parent, os.W_OK):
         raise ConfigError(field, str(out), f"cannot be created: {parent} is not writable")
+    try:  # the real test (permissions can say yes where mkdir says no: /proc, ...)
+        os.rmdir(tempfile.mkdtemp(prefix=f".{out.name}.probe-", dir=parent))
+    except OSError as exc:
+        raise ConfigError(field, str(out), f"cannot be created in {parent}: "
+                          f"{exc.strerror or exc}") from None
     recover_staging(out)
     if out.is_dir() and any(out.iterdir()) and not is_cdqp_run(out):
         raise ConfigError(field, str(out), f"exists and holds files cdqp did not write (no "

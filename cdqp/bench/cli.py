@@ -96,6 +96,10 @@ def run_benchmark(name: str, quick: bool, out: Path) -> dict[str, Any]:
 def run(args: argparse.Namespace) -> int:
     """Run the chosen benchmark(s); returns the exit status."""
     names = list(BENCHMARKS) if args.which == "all" else [args.which]
+    if not args.out:
+        from ..errors import ConfigError
+
+        raise ConfigError("--out", args.out, "must not be empty")
     out = Path(args.out)
     for i, name in enumerate(names):
         if i:

@@ -54,14 +54,20 @@ def run(args: argparse.Namespace) -> int:
     from .output import write_run
 
     overrides = list(args.overrides)
-    if args.backend:
+    if args.backend is not None:
+        if not args.backend:
+            raise ConfigError("--backend", args.backend, "must not be empty")
         overrides.append(f"backend={args.backend!s}")
     if args.seed < 0:
         raise ConfigError("--seed", args.seed, "must be >= 0")
-    if args.record_every < 0:
-        raise ConfigError("--record-every", args.record_every, "must be >= 0")
+    if not 0 <= args.record_every <= 2**31:
+        raise ConfigError("--record-every", args.record_every,
+                          "must be >= 0 (0: off) and at most 2^31 periods")
     scenario = load_scenario(args.scenario, overrides)
-    out = Path(args.out) if args.out else Path("runs") / f"{scenario.name}-seed{args.seed}"
+    if args.out is not None and not args.out:
+        raise ConfigError("--out", args.out, "must not be empty")
+    out = (Path(args.out) if args.out is not None
+           else Path("runs") / f"{scenario.name}-seed{args.seed}")
     check_out_dir(out)  # before the run, not after it
     long_run = scenario.n_steps * 50 > 200_000 or scenario.backend != "closed_form"
     printed: Counter = Counter()

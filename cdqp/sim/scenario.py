@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from typing import Any
@@ -46,6 +47,8 @@ __all__ = [
 ]
 
 
+#: a scenario name (it names the run directory: no paths, no spaces, no hidden names)
+_NAME_RE = re.compile(r"[A-Za-z0-9_+][A-Za-z0-9._+-]{0,127}")
 #: nominal drivers: the paper's controller itself, or the IDM filtered by cdqp
 NOMINALS = ("paper", "idm")
 #: task rows the filter may keep besides the hard rows (or the string ``"paper"``)
@@ -255,8 +258,10 @@ class Scenario:
         def put(name: str, value: Any) -> None:
             object.__setattr__(self, name, value)
 
-        if not isinstance(self.name, str) or not self.name:
-            raise ConfigError("name", self.name, "must be a non-empty string")
+        if not isinstance(self.name, str) or not _NAME_RE.fullmatch(self.name):
+            raise ConfigError("name", self.name, "must be a plain name: letters, digits and "
+                              "._+- only, not starting with '.' or '-' (it names the run "
+                              "directory runs/<name>-seed<N>; no paths, no spaces)")
         if not isinstance(self.params, Params):
             raise ConfigError("params", self.params, "must be a cdqp.Params")
         if not isinstance(self.drag, DragModel):
@@ -293,6 +298,10 @@ class Scenario:
         if d < self.params.dt:
             raise ConfigError("duration", d, f"must be >= params.dt={self.params.dt} [s]")
         steps = d / self.params.dt
+        if not math.isfinite(steps) or steps > MAX_STEPS:
+            raise ConfigError("duration", d, f"is {steps:.3g} control periods of "
+                              f"params.dt={self.params.dt} s; at most {MAX_STEPS:.0e} are "
+                              "allowed (run time)")
         if abs(steps - round(steps)) > 1e-6 * max(1.0, steps):
             raise ConfigError("duration", d, f"must be a whole number of control periods "
                               f"params.dt={self.params.dt} s (got {steps:.6g} periods)")

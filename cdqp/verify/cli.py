@@ -63,10 +63,13 @@ def run(args: argparse.Namespace) -> int:
     from .._infra.stdio import captured_report, captured_solver_output
     from .runner import run_verification
 
-    if args.report:
+    if args.report is not None:
         from .._infra.outdir import check_out_dir
+        from ..errors import ConfigError
 
-        check_out_dir(args.report, "--report")  # before the run, not after it
+        if not args.report:
+            raise ConfigError("--out/--report", args.report, "must not be empty")
+        check_out_dir(args.report, "--out/--report")  # before the run, not after it
     printed: Counter = Counter()
     with captured_solver_output(printed):  # OSQP prints on solves with no active row
         report = run_verification(cfg)

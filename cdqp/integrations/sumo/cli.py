@@ -30,6 +30,7 @@ Exit status: 0 when SUMO reported no collision in the run of ``--mode``, 1 other
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
@@ -86,7 +87,7 @@ def split_sumo_config(source: str, overrides: list[str]
     ConfigError
         If ``sumo`` in the file is not a table, or an override is malformed.
     """
-    from pathlib import Path
+
 
     from ...errors import ConfigError
     from ...sim.config import BUILTIN_SCENARIOS, parse_override
@@ -118,6 +119,14 @@ def split_sumo_config(source: str, overrides: list[str]
     return scenario_source, rest, items
 
 
+def _out(value: str) -> Path:
+    from ...errors import ConfigError
+
+    if not value:
+        raise ConfigError("--out", value, "must not be empty")
+    return Path(value)
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``cdqp sumo``; returns the exit status (0 ok, 1 SUMO reported collisions)."""
     from ...errors import ConfigError
@@ -145,13 +154,12 @@ def _backend(args: argparse.Namespace) -> str:
 
 def _run_control(args: argparse.Namespace, scenario: Scenario) -> int:
     import sys
-    from pathlib import Path
 
     from ..._infra.outdir import staged_output
     from ...sim import simulate, write_run
     from . import compare_runs, cosimulate, write_sumo_run
 
-    out = (Path(args.out) if args.out
+    out = (_out(args.out) if args.out is not None
            else Path("runs") / f"sumo-{scenario.name}-seed{args.seed}")
     backend = _backend(args)
     # everything is written beside --out and put in place at the end: a failed run
@@ -201,7 +209,6 @@ def _collided(sumo_run: SumoRun) -> bool:
 
 def _run_filter(args: argparse.Namespace, scenario: Scenario, items: dict[str, Any]) -> int:
     import sys
-    from pathlib import Path
 
     from ..._infra.outdir import staged_output
     from ...errors import ConfigError
@@ -225,7 +232,7 @@ def _run_filter(args: argparse.Namespace, scenario: Scenario, items: dict[str, A
         raise ConfigError("sumo.sigma", cf.sigma, "must be 0 for the comparison with the "
                           "filtered run (the filter needs SUMO's proposal before the step, "
                           "and Krauss draws its dawdling inside it); add --no-compare")
-    out = (Path(args.out) if args.out
+    out = (_out(args.out) if args.out is not None
            else Path("runs") / f"sumo-{scenario.name}-seed{args.seed}-{args.mode}")
     backend = _backend(args)
     other_mode = "sumo" if args.mode == "filter" else "filter"
