@@ -115,3 +115,23 @@ def test_extreme_parameters_give_an_answer_not_a_math_error():
                         [state["a_ahead"]])
     assert b.accel[0] == r.accel
 
+
+
+@pytest.mark.parametrize("value", [-1, 1.5, 2**70, True, "1"])
+def test_simulate_record_every_is_checked(value):
+    from cdqp.errors import ConfigError
+    from cdqp.sim import load_scenario, simulate
+
+    with pytest.raises(ConfigError, match="record_every"):
+        simulate(load_scenario("paper", ["duration=1"]), 0, record_every=value)
+
+
+@pytest.mark.parametrize("source", [None, 3, ["paper"]])
+def test_load_scenario_refuses_what_is_not_a_scenario_source(source):
+    from cdqp.errors import ConfigError
+    from cdqp.sim import load_scenario, simulate
+
+    with pytest.raises(ConfigError, match="scenario"):
+        load_scenario(source)
+    with pytest.raises(ConfigError, match="scenario"):
+        simulate(source)

@@ -111,6 +111,9 @@ def load_scenario(source: str | Path | Mapping[str, Any] = "paper",
         data = dict(source)
     elif isinstance(source, str) and source in BUILTIN_SCENARIOS:
         data = _read_toml(builtin_text(source), f"scenario '{source}'")
+    elif not isinstance(source, str | Path):
+        raise ConfigError("scenario", repr(source), "must be a built-in name "
+                          f"({list(BUILTIN_SCENARIOS)}), a TOML path or a mapping")
     else:
         path = Path(source)
         if not path.is_file():

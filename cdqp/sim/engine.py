@@ -230,11 +230,17 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
     SimResult
     """
     wall0 = time.perf_counter()
+    from ..errors import ConfigError
+
     if not isinstance(scenario, Scenario):
-        raise TypeError(f"scenario must be a Scenario, not {type(scenario).__name__}")
+        raise ConfigError("scenario", type(scenario).__name__,
+                          "must be a Scenario (cdqp.sim.load_scenario builds one)")
+    if (isinstance(record_every, bool | np.bool_)
+            or not isinstance(record_every, int | np.integer)
+            or not 0 <= record_every <= 2**31):
+        raise ConfigError("record_every", record_every,
+                          "must be a whole number of periods in [0, 2^31] (0: off)")
     record_every = int(record_every)
-    if record_every < 0:
-        raise ValueError(f"record_every={record_every}: must be >= 0")
     if candidates is None:
         candidates = draw_candidates(scenario, seed)
     use_python = (scenario.backend != "closed_form" if python_decisions is None
