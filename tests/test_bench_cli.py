@@ -108,9 +108,9 @@ def test_bench_solvers_quick(tmp_path, capsys):
         assert r["max_disagreement"] < 1e-3
     assert "closed_form" in text
     if "osqp" in data["single"]:
-        # OSQP 1.1.3 prints this from C on solves without an active row (osqp#785): the
-        # benchmark captures and counts it instead of letting it bury the table
-        assert any("Polishing not needed" in k for k in data["solver_stdout"])
+        # OSQP 1.1.3 prints this from C on solves without an active row (osqp#785); the
+        # backend no longer polishes there, and the raw-solver timing (which does) is
+        # captured: never in the table
         assert not any(line.startswith("Polishing") for line in text.splitlines())
 
 

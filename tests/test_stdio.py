@@ -33,11 +33,13 @@ def test_output_is_written_out_when_the_block_fails(capfd):
     assert "solver said why" in capfd.readouterr().out
 
 
-def test_simulate_with_osqp_reports_the_polishing_line_once(tmp_path, capfd):
-    pytest.importorskip("osqp")
+def test_simulate_with_osqp_prints_no_polishing_line(tmp_path, capfd):
+    """OSQP's "Polishing not needed" (osqp#785) never reaches a caller: the backend
+    polishes only where an active set can exist (the paper run has both cases)."""
+    import osqp  # noqa: F401  (the osqp extra is installed in CI: fail, not skip)
+
     code = main(["simulate", "paper", "--seed", "0", "--backend", "osqp", "--set",
                  "duration=5", "--no-figures", "--out", str(tmp_path / "run")])
-    out = capfd.readouterr().out
+    captured = capfd.readouterr()
     assert code == 0
-    assert not any(line.startswith("Polishing") for line in out.splitlines())
-    assert "x  Polishing not needed" in out
+    assert "Polishing" not in captured.out and "Polishing" not in captured.err

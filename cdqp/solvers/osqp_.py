@@ -55,10 +55,11 @@ def _fill_lu(G, h, lb, ub, lbuf, ubuf):
 class _Cached:
     """A set-up OSQP solver and the buffers its per-call ``l``, ``u`` are written into."""
 
-    __slots__ = ("Ax", "Px", "lbuf", "solver", "ubuf")
+    __slots__ = ("Ax", "Px", "lbuf", "polishing", "solver", "ubuf")
 
-    def __init__(self, solver, Px, Ax, size: int) -> None:
+    def __init__(self, solver, Px, Ax, size: int, polishing: bool = True) -> None:
         self.solver = solver
+        self.polishing = polishing  # its current polishing setting
         self.Px = Px  # the matrix values it was set up with (sparse input: to compare)
         self.Ax = Ax
         self.lbuf, self.ubuf = np.empty(size), np.empty(size)
@@ -67,6 +68,31 @@ class _Cached:
         """OSQP's ``l``, ``u`` (as :func:`_lu`) for dense ``G``, in reused buffers."""
         _fill_lu(G, h, lb, ub, self.lbuf, self.ubuf)
         return self.lbuf, self.ubuf
+
+
+def interior_optimum(P, q, G, h, lb, ub) -> bool:
+    """Whether the optimum is the unconstrained minimiser ``-q/diag(P)`` (``P`` diagonal
+    and positive, the minimiser feasible to ``1e-9``): then every multiplier is 0, OSQP's
+    polishing has nothing to do and would only print "Polishing not needed - no active
+    set detected" (osqp#785) to the caller's stdout. False when unsure."""
+    if sp.issparse(P):
+        d = P.diagonal()
+        if P.count_nonzero() != np.count_nonzero(d):
+            return False
+    else:
+        d = np.diag(P)
+        if np.count_nonzero(P) != np.count_nonzero(d):
+            return False
+    if not np.all(d > 0.0):
+        return False
+    x = -np.asarray(q, dtype=float) / d
+    tol = 1e-9 * (1.0 + np.abs(x))
+    if not (np.all(x >= np.asarray(lb) - tol) and np.all(x <= np.asarray(ub) + tol)):
+        return False
+    if G.shape[0] == 0:
+        return True
+    gx = np.asarray(G @ x).ravel()
+    return bool(np.all(gx <= np.asarray(h) + 1e-9 * (1.0 + np.abs(np.asarray(h)))))
 
 
 def _lu(G, h, lb, ub):
@@ -136,7 +162,8 @@ class OSQPBackend(Backend):
         if c is None:
             s = osqp.OSQP()
             s.setup(Pt, q.copy(), A, lo, up, **self.settings)
-            c = _Cached(s, Pt.data.copy(), A.data.copy(), A.shape[0])
+            c = _Cached(s, Pt.data.copy(), A.data.copy(), A.shape[0],
+                        bool(self.settings.get("polishing", True)))
             if len(self._cache) >= 32:
                 self._cache.pop(next(iter(self._cache)))
             self._cache[k] = c
@@ -153,6 +180,13 @@ class OSQPBackend(Backend):
 
     def _solve_data(self, P, q, G, h, lb, ub, x0, key) -> RawResult:
         c, build = self._prepare(P, q, G, h, lb, ub, key)
+        # polishing only where there can be an active set: the same answer, and no
+        # "Polishing not needed" line on the caller's stdout (osqp#785)
+        polish = bool(self.settings.get("polishing", True)) and not interior_optimum(
+            P, q, G, h, lb, ub)
+        if polish != c.polishing:
+            c.solver.update_settings(polishing=polish)
+            c.polishing = polish
         if x0 is not None and self.warm_start:
             c.solver.warm_start(x=np.array(x0, dtype=float))
         t0 = time.perf_counter()
