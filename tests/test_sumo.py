@@ -376,3 +376,18 @@ def test_cli_filter_mode_end_to_end(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "sumo.tau" in err and "--car-following" in err and "sumo.bogus" in err
     assert not (tmp_path / "x").exists()
+
+
+def test_libsumo_pyarrow_notice_is_kept_out_of_the_output():
+    """libsumo prints a pyarrow-version notice at import when pyarrow differs from the
+    libarrow it was built with; cdqp keeps it (PYARROW_NOTICE) instead of printing it at
+    every SUMO start, and prints everything else libsumo might say."""
+    import subprocess
+    import sys
+
+    code = ("from cdqp.integrations.sumo.find_sumo import import_sumo, PYARROW_NOTICE\n"
+            "import_sumo('libsumo')\nprint('NOTICE', len(PYARROW_NOTICE))\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True)
+    assert "pyarrow is installed with version" not in proc.stdout + proc.stderr
+    assert "NOTICE" in proc.stdout

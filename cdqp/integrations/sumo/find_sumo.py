@@ -26,6 +26,36 @@ class SumoError(CdqpError):
     """SUMO is missing, failed to start, or did something the co-simulation cannot use."""
 
 
+#: the two lines libsumo prints at import when pyarrow's version differs from the
+#: libarrow it was built against. Harmless for cdqp: libsumo uses arrow only for SUMO's
+#: own parquet outputs, which cdqp never asks for (it writes its files with pyarrow).
+_PYARROW_NOTICE = ("Warning! pyarrow is installed with version",
+                   " Try to uninstall pyarrow or install a matching pyarrow version")
+#: what that notice said, if it was printed (kept for reports; not shown at every start)
+PYARROW_NOTICE: list[str] = []
+
+
+def _import_quietly(name: str) -> ModuleType:
+    """Import ``name``, keeping libsumo's pyarrow-version notice out of the caller's
+    output (every other line is printed as it was)."""
+    import contextlib
+    import io
+    import sys
+
+    if name in sys.modules:
+        return sys.modules[name]
+    buf = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(buf):
+            return importlib.import_module(name)
+    finally:
+        for line in buf.getvalue().splitlines():
+            if line.startswith(_PYARROW_NOTICE):
+                PYARROW_NOTICE.append(line)
+            else:
+                print(line)
+
+
 def import_sumo(backend: str = "libsumo") -> tuple[ModuleType, ModuleType, ModuleType]:
     """Import SUMO's Python interface.
 
@@ -53,7 +83,7 @@ def import_sumo(backend: str = "libsumo") -> tuple[ModuleType, ModuleType, Modul
     try:
         sumolib = importlib.import_module("sumolib")
         tc = importlib.import_module("traci.constants")
-        module = importlib.import_module(backend)
+        module = _import_quietly(backend)
     except ImportError as exc:
         raise SumoError(f"Eclipse SUMO's Python packages are not installed ({exc}); "
                         f"install them with: {SUMO_INSTALL_HINT}") from None
