@@ -98,6 +98,19 @@ class Params:
     vehicle_length: float = 0.0
     safety_eps: float = 1e-6
 
+    def __new__(cls, *args: Any, **kwargs: Any) -> Params:
+        # a misspelt or unknown field is a ParameterError naming it (not dataclass's
+        # TypeError): Params are built from configs and --set overrides
+        names = [f.name for f in fields(cls)]
+        if len(args) > len(names):
+            raise ParameterError("Params", args, f"takes at most {len(names)} positional "
+                                 f"values ({', '.join(names)})")
+        for key in kwargs:
+            if key not in names:
+                raise ParameterError(str(key), kwargs[key],
+                                     f"is not a Params field; known: {names}")
+        return object.__new__(cls)
+
     def __post_init__(self) -> None:
         for f in fields(self):
             object.__setattr__(self, f.name, check_finite(f.name, getattr(self, f.name)))

@@ -135,3 +135,14 @@ def test_load_scenario_refuses_what_is_not_a_scenario_source(source):
         load_scenario(source)
     with pytest.raises(ConfigError, match="scenario"):
         simulate(source)
+
+
+def test_params_unknown_field_is_a_parameter_error():
+    from cdqp import Params
+    from cdqp.errors import ParameterError
+
+    with pytest.raises(ParameterError, match="unknown.*not a Params field"):
+        Params(unknown=1)
+    with pytest.raises(ParameterError, match="positional"):
+        Params(*range(40))
+    assert Params(v_min=21.0).v_min == 21.0

@@ -160,3 +160,19 @@ def test_bench_unknown_name_is_a_usage_error(capsys):
     with pytest.raises(SystemExit) as info:
         main(["bench", "nope"])
     assert info.value.code == 2
+
+
+def test_bench_startup_quick(tmp_path, capsys):
+    """The start-up benchmark times every case in fresh interpreters, the first
+    simulate with an empty numba cache; ratios are to the numpy+numba baseline."""
+    data, text = _run("startup", tmp_path, capsys)
+    cases = data["cases"]
+    for name in ("import numpy, numba (baseline)", "import cdqp", "cdqp --help",
+                 "cdqp --version", "cdqp simulate paper, first run (empty numba cache)",
+                 "cdqp simulate paper, second run (cached)"):
+        assert _positive(cases[name]["median"]), name
+        assert name in text
+    assert data["ratios_to_baseline"]["import numpy, numba (baseline)"] == 1.0
+    # compiling is what the first run pays: it is slower than the cached one
+    assert (cases["cdqp simulate paper, first run (empty numba cache)"]["median"]
+            > cases["cdqp simulate paper, second run (cached)"]["median"])

@@ -202,7 +202,7 @@ def test_filter_invariance_for_any_nominal(dt):
 def test_filter_nominal_policies_do_what_they_say():
     import numba
 
-    nominal = numba.njit(zoh.nominal_accel)  # (compiled: uint64 hashing wraps by design)
+    nominal = numba.njit(cache=True)(zoh.nominal_accel)  # (compiled: uint64 hashing wraps)
     p = Params()
     wide = zoh.NOMINAL_NAMES.index("wide")
     draws = [nominal(wide, p.a_min, p.a_max, 0.0, -10.0, 1, i, 0) for i in range(2000)]

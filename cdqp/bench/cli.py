@@ -10,6 +10,7 @@ solvers        ``bench_solvers.json``                 ``bench_solvers.png``
 controller     ``controller.json``                    ``controller.png``
 simulator      ``simulator.json``                     ``simulator.png``
 sumo           ``sumo.json``                          ``sumo.png``
+startup        ``startup.json``                       ``startup.png``
 =============  =====================================  ==============================
 
 ``all`` runs them in that order. Details of what each measures: ``docs/benchmarks.md``.
@@ -30,6 +31,7 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "controller": ("controller.json", "controller.png"),
     "simulator": ("simulator.json", "simulator.png"),
     "sumo": ("sumo.json", "sumo.png"),
+    "startup": ("startup.json", "startup.png"),
 }
 
 
@@ -48,7 +50,7 @@ def run_benchmark(name: str, quick: bool, out: Path) -> dict[str, Any]:
 
     Parameters
     ----------
-    name : {"solvers", "controller", "simulator", "sumo"}
+    name : {"solvers", "controller", "simulator", "sumo", "startup"}
     quick : bool
         The benchmark's quick mode.
     out : Path
@@ -85,6 +87,10 @@ def run_benchmark(name: str, quick: bool, out: Path) -> dict[str, Any]:
         from .sumo import run_sumo_benchmark
 
         result = run_sumo_benchmark(quick=quick, out_dir=out)
+    elif name == "startup":
+        from .startup import run_startup_benchmark
+
+        result = run_startup_benchmark(quick=quick, out_dir=out)
     else:  # argparse restricts the choices
         raise ValueError(f"unknown benchmark {name!r}; known: {list(BENCHMARKS)}")
     path = out / json_name

@@ -21,7 +21,7 @@ __all__ = ["main"]
 COMMANDS: dict[str, tuple[str, str]] = {
     "simulate": ("cdqp.sim.cli", "run a scenario (the paper's open highway: 'paper')"),
     "verify": ("cdqp.verify.cli", "check the paper's theorems numerically"),
-    "bench": ("cdqp.bench.cli", "benchmarks: solvers, controller, simulator, sumo"),
+    "bench": ("cdqp.bench.cli", "benchmarks: solvers, controller, simulator, sumo, startup"),
     "sumo": ("cdqp.integrations.sumo.cli", "co-simulate a scenario in Eclipse SUMO"),
     "sweep": ("cdqp.sweep.cli", "parameter/seed sweeps on Dask"),
     "solve": ("cdqp.cli.solve", "solve Problem 1 for one state given on the command line"),
