@@ -141,7 +141,7 @@ def test_params_unknown_field_is_a_parameter_error():
     from cdqp import Params
     from cdqp.errors import ParameterError
 
-    with pytest.raises(ParameterError, match="unknown.*not a Params field"):
+    with pytest.raises(ParameterError, match=r"unknown.*not a Params field"):
         Params(unknown=1)
     with pytest.raises(ParameterError, match="positional"):
         Params(*range(40))

@@ -186,3 +186,21 @@ def test_table_and_runner_do_not_import_each_other():
                                   "platoons": {"size_histogram_platoon_steps": {"2": 3}}}
                                  ) == {"energy.total_J": 2.0,
                                        "platoons.size_histogram_platoon_steps": '{"2": 3}'}
+
+
+@pytest.mark.parametrize("bad", ["nan", "-0.1", "0"])
+def test_a_bad_axis_value_is_refused_when_the_grid_is_loaded(tmp_path, bad):
+    grid = tmp_path / "g.toml"
+    grid.write_text('[sweep]\nbase = "paper"\nseeds = [0]\n[set]\nduration = 5.0\n'
+                    f'[axes]\n"params.dt" = [0.1, {bad}]\n', encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"axes\.params\.dt"):
+        load_grid(grid)
+
+
+def test_local_workers_never_exceed_the_runs():
+    from cdqp.sweep.runner import local_workers
+
+    assert local_workers(64, 2) == 2
+    assert local_workers(None, 1) == 1
+    assert local_workers(3, 10) == 3
+    assert 1 <= local_workers(None, 1000) <= (__import__("os").cpu_count() or 1)

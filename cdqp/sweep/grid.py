@@ -300,5 +300,13 @@ def load_grid(source: str | Path | Mapping[str, Any]) -> Grid:
         load_scenario(base_fixed)
     except ConfigError as exc:
         raise ConfigError(f"sweep.base/set: {exc.field}", exc.value, exc.rule) from None
+    # every axis value on its own, up front (not a run that fails an hour in)
+    for key, values in axes.items():
+        for v in values:
+            try:
+                load_scenario(apply_run_overrides(base_fixed, {key: v}))
+            except ConfigError as exc:
+                raise ConfigError(f"axes.{key}", v, f"{exc.field}={exc.value!r}: "
+                                  f"{exc.rule}") from None
     return Grid(name=name, base=base, fixed=fixed, axes=axes, seeds=tuple(seeds),
                 source=origin)

@@ -99,7 +99,14 @@ class SweepResult(dict):
     """
 
 
-def _cluster_client(scheduler: str | None, workers: int | None):
+def local_workers(workers: int | None, n_runs: int) -> int:
+    """Worker processes of a local cluster: as asked (default: the cores), never more
+    than there are runs to do (64 workers for 2 runs would start 62 idle processes)."""
+    n = workers or os.cpu_count() or 1
+    return max(1, min(n, n_runs))
+
+
+def _cluster_client(scheduler: str | None, workers: int | None, n_runs: int = 1 << 30):
     from distributed import Client, LocalCluster
 
     if scheduler:
@@ -108,7 +115,7 @@ def _cluster_client(scheduler: str | None, workers: int | None):
         except (OSError, ValueError, TypeError) as exc:
             raise ConfigError("--scheduler", scheduler,
                               f"no Dask scheduler reachable there: {exc}") from None
-    n = workers or os.cpu_count() or 1
+    n = local_workers(workers, n_runs)
     cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
                            dashboard_address=":0",
                            env={"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"})
@@ -179,7 +186,7 @@ def run_sweep(grid: Grid | str | Path | Mapping[str, Any], out_dir: str | Path, 
         own = None
         cluster = None
         if client is None:
-            client, cluster = _cluster_client(scheduler, workers)
+            client, cluster = _cluster_client(scheduler, workers, len(todo))
             own = client
         try:
             _execute(client, todo, runs_dir, records, run_fn, progress)
