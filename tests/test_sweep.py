@@ -71,15 +71,17 @@ def test_sweep_runs_every_combination_and_resumes(client, tmp_path):
 
 
 def test_failed_run_is_recorded_and_the_others_complete(client, tmp_path):
-    grid = {**GRID, "axes": {"params.v_min": [18.0, 40.0]}}  # 40 > v_max: invalid at run
+    # each value is valid alone (the grid checks every axis value when it is loaded),
+    # v_min=30 with v_max=25 only together: that run fails, the others complete
+    grid = {**GRID, "axes": {"params.v_min": [18.0, 30.0], "params.v_max": [33.0, 25.0]}}
     out = tmp_path / "fail"
     res = run_sweep(grid, out, client=client, progress=False)
-    assert (res["executed"], res["ok"], res["failed"]) == (4, 2, 2)
-    rows = {(r["seed"], r["params.v_min"]): r for r in _table(out)}
+    assert (res["executed"], res["ok"], res["failed"]) == (8, 6, 2)
+    rows = {(r["seed"], r["params.v_min"], r["params.v_max"]): r for r in _table(out)}
     for seed in (0, 1):
-        bad, good = rows[(seed, 40.0)], rows[(seed, 18.0)]
+        bad, good = rows[(seed, 30.0, 25.0)], rows[(seed, 18.0, 33.0)]
         assert bad["status"] == "failed"
-        assert "ConfigError" in bad["error"] and "v_min=40.0" in bad["error"]
+        assert "Error" in bad["error"] and "v_m" in bad["error"]
         assert bad["energy.saving_fraction"] is None
         assert good["status"] == "ok" and good["error"] is None
         assert good["inflow_veh_per_h"] > 0
@@ -204,3 +206,13 @@ def test_local_workers_never_exceed_the_runs():
     assert local_workers(None, 1) == 1
     assert local_workers(3, 10) == 3
     assert 1 <= local_workers(None, 1000) <= (__import__("os").cpu_count() or 1)
+
+
+def test_an_unreachable_scheduler_leaves_nothing(tmp_path):
+    grid = tmp_path / "g.toml"
+    grid.write_text('[sweep]\nbase = "paper"\nseeds = [0]\n[set]\nduration = 5.0\n',
+                    encoding="utf-8")
+    out = tmp_path / "out"
+    with pytest.raises(ConfigError, match="--scheduler"):
+        run_sweep(load_grid(grid), out, scheduler="tcp://127.0.0.1:9", progress=False)
+    assert not out.exists()

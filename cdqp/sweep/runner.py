@@ -167,8 +167,8 @@ def run_sweep(grid: Grid | str | Path | Mapping[str, Any], out_dir: str | Path, 
     t_start = time.perf_counter()
     out = Path(out_dir)
     runs_dir = out / "runs"
-    make_dir(out)
-    make_dir(runs_dir)
+    if out.exists() and not out.is_dir():
+        make_dir(out)  # (refuses it, naming --out)
     specs = grid.runs()
     records: dict[str, dict[str, Any]] = {}
     todo: list[RunSpec] = []
@@ -185,16 +185,20 @@ def run_sweep(grid: Grid | str | Path | Mapping[str, Any], out_dir: str | Path, 
     if todo:
         own = None
         cluster = None
-        if client is None:
+        if client is None:  # connected before anything is created: a scheduler that
+            # cannot be reached leaves no empty directory behind
             client, cluster = _cluster_client(scheduler, workers, len(todo))
             own = client
         try:
+            make_dir(out)
+            make_dir(runs_dir)
             _execute(client, todo, runs_dir, records, run_fn, progress)
         finally:
             if own is not None:
                 own.close()
             if cluster is not None:
                 cluster.close()
+    make_dir(out)
     table_path = out / "results.parquet"
     rows = write_table([records[s.run_id] for s in specs if s.run_id in records], grid,
                        table_path)
