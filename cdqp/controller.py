@@ -47,7 +47,7 @@ from .drag import DragModel, ZabatDrag, check_assumption1
 from .errors import ParameterError, StateError
 from .params import FORMS, LEADER_POLICIES, PREDECESSOR_MODELS, Params, check_finite
 from .problem import Problem1
-from .state import VehicleState, as_state, kernel_fields
+from .state import VehicleState, as_state, kernel_fields, state_fields
 
 __all__ = ["BatchResult", "Controller", "Result"]
 
@@ -377,8 +377,7 @@ class Controller:
         #: the packed settings every compiled kernel reads (built once)
         self.settings: K.Settings = K.make_settings(self.params, self.drag, self._form,
                                                     self._pred, self._leader)
-        self._packed = K.pack_settings(self.settings)
-        self._drag_code = self.settings.drag_code
+        self._packed = K.pack_settings(self.settings)  # (the scalar path's fast argument)
 
     def __repr__(self) -> str:
         return (f"Controller(params={self.params!r}, drag={type(self.drag).__name__}, "
@@ -416,17 +415,11 @@ class Controller:
             Every bound of :data:`cdqp.kernel.ROWS`, the safety and deadline functions
             and the out-of-model conditions.
         """
-        s = as_state(state)
-        has_ahead = s.gap is not None
-        has_dl = s.deadline is not None
-        ratio = (self._ratio(s.v, s.gap)  # type: ignore[arg-type]
-                 if has_ahead and need_ratio else 0.0)
-        return K.build_rows(self.settings, K.Sample(
-            s.v, has_ahead, s.gap if has_ahead else 0.0,  # type: ignore[arg-type]
-            s.v_ahead if has_ahead else 0.0,  # type: ignore[arg-type]
-            s.a_ahead if s.a_ahead is not None else math.nan, ratio, has_dl,
-            s.position if has_dl else 0.0, s.exit_position if has_dl else 0.0,  # type: ignore[arg-type]
-            s.deadline if has_dl else 0.0, s.t if has_dl else 0.0))  # type: ignore[arg-type]
+        v, has_ahead, gap, v_ahead, a_ahead, has_dl, pos, exit_pos, deadline, t, _ = \
+            state_fields(as_state(state))
+        ratio = self._ratio(v, gap) if has_ahead and need_ratio else 0.0
+        return K.build_rows(self.settings, K.Sample(v, has_ahead, gap, v_ahead, a_ahead,
+                                                    ratio, has_dl, pos, exit_pos, deadline, t))
 
     def problem(self, state: VehicleState | Mapping[str, Any]) -> Problem1:
         """Problem 1 as built for ``state``, before the policy (for inspection).
@@ -549,15 +542,10 @@ class Controller:
             s = as_state(state)
             if self.strict:
                 s.check(self.params, self._form == K.FORM_SAMPLED)
-            has_ahead = s.gap is not None
-            has_dl = s.deadline is not None
-            f = (s.v, has_ahead, s.gap if has_ahead else 0.0, s.v_ahead if has_ahead else 0.0,
-                 s.a_ahead if s.a_ahead is not None else math.nan, has_dl,
-                 s.position if has_dl else 0.0, s.exit_position if has_dl else 0.0,
-                 s.deadline if has_dl else 0.0, s.t if has_dl else 0.0, s.deadline_relaxed)
+            f = state_fields(s)
         v, has_ahead, gap, v_ahead, a_ahead, has_dl, pos, exit_pos, deadline, t, rel_in = f
         ratio = 0.0
-        if (has_ahead and self._drag_code == 0
+        if (has_ahead and self.settings.drag_code == 0
                 and (tasks < 0 or tasks & (K.TASK_FLOW | K.TASK_PAPER))):
             ratio = self._ratio(v, gap)
         nom = math.nan if nominal is None else nominal

@@ -407,7 +407,7 @@ def predecessor_step(v_p, a_p, dt, v_min, brake, worst):
 
 
 @register_jitable
-def _quad_min(s0, rv, ra, t):
+def quad_min(s0, rv, ra, t):
     """Minimum over ``tau in [0, t]`` of ``s0 + rv tau + ra tau^2 / 2``."""
     end = s0 + rv * t + 0.5 * ra * t * t
     m = s0 if s0 < end else end
@@ -432,13 +432,13 @@ def period_min_gap(gap, v, a, v_p, a_p, floor, dt):
             t1 = 0.0
         if t1 > dt:
             t1 = dt
-    m1 = _quad_min(gap, v_p - v, a_p - a, t1)
+    m1 = quad_min(gap, v_p - v, a_p - a, t1)
     if t1 >= dt:
         return m1
     s1 = gap + (v_p - v) * t1 + 0.5 * (a_p - a) * t1 * t1
     vp1 = v_p + a_p * t1
     v1 = v + a * t1
-    m2 = _quad_min(s1, vp1 - v1, -a, dt - t1)
+    m2 = quad_min(s1, vp1 - v1, -a, dt - t1)
     return m1 if m1 < m2 else m2
 
 
@@ -744,6 +744,7 @@ def _row_function_sources(rows: tuple[Row, ...]) -> dict[str, str]:
     """Python source of :func:`interval`, :func:`present_rows`, :func:`conflicts`,
     :func:`active_rows` and :func:`active_rows_at` for a row table."""
     n = len(rows)
+    pair = _derive_rows(rows)["PAIR_CONDITION"]
     up = [k for k, r in enumerate(rows) if r.upper]
     low = [k for k, r in enumerate(rows) if not r.upper]
     out = {}
@@ -767,7 +768,7 @@ def _row_function_sources(rows: tuple[Row, ...]) -> dict[str, str]:
     for lo_k in low:
         body.append(f"    if (mask >> {lo_k}) & 1:")
         for hi_k in up:
-            c = _pair_condition(rows, lo_k, hi_k)
+            c = pair[lo_k * n + hi_k]
             body.append(f"        if (mask >> {hi_k}) & 1 and bounds[{lo_k}] > bounds[{hi_k}]"
                         f" + FEAS_TOL:\n            cond |= {1 << c}")
     out["conflicts"] = ("def conflicts(bounds, mask):\n" + "\n".join(body)
@@ -788,10 +789,6 @@ def _row_function_sources(rows: tuple[Row, ...]) -> dict[str, str]:
                              "    return act\n")
     return out
 
-
-def _pair_condition(rows: tuple[Row, ...], lo_k: int, hi_k: int) -> int:
-    """The condition named when lower row ``lo_k`` exceeds upper row ``hi_k``."""
-    return CONFLICT_CONDITIONS.get((rows[lo_k].group, rows[hi_k].group), HARD_INFEASIBLE)
 
 
 _DOCS = {
@@ -1381,8 +1378,6 @@ def solve_batch_kernel(start, stop, s, inp, tasks, out):
     ``tasks < 0``: the paper's controller (:func:`decide`); ``tasks >= 0``: the safety
     filter of ``inp.nominal[i]`` with those task bits (:func:`decide_filter`).
     """
-    a_min = s.a_min
-    a_max = s.a_max
     # the arrays as locals (see validate_batch)
     v = inp.v
     gap = inp.gap
@@ -1454,20 +1449,9 @@ def solve_batch_kernel(start, stop, s, inp, tasks, out):
         rel = False
         if use_relaxed:
             rel = relaxed_in[i]
-        rows = build_rows(s, Sample(v[i], has_ahead, g_i, va_i, aa_i, r, has_dl, p_i,
-                                    s_i, d_i, t_i))
-        if tasks < 0:
-            res = decide(rows, rel, s.leader_policy)
-        else:
-            res = decide_filter(rows, rel, tasks, nominal[i])
-        a, status, role, act, dropped, cond, violated, lo, hi, rel_out = \
-            with_out_of_model(res, rows.oom)
-        # an interval empty by rounding (< FEAS_TOL) answers its hi, which may lie
-        # below a_min by an ulp: the answer is always within [a_min, a_max]
-        if a < a_min:
-            a = a_min
-        elif a > a_max:
-            a = a_max
+        a, status, role, act, dropped, cond, violated, lo, hi, rel_out, g = decide_sample(
+            s, Sample(v[i], has_ahead, g_i, va_i, aa_i, r, has_dl, p_i, s_i, d_i, t_i),
+            rel, tasks, nominal[i] if tasks >= 0 else math.nan)
         out_a[i] = a
         out_status[i] = status
         out_role[i] = role
@@ -1478,9 +1462,31 @@ def solve_batch_kernel(start, stop, s, inp, tasks, out):
         out_lo[i] = lo
         out_hi[i] = hi
         out_relaxed[i] = rel_out
-        out_g[i] = rows.g
+        out_g[i] = g
 
 
+
+
+@register_jitable
+def decide_sample(s, x, relaxed, tasks, nominal):
+    """One vehicle's whole decision: rows, the paper's policy (``tasks < 0``) or the
+    filter of ``nominal``, the out-of-model conditions, the answer clamped to
+    ``[a_min, a_max]`` (an interval empty by rounding answers its ``hi``, which may lie
+    below ``a_min`` by an ulp). The body of :func:`solve_one` and of every vehicle of
+    :func:`solve_batch_kernel`. Returns ``(a, status, role, active, dropped, cond,
+    violated, lo, hi, relaxed, g)``."""
+    rows = build_rows(s, x)
+    if tasks < 0:
+        res = decide(rows, relaxed, s.leader_policy)
+    else:
+        res = decide_filter(rows, relaxed, tasks, nominal)
+    a, status, role, act, dropped, cond, violated, lo, hi, rel = with_out_of_model(
+        res, rows.oom)
+    if a < s.a_min:
+        a = s.a_min
+    elif a > s.a_max:
+        a = s.a_max
+    return a, status, role, act, dropped, cond, violated, lo, hi, rel, rows.g
 
 
 def pack_settings(s: Settings) -> Any:
@@ -1510,19 +1516,9 @@ def solve_one(packed, v, has_ahead, gap, v_ahead, a_ahead, ratio, has_deadline, 
                                            != 0):
         ratio = flow_ratio_builtin(s.drag_code, s.mp0, s.mp1, s.mp2, s.mp3, v,
                                    gap if gap > 0.0 else 0.0)
-    rows = build_rows(s, Sample(v, has_ahead, gap, v_ahead, a_ahead, ratio, has_deadline,
-                                position, exit_position, deadline, t))
-    if tasks < 0:
-        res = decide(rows, relaxed, s.leader_policy)
-    else:
-        res = decide_filter(rows, relaxed, tasks, nominal)
-    a, status, role, act, dropped, cond, violated, lo, hi, rel = with_out_of_model(
-        res, rows.oom)
-    if a < s.a_min:  # (an interval empty by rounding: an ulp)
-        a = s.a_min
-    elif a > s.a_max:
-        a = s.a_max
-    return a, status, role, act, dropped, cond, violated, lo, hi, rel, rows.g
+    return decide_sample(s, Sample(v, has_ahead, gap, v_ahead, a_ahead, ratio, has_deadline,
+                                   position, exit_position, deadline, t),
+                         relaxed, tasks, nominal)
 
 
 @numba.njit(cache=True)
@@ -1574,16 +1570,13 @@ class _NameCache(dict):
 #: ``ROW_NAMES_OF[mask]`` / ``COND_NAMES_OF[mask]``: the names of a mask's bits
 ROW_NAMES_OF = _NameCache(ROW_NAMES)
 COND_NAMES_OF = _NameCache(COND_NAMES)
-_ROW_NAME_TABLE = ROW_NAMES_OF
-_COND_NAME_TABLE = COND_NAMES_OF
 
 
 def bits_to_names(bits: int, names: tuple[str, ...]) -> tuple[str, ...]:
     """The names of the set bits of ``bits``, in table order (cached per mask)."""
     if names is ROW_NAMES:
-        table = _ROW_NAME_TABLE
-    elif names is COND_NAMES:
-        table = _COND_NAME_TABLE
-    else:  # any other table: not cached (a cache per table would mix them up)
-        return tuple(name for k, name in enumerate(names) if (bits >> k) & 1)
-    return table[bits]
+        return ROW_NAMES_OF[bits]
+    if names is COND_NAMES:
+        return COND_NAMES_OF[bits]
+    # any other table: not cached (a cache per table would mix them up)
+    return tuple(name for k, name in enumerate(names) if (bits >> k) & 1)

@@ -246,6 +246,16 @@ def kernel_fields(state: Any) -> tuple | None:
             t, relaxed)
 
 
+def state_fields(s: VehicleState) -> tuple:
+    """:func:`kernel_fields` of a :class:`VehicleState` (always defined)."""
+    has_ahead = s.gap is not None
+    has_dl = s.deadline is not None
+    return (s.v, has_ahead, s.gap if has_ahead else 0.0, s.v_ahead if has_ahead else 0.0,
+            s.a_ahead if s.a_ahead is not None else _NAN, has_dl,
+            s.position if has_dl else 0.0, s.exit_position if has_dl else 0.0,
+            s.deadline if has_dl else 0.0, s.t if has_dl else 0.0, s.deadline_relaxed)
+
+
 def as_state(state: VehicleState | Mapping[str, Any]) -> VehicleState:
     """Accept a :class:`VehicleState` or a plain mapping with the same keys.
 

@@ -71,10 +71,20 @@ def test_the_first_run_says_it_compiles(monkeypatch, capsys):
     assert capsys.readouterr().err == ""
 
 
-def test_kernel_cache_probe_reads_numba_index():
-    import cdqp.sim._kernel as SK
-    from cdqp.sim import load_scenario, simulate
+def test_kernel_cache_probe_reads_numba_index(tmp_path):
+    """The probe says "not cached" for a cached kernel never compiled, and "cached" once
+    it has run (a numba without the internals it reads would make it say "cached"
+    always: this test then fails)."""
+    import importlib.util
+
     from cdqp.sim.engine import _kernel_cached
 
-    simulate(load_scenario("paper", ["duration=2"]), 0)  # compiled (and cached) now
-    assert _kernel_cached(SK.run_chunk)
+    src = tmp_path / "probe_mod.py"
+    src.write_text("import numba\n\n@numba.njit(cache=True)\ndef f(x):\n"
+                   "    return x + 1.0\n", encoding="utf-8")
+    spec = importlib.util.spec_from_file_location("probe_mod", src)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert not _kernel_cached(mod.f)
+    assert mod.f(1.0) == 2.0
+    assert _kernel_cached(mod.f)

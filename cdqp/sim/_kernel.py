@@ -147,18 +147,9 @@ NOMINAL_TOL = 1e-6
 
 @numba.njit(cache=True)
 def min_gap_in_step(gap, v, v_a, a, a_a, dt):
-    """Minimum over ``tau in [0, dt]`` of ``gap + (v_a - v) tau + (a_a - a) tau^2 / 2``."""
-    rel_v = v_a - v
-    rel_a = a_a - a
-    end = gap + rel_v * dt + 0.5 * rel_a * dt * dt
-    m = gap if gap < end else end
-    if rel_a > 0.0 and rel_v < 0.0:
-        tau = -rel_v / rel_a
-        if tau < dt:
-            mid = gap + rel_v * tau + 0.5 * rel_a * tau * tau
-            if mid < m:
-                m = mid
-    return m
+    """Minimum over ``tau in [0, dt]`` of ``gap + (v_a - v) tau + (a_a - a) tau^2 / 2``
+    (:func:`cdqp.kernel.quad_min`)."""
+    return K.quad_min(gap, v_a - v, a_a - a, dt)
 
 
 @numba.njit(cache=True)
