@@ -35,6 +35,7 @@ _LAZY = {
     "Params": ".params",
     "QP": ".problem", "Problem1": ".problem", "Row": ".problem",
     "available_backends": ".solvers",
+    "Uncertainty": ".uncertainty",
     "VehicleState": ".state",
 }
 
@@ -76,6 +77,7 @@ __all__ = [
     "Result",
     "Row",
     "StateError",
+    "Uncertainty",
     "UnknownBackendError",
     "VariantNotSupportedError",
     "VehicleState",

@@ -47,7 +47,8 @@ from .drag import DragModel, ZabatDrag, check_assumption1
 from .errors import ParameterError, StateError
 from .params import FORMS, LEADER_POLICIES, PREDECESSOR_MODELS, Params, check_finite
 from .problem import Problem1
-from .state import VehicleState, as_state, kernel_fields, state_fields
+from .state import VehicleState, as_state, kernel_fields, robust_fields, state_fields
+from .uncertainty import Uncertainty
 
 __all__ = ["BatchResult", "Controller", "Result"]
 
@@ -292,6 +293,27 @@ def _solve_one() -> Any:
     return _SOLVE_ONE
 
 
+_SOLVE_ONE_ROBUST: Any = None
+
+
+def _solve_one_robust() -> Any:
+    """:func:`cdqp.robust.solve_one_robust` compiled for its one signature (as
+    :func:`_solve_one`)."""
+    global _SOLVE_ONE_ROBUST
+    if _SOLVE_ONE_ROBUST is None:
+        from numba.core import types as nt
+
+        from . import robust as R
+
+        f, b, arr = nt.float64, nt.boolean, nt.Array(nt.float64, 1, "C")
+        sig = (arr, arr, f, b, f, f, f, f, b, f, f, f, f, b, nt.int64, f, f, f, f)
+        try:
+            _SOLVE_ONE_ROBUST = R.solve_one_robust.compile(sig)
+        except Exception:  # pragma: no cover - a numba without compile(): dispatch
+            _SOLVE_ONE_ROBUST = R.solve_one_robust
+    return _SOLVE_ONE_ROBUST
+
+
 def _code(value: str, allowed: tuple[str, ...], field_name: str) -> int:
     if value not in allowed:
         raise ParameterError(field_name, value, f"must be one of {list(allowed)}")
@@ -333,6 +355,11 @@ class Controller:
         (docs/filter.md, §3): inside a control loop an exception is a crash. ``True``:
         such states raise :class:`~cdqp.errors.StateError`, as for analysis. Malformed
         input (NaN, inf, non-numbers, missing fields) raises either way.
+    uncertainty : Uncertainty, optional
+        Bounds on sensor error, message delay and loss, and actuator lag the rows are
+        made robust to (docs/robustness.md, Theorem R; sampled form only). ``None`` or
+        all bounds 0: the nominal controller, bit for bit. With ``actuator_lag > 0``
+        every state needs its actual acceleration ``a``.
 
     Raises
     ------
@@ -346,7 +373,7 @@ class Controller:
                  form: str = "sampled", predecessor: str = "communicated",
                  leader_policy: str = "brake", backend: str = "closed_form",
                  backend_options: Mapping[str, Any] | None = None,
-                 strict: bool = False) -> None:
+                 strict: bool = False, uncertainty: Uncertainty | None = None) -> None:
         self.params = params if params is not None else Params()
         if not isinstance(self.params, Params):
             raise ParameterError("params", type(self.params).__name__, "must be a Params")
@@ -378,12 +405,26 @@ class Controller:
         self.settings: K.Settings = K.make_settings(self.params, self.drag, self._form,
                                                     self._pred, self._leader)
         self._packed = K.pack_settings(self.settings)  # (the scalar path's fast argument)
+        if uncertainty is not None and not isinstance(uncertainty, Uncertainty):
+            raise ParameterError("uncertainty", type(uncertainty).__name__,
+                                 "must be a cdqp.Uncertainty")
+        self.uncertainty: Uncertainty = uncertainty if uncertainty is not None \
+            else Uncertainty()
+        #: whether the robust rows are used (any bound non-zero)
+        self.robust = not self.uncertainty.is_zero
+        if self.robust:
+            self.uncertainty.check(self.params)
+            if self._form != K.FORM_SAMPLED:
+                raise ParameterError("form", form, "must be 'sampled' with an Uncertainty "
+                                     "(the robust rows are derived for the sampled form)")
+        self._upacked = np.array(self.uncertainty.packed(), dtype=np.float64)
 
     def __repr__(self) -> str:
         return (f"Controller(params={self.params!r}, drag={type(self.drag).__name__}, "
                 f"form={self.form!r}, predecessor={self.predecessor!r}, "
                 f"leader_policy={self.leader_policy!r}, backend={self.backend_name!r}, "
-                f"strict={self.strict!r})")
+                f"strict={self.strict!r}"
+                + (f", uncertainty={self.uncertainty!r})" if self.robust else ")"))
 
     # ---- scalar path ---------------------------------------------------------------
     def _ratio(self, v: float, gap: float) -> float:
@@ -415,11 +456,26 @@ class Controller:
             Every bound of :data:`cdqp.kernel.ROWS`, the safety and deadline functions
             and the out-of-model conditions.
         """
+        st = as_state(state)
         v, has_ahead, gap, v_ahead, a_ahead, has_dl, pos, exit_pos, deadline, t, _ = \
-            state_fields(as_state(state))
+            state_fields(st)
         ratio = self._ratio(v, gap) if has_ahead and need_ratio else 0.0
-        return K.build_rows(self.settings, K.Sample(v, has_ahead, gap, v_ahead, a_ahead,
-                                                    ratio, has_dl, pos, exit_pos, deadline, t))
+        x = K.Sample(v, has_ahead, gap, v_ahead, a_ahead, ratio, has_dl, pos, exit_pos,
+                     deadline, t)
+        if self.robust:
+            from . import robust as R
+
+            return R.robust_rows_nb(self.settings, self._upacked, x,
+                                    *self._robust_fields(st))
+        return K.build_rows(self.settings, x)
+
+    def _robust_fields(self, s: VehicleState) -> tuple[float, float, float]:
+        """The robust kernel's ``(a, a_ahead_age, a_ahead_actual)`` of ``s``; ``a`` is
+        required under actuator lag."""
+        if self.uncertainty.actuator_lag > 0 and s.a is None:
+            raise StateError("a", None, "is required with actuator_lag > 0 (the own "
+                             "actual acceleration [m/s^2])")
+        return robust_fields(s)
 
     def problem(self, state: VehicleState | Mapping[str, Any]) -> Problem1:
         """Problem 1 as built for ``state``, before the policy (for inspection).
@@ -537,6 +593,8 @@ class Controller:
 
     def _decide_one(self, state, tasks: int, nominal: float | None) -> Result:
         """:meth:`solve` (``tasks < 0``) or :meth:`filter` of ``nominal``."""
+        if self.robust:
+            return self._decide_robust(state, tasks, nominal)
         f = None if self.strict else kernel_fields(state)  # a plain dict: no dataclass
         if f is None:
             s = as_state(state)
@@ -557,6 +615,37 @@ class Controller:
         solve_time = 0.0
         if not self.backend.is_closed_form and status != K.EMERGENCY:
             s = as_state(state)
+            rows = self.rows(s, tasks < 0 or bool(tasks & (K.TASK_FLOW | K.TASK_PAPER)))
+            res = (a, status, role, act, dropped, cond, violated, lo, hi, relaxed)
+            problem, target = self._final(rows, res, tasks, nom)
+            a, act, status, message, solve_time = self._solve_with_backend(
+                rows.bounds, problem, target, lo, hi, status)
+        rows_of = K.ROW_NAMES_OF
+        return Result(a, K.STATUS_NAMES[status], K.ROLE_NAMES[role], rows_of[act],
+                      rows_of[dropped], K.COND_NAMES_OF[cond], rows_of[violated], lo, hi,
+                      relaxed, g, self.backend_name, message, solve_time, nominal,
+                      nominal is not None and a != nominal)
+
+    def _decide_robust(self, state, tasks: int, nominal: float | None) -> Result:
+        """:meth:`_decide_one` on the robust rows (docs/robustness.md)."""
+        s = as_state(state)
+        if self.strict:
+            s.check(self.params, True)
+        v, has_ahead, gap, v_ahead, a_ahead, has_dl, pos, exit_pos, deadline, t, rel_in = \
+            state_fields(s)
+        a_own, age, a_act = self._robust_fields(s)
+        ratio = 0.0
+        if (has_ahead and self.settings.drag_code == 0
+                and (tasks < 0 or tasks & (K.TASK_FLOW | K.TASK_PAPER))):
+            ratio = self._ratio(v, gap)
+        nom = math.nan if nominal is None else nominal
+        a, status, role, act, dropped, cond, violated, lo, hi, relaxed, g = \
+            _solve_one_robust()(self._packed, self._upacked, v, has_ahead, gap, v_ahead,
+                                a_ahead, ratio, has_dl, pos, exit_pos, deadline, t,
+                                rel_in, tasks, nom, a_own, age, a_act)
+        message = ""
+        solve_time = 0.0
+        if not self.backend.is_closed_form and status != K.EMERGENCY:
             rows = self.rows(s, tasks < 0 or bool(tasks & (K.TASK_FLOW | K.TASK_PAPER)))
             res = (a, status, role, act, dropped, cond, violated, lo, hi, relaxed)
             problem, target = self._final(rows, res, tasks, nom)
@@ -645,7 +734,8 @@ class Controller:
     # ---- vectorised path -----------------------------------------------------------
     def solve_batch(self, v, gap=None, v_ahead=None, a_ahead=None, *, position=None,
                     exit_position=None, deadline=None, t=None,
-                    deadline_relaxed=None, out: BatchResult | None = None) -> BatchResult:
+                    deadline_relaxed=None, out: BatchResult | None = None, a=None,
+                    a_ahead_age=None, a_ahead_actual=None) -> BatchResult:
         """Decide N vehicles' accelerations at once (compiled; on every core).
 
         The rows are built from the raw states inside the compiled kernel; nothing is
@@ -666,6 +756,11 @@ class Controller:
         deadline_relaxed : array_like of bool, shape (N,), optional
         out : BatchResult, optional
             A previous result of the same N whose arrays are reused (no allocation).
+        a, a_ahead_age, a_ahead_actual : array_like, shape (N,), optional
+            With an :class:`~cdqp.Uncertainty`: own actual accelerations [m/s^2]
+            (required under actuator lag), message ages [s] (default 0) and the vehicles
+            ahead's actual accelerations when they sent them [m/s^2] (``NaN``: not
+            sent); see :class:`~cdqp.state.VehicleState`. Ignored without one.
 
         Returns
         -------
@@ -678,12 +773,14 @@ class Controller:
             (malformed numbers; with ``strict=True`` also states outside the model).
         """
         return self._batch(v, gap, v_ahead, a_ahead, position, exit_position, deadline, t,
-                           deadline_relaxed, out, None, False, -1, None)
+                           deadline_relaxed, out, None, False, -1, None,
+                           robust_in=(a, a_ahead_age, a_ahead_actual))
 
     def filter_batch(self, a_nominal, v, gap=None, v_ahead=None, a_ahead=None, *,
                      tasks: str | tuple[str, ...] | list[str] = (), position=None,
                      exit_position=None, deadline=None, t=None, deadline_relaxed=None,
-                     out: BatchResult | None = None) -> BatchResult:
+                     out: BatchResult | None = None, a=None, a_ahead_age=None,
+                     a_ahead_actual=None) -> BatchResult:
         """:meth:`filter` for N vehicles at once (compiled; on every core).
 
         Parameters
@@ -693,6 +790,8 @@ class Controller:
         v, gap, v_ahead, a_ahead, position, exit_position, deadline, t, deadline_relaxed, out
             As in :meth:`solve_batch` (``NaN`` gap/``v_ahead`` = nobody ahead, ``NaN``
             ``a_ahead`` = not communicated, ``NaN`` deadline = none).
+        a, a_ahead_age, a_ahead_actual : array_like, shape (N,), optional
+            As in :meth:`solve_batch` (with an :class:`~cdqp.Uncertainty`).
         tasks : {(), "paper"} or tuple of {"flow", "deadline"}
             As in :meth:`filter`.
 
@@ -710,10 +809,51 @@ class Controller:
         nominal = _as_1d("a_nominal", a_nominal)
         v = _as_1d("v", v, nominal.shape[0])
         return self._batch(v, gap, v_ahead, a_ahead, position, exit_position, deadline, t,
-                           deadline_relaxed, out, None, False, code, nominal)
+                           deadline_relaxed, out, None, False, code, nominal,
+                           robust_in=(a, a_ahead_age, a_ahead_actual))
+
+    def _robust_arrays(self, n: int, has_ahead: np.ndarray, use_a: bool,
+                       robust_in: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The robust batch's ``(a, a_ahead_age, a_ahead_actual)`` arrays, validated
+        (finite ``a``, required under lag; ages finite and ``>= 0``; both message fields
+        only where ``a_ahead`` is given)."""
+        a_in, age_in, act_in = robust_in
+        if a_in is None:
+            if self.uncertainty.actuator_lag > 0:
+                raise StateError("a", None, "is required with actuator_lag > 0 (the own "
+                                 "actual accelerations [m/s^2])")
+            a_own = np.zeros(n)
+        else:
+            a_own = _as_1d("a", a_in, n)
+            bad = ~np.isfinite(a_own)
+            if bad.any():
+                j = int(np.argmax(bad))
+                raise StateError(f"a[{j}]", float(a_own[j]), "must be finite [m/s^2]")
+        age = np.zeros(n) if age_in is None else _as_1d("a_ahead_age", age_in, n)
+        act = np.full(n, np.nan) if act_in is None else _as_1d("a_ahead_actual", act_in, n)
+        for name, arr, nan_ok in (("a_ahead_age", age, False),
+                                  ("a_ahead_actual", act, True)):
+            given = (age_in if name == "a_ahead_age" else act_in) is not None
+            if not given:
+                continue
+            if not use_a:
+                raise StateError(name, "given", "describes a message: give a_ahead too")
+            bad = np.isinf(arr) | (np.isnan(arr) if not nan_ok else False)
+            if name == "a_ahead_age":
+                with np.errstate(invalid="ignore"):
+                    bad = bad | (arr < 0)
+            if bad.any():
+                j = int(np.argmax(bad))
+                rule = "must be finite and >= 0 [s]" if name == "a_ahead_age" else \
+                    "must be finite [m/s^2] (NaN: not sent)"
+                raise StateError(f"{name}[{j}]", float(arr[j]), rule)
+        return (np.ascontiguousarray(a_own, dtype=float),
+                np.ascontiguousarray(age, dtype=float),
+                np.ascontiguousarray(act, dtype=float))
 
     def _batch(self, v, gap, v_ahead, a_ahead, position, exit_position, deadline, t,
-               deadline_relaxed, out, chain_ahead, _closed, tasks, nominal) -> BatchResult:
+               deadline_relaxed, out, chain_ahead, _closed, tasks, nominal,
+               robust_in: tuple = (None, None, None)) -> BatchResult:
         """The batch entries' one body: the paper's controller (``tasks < 0``) or the
         filter of ``nominal`` (shape (N,)); decided as a chain when ``chain_ahead`` (the
         index of each vehicle's vehicle ahead, ``< i``, or -1) is given; no backend
@@ -798,13 +938,29 @@ class Controller:
             arrays = out.arrays()
         else:
             arrays = _alloc(n)
-        args = (self.settings, inp, tasks, K.BatchOutputs(*arrays))
-        if chain:
-            K.solve_batch_kernel(0, n, *args)  # sequential: each decides after the one ahead
+        kernel: Any
+        args: tuple
+        if self.robust:
+            from . import robust as R
+
+            has_ahead_r = ~np.isnan(gap) if use_gap else np.zeros(n, np.bool_)
+            rob = self._robust_arrays(n, has_ahead_r, use_a, robust_in)
+            kernel: Any = R.solve_batch_robust
+            args = (self.settings, self._upacked, inp, *rob, tasks, K.BatchOutputs(*arrays))
         else:
-            _run_chunked(K.solve_batch_kernel, n, args)
+            kernel = K.solve_batch_kernel
+            args = (self.settings, inp, tasks, K.BatchOutputs(*arrays))
+        if chain:
+            kernel(0, n, *args)  # sequential: each decides after the one ahead
+        else:
+            _run_chunked(kernel, n, args)
         res = BatchResult(*arrays, backend=self.backend_name,  # type: ignore[misc, arg-type]
                           a_nominal=nominal if use_nom else None)
+        if self.robust and not self.backend.is_closed_form and not _closed:
+            # a QP backend on the robust rows: vehicle by vehicle (the scalar path)
+            return _pack([self._batch_entry_robust(i, v, gap, v_ahead, a_ahead, rob, use_gap,
+                                                   use_a, tasks, nominal)
+                          for i in range(n)], res)
         if not self.backend.is_closed_form and not _closed:
             nan = np.full(n, np.nan)
             has_ahead = ~np.isnan(gap) if use_gap else np.zeros(n, np.bool_)
@@ -818,6 +974,18 @@ class Controller:
                 relaxed if use_rel else np.zeros(n, np.bool_), tasks=tasks,
                 nominal=nominal if use_nom else None)
         return res
+
+    def _batch_entry_robust(self, i, v, gap, v_ahead, a_ahead, rob, use_gap, use_a, tasks,
+                            nominal) -> Result:
+        """Vehicle ``i`` of a robust batch through the scalar path (QP backends)."""
+        st: dict[str, Any] = {"v": float(v[i]), "a": float(rob[0][i])}
+        if use_gap and not math.isnan(gap[i]):
+            st.update(gap=float(gap[i]), v_ahead=float(v_ahead[i]))
+            if use_a and not math.isnan(a_ahead[i]):
+                st.update(a_ahead=float(a_ahead[i]), a_ahead_age=float(rob[1][i]))
+                if not math.isnan(rob[2][i]):
+                    st["a_ahead_actual"] = float(rob[2][i])
+        return self._decide_robust(st, tasks, None if tasks < 0 else float(nominal[i]))
 
     def filter_lane(self, a_nominal, position, v, *,
                     tasks: str | tuple[str, ...] | list[str] = (), gap=None,

@@ -1468,6 +1468,66 @@ def solve_batch_kernel(start, stop, s, inp, tasks, out):
 
 
 @register_jitable
+def batch_sample(i, s, inp, out_a, need_ratio):
+    """Vehicle ``i`` of a validated batch as a :class:`Sample`, with its ``relaxed``
+    flag, read from the record (the robust batch of :mod:`cdqp.robust`). The same reading
+    as :func:`solve_batch_kernel`'s loop, which keeps the arrays in locals instead: it is
+    the hot path, and numba runs it about 1.4x faster that way (measured)."""
+    has_ahead = False
+    g_i = 0.0
+    va_i = 0.0
+    if inp.use_gap:
+        g_i = inp.gap[i]
+        if not math.isnan(g_i):
+            has_ahead = True
+            va_i = inp.v_ahead[i]
+        else:
+            g_i = 0.0
+    aa_i = math.nan
+    if inp.use_a:
+        aa_i = inp.a_ahead[i]
+    elif inp.chain and has_ahead:
+        j = inp.ahead[i]
+        if 0 <= j < i:
+            aa_i = out_a[j]
+    r = 0.0
+    if has_ahead and need_ratio:
+        if s.drag_code == 0:
+            r = inp.ratio[i]
+        else:
+            r = flow_ratio_builtin(s.drag_code, s.mp0, s.mp1, s.mp2, s.mp3, inp.v[i],
+                                   g_i if g_i > 0.0 else 0.0)
+    has_dl = False
+    p_i = s_i = d_i = t_i = 0.0
+    if inp.use_dl:
+        d_i = inp.deadline[i]
+        if not math.isnan(d_i):
+            has_dl = True
+            p_i = inp.position[i]
+            s_i = inp.exit_position[i]
+            t_i = inp.t[i]
+    rel = inp.relaxed[i] if inp.use_relaxed else False
+    return Sample(inp.v[i], has_ahead, g_i, va_i, aa_i, r, has_dl, p_i, s_i, d_i, t_i), rel
+
+
+@register_jitable
+def write_batch(out, i, res):
+    """Write one vehicle's decision ``res`` (:func:`decide_sample`'s tuple) to ``out``."""
+    a, status, role, act, dropped, cond, violated, lo, hi, rel_out, g = res
+    out.accel[i] = a
+    out.status[i] = status
+    out.role[i] = role
+    out.active[i] = act
+    out.dropped[i] = dropped
+    out.conditions[i] = cond
+    out.violated[i] = violated
+    out.lo[i] = lo
+    out.hi[i] = hi
+    out.relaxed[i] = rel_out
+    out.g[i] = g
+
+
+@register_jitable
 def decide_sample(s, x, relaxed, tasks, nominal):
     """One vehicle's whole decision: rows, the paper's policy (``tasks < 0``) or the
     filter of ``nominal``, the out-of-model conditions, the answer clamped to

@@ -17,7 +17,11 @@ Conventions (stated once, used everywhere)
   ``vehicle_length = 0`` reproduces the paper's point vehicles exactly) and
   :math:`\hat v_i = v_i - v_{i-1}`; ``v_hat > 0`` means vehicle ``i`` is closing in.
 * ``a_ahead`` [m/s^2] is the acceleration the vehicle ahead has decided for the coming
-  control period (Assumption 3, communicated predecessor model).
+  control period (Assumption 3, communicated predecessor model). Under an
+  :class:`~cdqp.Uncertainty` it is the command of the last message received, sent
+  ``a_ahead_age`` [s] ago; ``a_ahead_actual`` is the vehicle ahead's actual acceleration
+  when it sent it, and ``a`` the own actual acceleration (actuator lag;
+  docs/robustness.md).
 
 A vehicle with nobody ahead (the lead of the lane) has ``gap = v_ahead = None``.
 """
@@ -41,7 +45,10 @@ __all__ = ["SPEED_TOL", "VehicleState", "as_state"]
 SPEED_TOL = _kernel.SPEED_TOL
 
 _NAN = float("nan")
-_OPTIONAL_FLOATS = ("gap", "v_ahead", "a_ahead", "position", "exit_position", "deadline", "t")
+_OPTIONAL_FLOATS = ("gap", "v_ahead", "a_ahead", "position", "exit_position", "deadline", "t",
+                    "a", "a_ahead_age", "a_ahead_actual")
+#: the fields only a controller with an Uncertainty reads (docs/robustness.md)
+ROBUST_FIELDS = ("a", "a_ahead_age", "a_ahead_actual")
 _DEADLINE_FIELDS = ("position", "exit_position", "deadline", "t")
 
 
@@ -72,6 +79,17 @@ class VehicleState:
     deadline_relaxed : bool
         Whether the policy has already relaxed this vehicle's deadline (carried by the
         caller from the previous :class:`~cdqp.controller.Result`).
+    a : float or None
+        Own actual acceleration [m/s^2] (what the powertrain delivers now; required by
+        a controller with ``Uncertainty(actuator_lag > 0)``, ignored otherwise).
+    a_ahead_age : float or None
+        Age [s] of the message ``a_ahead`` came in, ``>= 0``: it was sent at the start of
+        the period it describes, ``a_ahead_age`` seconds ago (``None``: 0, this
+        period's). Read by a controller with an :class:`~cdqp.Uncertainty`; the nominal
+        controller takes every ``a_ahead`` as this period's (Assumption 3).
+    a_ahead_actual : float or None
+        The vehicle ahead's actual acceleration [m/s^2] when it sent the message
+        (actuator lag: what makes a message useful; ``None``: not sent).
 
     Examples
     --------
@@ -88,6 +106,9 @@ class VehicleState:
     deadline: float | None = None
     t: float | None = None
     deadline_relaxed: bool = False
+    a: float | None = None
+    a_ahead_age: float | None = None
+    a_ahead_actual: float | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "v", check_finite("v", self.v, StateError))
@@ -105,6 +126,12 @@ class VehicleState:
             raise StateError("v_ahead", self.v_ahead, "must be >= 0 [m/s] (no reversing)")
         if self.a_ahead is not None and self.gap is None:
             raise StateError("a_ahead", self.a_ahead, "given but there is no vehicle ahead")
+        for name in ("a_ahead_age", "a_ahead_actual"):
+            if getattr(self, name) is not None and self.a_ahead is None:
+                raise StateError(name, getattr(self, name),
+                                 "given without a_ahead (it describes that message)")
+        if self.a_ahead_age is not None and self.a_ahead_age < 0:
+            raise StateError("a_ahead_age", self.a_ahead_age, "must be >= 0 [s]")
         given = [name for name in _DEADLINE_FIELDS if getattr(self, name) is not None]
         if given and len(given) != len(_DEADLINE_FIELDS):
             absent = [n for n in _DEADLINE_FIELDS if n not in given]
@@ -186,6 +213,7 @@ class VehicleState:
 
 
 _FIELD_NAMES = frozenset(f.name for f in fields(VehicleState))
+_NOMINAL_NAMES = _FIELD_NAMES - set(ROBUST_FIELDS)
 
 
 _INF = float("inf")
@@ -198,7 +226,7 @@ def kernel_fields(state: Any) -> tuple | None:
     that :class:`VehicleState` would accept; ``None`` for anything else (the caller then
     goes through :func:`as_state`, which normalises or names the error). Equivalent to
     ``as_state`` for the states it accepts, without building a frozen dataclass."""
-    if type(state) is not dict or not state.keys() <= _FIELD_NAMES:
+    if type(state) is not dict or not state.keys() <= _NOMINAL_NAMES:
         return None
     get = state.get
     v = get("v")
@@ -254,6 +282,15 @@ def state_fields(s: VehicleState) -> tuple:
             s.a_ahead if s.a_ahead is not None else _NAN, has_dl,
             s.position if has_dl else 0.0, s.exit_position if has_dl else 0.0,
             s.deadline if has_dl else 0.0, s.t if has_dl else 0.0, s.deadline_relaxed)
+
+
+def robust_fields(s: VehicleState) -> tuple[float, float, float]:
+    """``(a, a_ahead_age, a_ahead_actual)`` of ``s`` as the robust kernel reads them:
+    ``a`` 0 when absent (the caller requires it under lag), the age 0 (this period's
+    message), the actual acceleration NaN (not sent)."""
+    return (s.a if s.a is not None else 0.0,
+            s.a_ahead_age if s.a_ahead_age is not None else 0.0,
+            s.a_ahead_actual if s.a_ahead_actual is not None else _NAN)
 
 
 def as_state(state: VehicleState | Mapping[str, Any]) -> VehicleState:
