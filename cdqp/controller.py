@@ -945,7 +945,7 @@ class Controller:
 
             has_ahead_r = ~np.isnan(gap) if use_gap else np.zeros(n, np.bool_)
             rob = self._robust_arrays(n, has_ahead_r, use_a, robust_in)
-            kernel: Any = R.solve_batch_robust
+            kernel = R.solve_batch_robust
             args = (self.settings, self._upacked, inp, *rob, tasks, K.BatchOutputs(*arrays))
         else:
             kernel = K.solve_batch_kernel

@@ -18,11 +18,24 @@ order that alternates between repeats, so a slow moment of a shared machine hits
   outputs: 43 B per vehicle) — the memory-bandwidth reference;
 * where the batch time goes: ns per vehicle on one thread at N = 10^4 (in cache) of
   the validation pass and of the compiled kernel on the same states, on leaders only
-  and on followers only, for ``solve_batch`` and for ``filter_batch``.
+  and on followers only, for ``solve_batch`` and for ``filter_batch``;
+* the robust rows (issue 12), interleaved with the above: ``solve(VehicleState)``,
+  ``solve(mapping)`` and ``solve_batch`` of a second controller built with the fixed
+  :data:`ROBUST_UNCERTAINTY` (all four bounds non-zero, ``own_speed_error=0``: the
+  guaranteed case of Theorem R, docs/robustness.md), on the same states plus the robust
+  fields — per call :data:`ROBUST_STATE`; in the batch own accelerations ``a`` uniform
+  in ``[a_min, a_max]``, message ages drawn from ``{0, dt, 2 dt}`` (``2 dt`` is the
+  ``comm_delay`` bound) and ``a_ahead_actual`` uniform in ``[a_min, a_max]`` (0 and NaN:
+  not sent, where ``a_ahead`` is NaN), from their own random stream so the nominal
+  states are those of earlier runs; the ratio robust/nominal per call and per vehicle,
+  a numpy copy of the robust batch's bytes (+24 B: ``a``, age, ``a_ahead_actual``), and
+  the robust kernel in the one-thread breakdown.
 
 The targets reported against (not asserted anywhere): ``filter`` within 10% of
 ``solve`` per call, ``filter_batch`` within 10% of ``solve_batch`` per vehicle at
-N = 10^6. Benchmarks print and write JSON; tests do not time things.
+N = 10^6; the robust path at most 1.5x the nominal per call (``VehicleState``) and per
+vehicle of ``solve_batch`` at the largest N. Benchmarks print and write JSON; tests do
+not time things.
 """
 
 from __future__ import annotations
@@ -40,6 +53,7 @@ import numpy as np
 from ..controller import Controller
 from ..params import Params
 from ..state import VehicleState
+from ..uncertainty import Uncertainty
 
 __all__ = ["run_controller_benchmark"]
 
@@ -50,6 +64,19 @@ BYTES_PER_VEHICLE = 32 + 43
 BYTES_PER_VEHICLE_FILTER = BYTES_PER_VEHICLE + 8
 #: the targets: filter / solve per call, filter_batch / solve_batch per vehicle at 10^6
 TARGET_RATIO = 1.10
+#: the robust rows' one fixed Uncertainty: every bound non-zero (gap 0.2 m, speed ahead
+#: 0.1 m/s, messages up to 0.2 s = 2 dt late, lag tau = 0.3 s), no own-speed error (the
+#: case Theorem R guarantees; an own-speed error adds Proposition R5's branch only)
+ROBUST_UNCERTAINTY = {"gap_error": 0.2, "speed_error": 0.1, "comm_delay": 0.2,
+                      "actuator_lag": 0.3, "own_speed_error": 0.0}
+#: the robust fields added to the per-call state: own actual acceleration [m/s^2], the
+#: message one period old [s], the actual acceleration it carries [m/s^2] (the answer
+#: stays interior, accel 0 with no active row, as the nominal one)
+ROBUST_STATE = {"a": 0.5, "a_ahead_age": 0.1, "a_ahead_actual": -0.5}
+#: the robust batch also reads a, a_ahead_age, a_ahead_actual (3 x 8 B)
+BYTES_PER_VEHICLE_ROBUST = BYTES_PER_VEHICLE + 24
+#: the target: robust / nominal per call and per vehicle of solve_batch at 10^6
+TARGET_ROBUST_RATIO = 1.5
 
 
 def _interleaved(fns: dict[str, Callable[[], object]], repeat: int,
@@ -103,12 +130,32 @@ def _nominal(p: Params, n: int, rng: np.random.Generator) -> np.ndarray:
     return rng.uniform(p.a_min, p.a_max, n)
 
 
+def _robust_inputs(p: Params, aa: np.ndarray, rng: np.random.Generator
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The robust batch's ``(a, a_ahead_age, a_ahead_actual)`` for states whose
+    ``a_ahead`` is ``aa``: own accelerations uniform in ``[a_min, a_max]``, ages from
+    ``{0, dt, 2 dt}``, actual accelerations ahead uniform in ``[a_min, a_max]``; where
+    nothing is communicated (``aa`` NaN) age 0 and ``a_ahead_actual`` NaN."""
+    n = aa.shape[0]
+    a = rng.uniform(p.a_min, p.a_max, n)
+    age = rng.integers(0, 3, n) * p.dt
+    act = rng.uniform(p.a_min, p.a_max, n)
+    silent = np.isnan(aa)
+    age[silent] = 0.0
+    act[silent] = np.nan
+    return a, age, act
+
+
 def _breakdown(ctl: Controller, rng: np.random.Generator, repeat: int = 9,
-               number: int = 100, n: int = 10**4) -> dict[str, dict[str, float]]:
+               number: int = 100, n: int = 10**4,
+               rctl: Controller | None = None,
+               rrng: np.random.Generator | None = None) -> dict[str, dict[str, float]]:
     """Single-thread ns per vehicle (median and min over interleaved repeats) of the
     batch path's two compiled passes, for the paper's controller and for the filter (the
-    same states)."""
+    same states); with ``rctl`` (a robust controller) also its compiled kernel, fed
+    robust fields drawn from ``rrng``."""
     from .. import kernel as K
+    from .. import robust as R
 
     p = ctl.params
     v, gap, va, aa = _states(p, n, rng)
@@ -151,6 +198,21 @@ def _breakdown(ctl: Controller, rng: np.random.Generator, repeat: int = 9,
         "filter kernel, followers only": (K.solve_batch_kernel, (0, n, *kernel_args(
             follow_gap, follow_va, follow_aa, *filt))),
     }
+    if rctl is not None:
+        rob = _robust_inputs(p, aa, rrng if rrng is not None else rng)
+        upacked = R.pack_uncertainty(rctl.uncertainty)
+
+        def robust_args(gap_, va_, aa_):
+            return (0, n, rctl.settings, upacked, inputs(gap_, va_, aa_, dummy), *rob, -1,
+                    out)
+
+        cases.update({
+            "robust kernel, bench states": (R.solve_batch_robust, robust_args(gap, va, aa)),
+            "robust kernel, leaders only": (R.solve_batch_robust, robust_args(nan, nan,
+                                                                              nan)),
+            "robust kernel, followers only": (R.solve_batch_robust, robust_args(
+                follow_gap, follow_va, follow_aa)),
+        })
     for fn, args in cases.values():
         fn(*args)  # compile
     times = _interleaved({name: partial(fn, *args) for name, (fn, args) in cases.items()},
@@ -161,7 +223,8 @@ def _breakdown(ctl: Controller, rng: np.random.Generator, repeat: int = 9,
 
 def run_controller_benchmark(quick: bool = False, out_dir: str | Path | None = None,
                              sizes: tuple[int, ...] | None = None) -> dict:
-    """Time the controller and its filter; print a table; write ``controller.json``.
+    """Time the controller, its filter and its robust rows; print a table; write
+    ``controller.json``.
 
     Parameters
     ----------
@@ -180,7 +243,12 @@ def run_controller_benchmark(quick: bool = False, out_dir: str | Path | None = N
         ``batch`` rows (ns per vehicle of both batch entries and of the copy, and their
         ratio), ``breakdown_ns_per_vehicle_one_thread`` (medians) and
         ``breakdown_min_ns_per_vehicle_one_thread`` (minima), ``targets`` and
-        ``load_average_1min`` (of the machine, at the start and the end).
+        ``load_average_1min`` (of the machine, at the start and the end). The robust
+        rows: ``robust_solve_state_s``, ``robust_solve_mapping_s``,
+        ``robust_over_nominal`` (per call), per batch row ``robust_ns_per_vehicle_*`` and
+        ``robust_over_nominal_reuse``/``_alloc``, the ``robust kernel, ...`` breakdown
+        entries, ``robust_uncertainty`` and ``robust_state`` (what was measured) and the
+        ``robust_*`` targets.
     """
     load_start = _loadavg()
     p = Params()
@@ -191,8 +259,16 @@ def run_controller_benchmark(quick: bool = False, out_dir: str | Path | None = N
     # a nominal the filter keeps (interior of [lo, hi], as solve's answer 0 is): the same
     # kind of work as solve, no active row to name
     a_nom = 1.0
+    # the robust rows: the same states plus the robust fields (their own random stream,
+    # so the nominal states are those of the runs before the robust rows were added)
+    unc = Uncertainty(**ROBUST_UNCERTAINTY)
+    rctl = Controller(p, uncertainty=unc)
+    rrng = np.random.default_rng(1)
+    rstate = VehicleState(v=28.0, gap=35.0, v_ahead=24.0, a_ahead=-1.0, **ROBUST_STATE)
+    rmapping = {**mapping, **ROBUST_STATE}
     ctl.solve(state)
     ctl.filter(state, a_nom)
+    rctl.solve(rstate)
     # many short interleaved blocks: more pairs, each less likely to straddle a burst
     number, repeat = (200, 6) if quick else (1000, 60)
     scalar = _interleaved({
@@ -200,33 +276,44 @@ def run_controller_benchmark(quick: bool = False, out_dir: str | Path | None = N
         "filter_state": lambda: ctl.filter(state, a_nom),
         "solve_mapping": lambda: ctl.solve(mapping),
         "filter_mapping": lambda: ctl.filter(mapping, a_nom),
+        "robust_solve_state": lambda: rctl.solve(rstate),
+        "robust_solve_mapping": lambda: rctl.solve(rmapping),
     }, repeat, number)
     sizes = sizes or ((10**3, 10**4) if quick else (10**3, 10**5, 10**6))
     rows = []
     for n in sizes:
         v, gap, va, aa = _states(p, n, rng)
         nom = _nominal(p, n, rng)
+        ra, rage, ract = _robust_inputs(p, aa, rrng)
+        rob = {"a": ra, "a_ahead_age": rage, "a_ahead_actual": ract}
         out = ctl.solve_batch(v, gap, va, aa)  # compile + buffers
         fout = ctl.filter_batch(nom, v, gap, va, aa)
+        rout = rctl.solve_batch(v, gap, va, aa, **rob)
         reps = 4 if quick else 20
         inner = max(1, 10**6 // n) if not quick else 1
         src = np.ones(n * BYTES_PER_VEHICLE // 8)
         dst = np.empty_like(src)
         fsrc = np.ones(n * BYTES_PER_VEHICLE_FILTER // 8)
         fdst = np.empty_like(fsrc)
+        rsrc = np.ones(n * BYTES_PER_VEHICLE_ROBUST // 8)
+        rdst = np.empty_like(rsrc)
         t = _interleaved({
             "solve_reuse": partial(ctl.solve_batch, v, gap, va, aa, out=out),
             "filter_reuse": partial(ctl.filter_batch, nom, v, gap, va, aa, out=fout),
+            "robust_reuse": partial(rctl.solve_batch, v, gap, va, aa, out=rout, **rob),
             "solve_alloc": partial(ctl.solve_batch, v, gap, va, aa),
             "filter_alloc": partial(ctl.filter_batch, nom, v, gap, va, aa),
+            "robust_alloc": partial(rctl.solve_batch, v, gap, va, aa, **rob),
             "copy": partial(np.copyto, dst, src),
             "copy_filter": partial(np.copyto, fdst, fsrc),
+            "copy_robust": partial(np.copyto, rdst, rsrc),
         }, reps, inner)
 
         def ns(key, n=n, t=t):
             return _stats(t[key])[0] / n * 1e9
 
         reuse, freuse = _stats(t["solve_reuse"]), _stats(t["filter_reuse"])
+        rreuse = _stats(t["robust_reuse"])
         rows.append({
             "n": n,
             "ns_per_vehicle_reuse": reuse[0] / n * 1e9,
@@ -242,13 +329,26 @@ def run_controller_benchmark(quick: bool = False, out_dir: str | Path | None = N
             "ns_per_vehicle_copy": ns("copy"),
             "filter_ns_per_vehicle_copy": ns("copy_filter"),
             "copy_GBps": n * BYTES_PER_VEHICLE / _stats(t["copy"])[0] / 1e9,
+            "robust_ns_per_vehicle_reuse": rreuse[0] / n * 1e9,
+            "robust_ns_per_vehicle_reuse_min": rreuse[1] / n * 1e9,
+            "robust_ns_per_vehicle_reuse_max": rreuse[2] / n * 1e9,
+            "robust_ns_per_vehicle_alloc": ns("robust_alloc"),
+            "robust_ns_per_vehicle_copy": ns("copy_robust"),
+            "robust_over_nominal_reuse": _ratio(t["robust_reuse"], t["solve_reuse"]),
+            "robust_over_nominal_alloc": _ratio(t["robust_alloc"], t["solve_alloc"]),
         })
-    breakdown = _breakdown(ctl, rng, *((9, 10) if quick else (25, 40)))
+    breakdown = _breakdown(ctl, rng, *((9, 10) if quick else (25, 40)), rctl=rctl,
+                           rrng=rrng)
     per_call = {
         "state": _ratio(scalar["filter_state"], scalar["solve_state"]),
         "mapping": _ratio(scalar["filter_mapping"], scalar["solve_mapping"]),
     }
+    robust_per_call = {
+        "state": _ratio(scalar["robust_solve_state"], scalar["solve_state"]),
+        "mapping": _ratio(scalar["robust_solve_mapping"], scalar["solve_mapping"]),
+    }
     big = max(rows, key=lambda r: r["n"])
+    robust_big = big["robust_over_nominal_reuse"]
     targets = {
         "ratio": TARGET_RATIO,
         "filter_per_call": per_call["state"]["of_medians"],
@@ -257,12 +357,24 @@ def run_controller_benchmark(quick: bool = False, out_dir: str | Path | None = N
         "filter_batch_per_vehicle": big["filter_over_solve_reuse"]["of_medians"],
         "filter_batch_per_vehicle_met":
             big["filter_over_solve_reuse"]["of_medians"] <= TARGET_RATIO,
+        "robust_ratio": TARGET_ROBUST_RATIO,
+        "robust_per_call": robust_per_call["state"]["of_medians"],
+        "robust_per_call_met": robust_per_call["state"]["of_medians"] <= TARGET_ROBUST_RATIO,
+        "robust_per_call_mapping": robust_per_call["mapping"]["of_medians"],
+        "robust_per_call_mapping_met":
+            robust_per_call["mapping"]["of_medians"] <= TARGET_ROBUST_RATIO,
+        "robust_batch_n": big["n"],
+        "robust_batch_per_vehicle": robust_big["of_medians"],
+        "robust_batch_per_vehicle_met": robust_big["of_medians"] <= TARGET_ROBUST_RATIO,
     }
     result = {
         **{f"{k}_s": dict(zip(("median", "min", "max"), _stats(x), strict=True))
            for k, x in scalar.items()},
         "filter_nominal": a_nom,
         "filter_over_solve": per_call,
+        "robust_uncertainty": unc.as_dict(),
+        "robust_state": dict(ROBUST_STATE),
+        "robust_over_nominal": robust_per_call,
         "batch": rows,
         "breakdown_ns_per_vehicle_one_thread": {k: x["median"] for k, x in breakdown.items()},
         "breakdown_min_ns_per_vehicle_one_thread": {k: x["min"]
@@ -307,10 +419,19 @@ def _print(result: dict) -> None:
     print(f"  filter(mapping, a_nom):       {us('filter_mapping_s')}")
     print(f"  filter/solve per call: VehicleState {ratio(result['filter_over_solve']['state'])}"
           f"; mapping {ratio(result['filter_over_solve']['mapping'])}")
+    unc = ", ".join(f"{k}={x:g}" for k, x in result["robust_uncertainty"].items())
+    extra = ", ".join(f"{k}={x:g}" for k, x in result["robust_state"].items())
+    print(f"  robust rows: Uncertainty({unc}); per call the same state with {extra}")
+    print(f"  robust solve(VehicleState):   {us('robust_solve_state_s')}")
+    print(f"  robust solve(mapping):        {us('robust_solve_mapping_s')}")
+    print(f"  robust/nominal per call: VehicleState "
+          f"{ratio(result['robust_over_nominal']['state'])}; mapping "
+          f"{ratio(result['robust_over_nominal']['mapping'])}")
     print(f"  {'N':>9} {'entry':>12} {'batch ns/veh':>13} {'(min-max)':>15} "
           f"{'alloc ns/veh':>13} {'copy ns/veh':>12} {'copy GB/s':>10}")
     for r in result["batch"]:
-        for entry, pre in (("solve_batch", ""), ("filter_batch", "filter_")):
+        for entry, pre in (("solve_batch", ""), ("filter_batch", "filter_"),
+                           ("robust_batch", "robust_")):
             span = (f"{r[pre + 'ns_per_vehicle_reuse_min']:.1f}-"
                     f"{r[pre + 'ns_per_vehicle_reuse_max']:.1f}")
             gbps = f"{r['copy_GBps']:10.1f}" if not pre else ""
@@ -320,6 +441,9 @@ def _print(result: dict) -> None:
         print(f"  {'':>9} {'filter/solve':>12} per vehicle (reuse) "
               f"{ratio(r['filter_over_solve_reuse'])}; alloc "
               f"{r['filter_over_solve_alloc']['of_medians']:.3f}")
+        print(f"  {'':>9} {'robust/nom.':>12} per vehicle (reuse) "
+              f"{ratio(r['robust_over_nominal_reuse'])}; alloc "
+              f"{r['robust_over_nominal_alloc']['of_medians']:.3f}")
     print("  where the batch time goes (one thread, N = 10^4, ns per vehicle: median, min):")
     lows = result["breakdown_min_ns_per_vehicle_one_thread"]
     for name, ns in result["breakdown_ns_per_vehicle_one_thread"].items():
@@ -329,10 +453,16 @@ def _print(result: dict) -> None:
         print(f"  load average (1 min): {load['start']:.1f} at the start, {load['end']:.1f} at "
               f"the end, on {load['cpus']} CPUs")
     t = result["targets"]
-    for label, key in (("filter/solve per call", "filter_per_call"),
-                       (f"filter_batch/solve_batch per vehicle at N = {t['filter_batch_n']}",
-                        "filter_batch_per_vehicle")):
-        print(f"  target {label} <= {t['ratio']:.2f}: {t[key]:.3f} "
+    for label, key, bound in (
+            ("filter/solve per call", "filter_per_call", "ratio"),
+            (f"filter_batch/solve_batch per vehicle at N = {t['filter_batch_n']}",
+             "filter_batch_per_vehicle", "ratio"),
+            ("robust/nominal per call (VehicleState)", "robust_per_call", "robust_ratio"),
+            ("robust/nominal per call (mapping)", "robust_per_call_mapping",
+             "robust_ratio"),
+            (f"robust/nominal solve_batch per vehicle at N = {t['robust_batch_n']}",
+             "robust_batch_per_vehicle", "robust_ratio")):
+        print(f"  target {label} <= {t[bound]:.2f}: {t[key]:.3f} "
               f"{'met' if t[key + '_met'] else 'MISSED'}")
 
 
@@ -350,6 +480,10 @@ def _plot(rows: list[dict], path: Path) -> None:
               label="filter_batch (reuse)")
     ax.loglog(n, [r["filter_ns_per_vehicle_alloc"] for r in rows], "v--",
               label="filter_batch (alloc)")
+    ax.loglog(n, [r["robust_ns_per_vehicle_reuse"] for r in rows], "P-",
+              label="robust solve_batch (reuse)")
+    ax.loglog(n, [r["robust_ns_per_vehicle_alloc"] for r in rows], "X--",
+              label="robust solve_batch (alloc)")
     ax.loglog(n, [r["ns_per_vehicle_copy"] for r in rows], "^:", label="numpy copy, same bytes")
     ax.set_xlabel("vehicles N")
     ax.set_ylabel("ns per vehicle")

@@ -25,6 +25,8 @@ import numpy as np
 from ..drag import DragModel, get_drag_model
 from ..errors import ParameterError
 from ..params import Params
+from ..uncertainty import Uncertainty
+from . import robust as RB
 from . import safety_filter as SF
 from . import theorems as T
 from . import zoh
@@ -549,6 +551,163 @@ def control_theorem1(ctx: VerifyContext) -> Iterator[CheckResult]:
             {"dt": dt, "form": form, "predecessor": "worst_case"}))
 
 
+# ---- robustness (docs/robustness.md) ----------------------------------------------------------
+
+#: the imperfections of the robust checks, each alone and all together: ``(name, fields)``
+_ROBUST_CASES = (("gap_error", ("gap_error",)), ("speed_error", ("speed_error",)),
+                 ("comm_delay", ("comm_delay",)), ("actuator_lag", ("actuator_lag",)),
+                 ("lag_and_delay", ("actuator_lag", "comm_delay")),
+                 ("all", ("gap_error", "speed_error", "comm_delay", "actuator_lag")))
+
+
+def _robust_case(u: Uncertainty, names: tuple[str, ...]) -> Uncertainty:
+    """``u`` with only the bounds ``names`` kept (own speed exact unless given)."""
+    keep = {k: (getattr(u, k) if k in names else 0.0)
+            for k in ("gap_error", "speed_error", "comm_delay", "actuator_lag")}
+    own = u.own_speed_error if "speed_error" in names and "own_speed_error" in names else 0.0
+    return Uncertainty(**keep, own_speed_error=own)
+
+
+def _scaled(u: Uncertainty, factor: float) -> Uncertainty:
+    return Uncertainty(u.gap_error * factor, u.speed_error * factor, u.comm_delay,
+                       u.actuator_lag * factor, own_speed_error=u.own_speed_error * factor)
+
+
+def _robust_entry(name: str, claim: str, res: RB.RobustRollouts, details: dict[str, Any],
+                  *, empty_counts: bool = True) -> Entry:
+    by_type = {"gap_below_delta": res.violations}
+    if empty_counts:
+        by_type["empty_row_set"] = res.empty
+    info = {"steps_total": res.steps, "states_violating": res.states_violating,
+            "worst_depth_m": res.worst_depth, "floor_yields": res.floor_yields,
+            "empty_row_sets": res.empty, "speed_floor_dip_m_s": res.floor_dip}
+    info.update(details)
+    worst = None
+    bad = np.flatnonzero(~np.isnan(res.first_bad[:, 0]))
+    if bad.size:
+        row = res.first_bad[bad[0]]
+        worst = {"state_index": int(bad[0]), "period": int(row[0]),
+                 **{k: _f(x) for k, x in zip(
+                     ("v_measured", "gap_measured", "v_ahead_measured", "a", "a_ahead",
+                      "a_ahead_age", "a_ahead_actual", "v", "gap", "v_ahead"), row[1:],
+                     strict=True)}}
+    return entry(name, claim, res.states, by_type, min_margin=res.min_slack, worst=worst,
+                 details=info)
+
+
+def _bounds(u: Uncertainty) -> dict[str, float]:
+    return {k: float(v) for k, v in u.as_dict().items()}
+
+
+def check_robust(ctx: VerifyContext) -> Iterator[CheckResult]:
+    """Theorem R: ``n`` states per imperfection and period (random extreme errors), plus
+    ``n // 4`` with the worst sign every period and the longest delays; ``robust_steps``
+    periods each, true gap checked at ``SUB`` instants per period."""
+    cfg = ctx.config
+    for dt in ctx.filter_dts:
+        p = ctx.base.replace(dt=dt)
+        for k, (name, names) in enumerate(_ROBUST_CASES):
+            u = _robust_case(cfg.uncertainty, names)
+            if u.is_zero:
+                continue
+            loss = cfg.loss if "comm_delay" in names else 0.0
+            for mode, delay_worst, n, off in (("extreme", False, ctx.n, 0),
+                                              ("worst", True, max(1, ctx.n // 4), 1)):
+                res = RB.robust_rollouts(p, u, loss=loss, errors=mode,
+                                         delay_worst=delay_worst, states=n,
+                                         steps=cfg.robust_steps,
+                                         seed=cfg.seed + 900 + 10 * k + off)
+                yield _check(_robust_entry(
+                    f"robust/{name}/{mode}/dt={dt:g}",
+                    "Theorem R: the true gap stays >= delta at every instant and the row "
+                    "set is never empty, for every error, delay, loss and lag within the "
+                    "bounds", res,
+                    {"dt": dt, "bounds": _bounds(u), "loss": loss, "errors": mode,
+                     "delays": "longest" if delay_worst else "uniform",
+                     "steps_per_state": cfg.robust_steps}))
+
+
+def finding_own_speed(ctx: VerifyContext) -> Iterator[CheckResult]:
+    """Proposition R5: an own-speed error (``n // 4`` states, extreme errors)."""
+    cfg = ctx.config
+    e = cfg.uncertainty.speed_error or 0.3
+    u = Uncertainty(speed_error=e, own_speed_error=e)
+    p = ctx.p0
+    res = RB.robust_rollouts(p, u, errors="extreme", states=max(1, ctx.n // 4),
+                             steps=cfg.robust_steps, seed=cfg.seed + 960)
+    yield CheckResult("finding", _robust_entry(
+        f"robust/own_speed_error/dt={p.dt:g}",
+        "Finding (Proposition R5): with an own-speed error the speed floor gives way to "
+        "safety (counted), so the guarantee is not claimed", res,
+        {"dt": p.dt, "bounds": _bounds(u), "errors": "extreme"}))
+
+
+def control_robust(ctx: VerifyContext) -> Iterator[CheckResult]:
+    """Control experiments of the robust rows: the nominal controller under each
+    imperfection, the robust one beyond its bounds (and how fast safety degrades with
+    the excess), and a dishonest announcement; ``max(1024, n // 20)`` states each."""
+    cfg = ctx.config
+    n = max(1024, ctx.n // 20)
+    steps = cfg.robust_steps
+    for dt in ctx.filter_dts:
+        p = ctx.base.replace(dt=dt)
+        for k, (name, names) in enumerate(_ROBUST_CASES):
+            u = _robust_case(cfg.uncertainty, names)
+            if u.is_zero:
+                continue
+            loss = cfg.loss if "comm_delay" in names else 0.0
+            res = RB.robust_rollouts(p, u, loss=loss, errors="extreme", robust=False,
+                                     states=n, steps=steps, seed=cfg.seed + 970 + k)
+            yield CheckResult("control", _robust_entry(
+                f"control/nominal_under_{name}/dt={dt:g}",
+                _FAIL + "the nominal controller (measurements taken as exact, every "
+                "message as this period's, no lag model) under the same imperfections",
+                res, {"dt": dt, "bounds": _bounds(u), "loss": loss},
+                empty_counts=False))
+    # beyond the bounds: the robust controller built for u, the world at factor * u
+    p = ctx.p0
+    for k, (name, names) in enumerate(_ROBUST_CASES):
+        if "comm_delay" in names:
+            continue  # the rows read the message's age: no bound to exceed (and with
+            # delays the lag's excess shows only in long runs)
+        u = _robust_case(cfg.uncertainty, names)
+        if u.is_zero:
+            continue
+        curve = {}
+        last = None
+        for factor in (1.0, 1.5, 2.0, 3.0, 4.0):
+            res = RB.robust_rollouts(p, u, true=_scaled(u, factor), errors="worst",
+                                     loss=cfg.loss if "comm_delay" in names else 0.0,
+                                     states=n, steps=steps, seed=cfg.seed + 980 + k)
+            curve[f"{factor:g}x"] = {"violating_states_share": res.states_violating / n,
+                                     "worst_depth_m": res.worst_depth}
+            last = res
+        assert last is not None
+        yield CheckResult("control", _robust_entry(
+            f"control/robust_beyond_bounds_{name}/dt={p.dt:g}",
+            _FAIL + "the robust controller in a world with 4x its bounds (errors of the "
+            "worst sign); the degradation with the excess is in details.curve", last,
+            {"dt": p.dt, "bounds": _bounds(u), "true_bounds": _bounds(_scaled(u, 4.0)),
+             "curve": curve}, empty_counts=False))
+    # a wrong announcement voids the communicated model
+    curve = {}
+    res = None
+    for dt in sorted({ctx.dt0, max(cfg.dts)}):
+        for bias in (0.05, 0.1, 0.2, 0.5):
+            res = RB.robust_rollouts(ctx.base.replace(dt=dt), Uncertainty(), robust=False,
+                                     announce_bias=bias, errors="uniform", states=n,
+                                     steps=steps, seed=cfg.seed + 990)
+            curve[f"dt={dt:g}/bias={bias:g}"] = {
+                "violating_states_share": res.states_violating / n,
+                "worst_depth_m": res.worst_depth}
+    assert res is not None
+    yield CheckResult("control", _robust_entry(
+        f"control/optimistic_announcement/dt={max(cfg.dts):g}",
+        _FAIL + "the vehicle ahead announces 0.5 m/s^2 more than it commands (the "
+        "communicated model's guarantee is void); details.curve: by period and bias",
+        res, {"bias_m_s2": 0.5, "curve": curve}, empty_counts=False))
+
+
 # ---- the registry ----------------------------------------------------------------------------
 
 #: every check of ``cdqp verify``, in the order they run and are reported
@@ -576,8 +735,16 @@ CHECKS: tuple[Check, ...] = (
           "(F2): the filter's answer is the exact projection of the nominal"),
     Check("filter/out_of_model", check_filter_out_of_model,
           "The filter's answers on states outside the model (and the finding)"),
+    Check("robust", check_robust,
+          "Theorem R: robust rows under gap/speed error, message delay and loss, actuator "
+          "lag, each and together (closed loop, true and measured states apart)"),
+    Check("robust/own_speed_error", finding_own_speed,
+          "Finding (Proposition R5): an own-speed error makes the speed floor give way"),
     Check("control/filter", control_filter,
           "Control experiments: the safety filter broken on purpose must be caught"),
     Check("control/theorem1", control_theorem1,
           "Control experiments: the paper's controller broken on purpose must be caught"),
+    Check("control/robust", control_robust,
+          "Control experiments: the nominal controller under imperfections, the robust one "
+          "beyond its bounds, a dishonest announcement"),
 )

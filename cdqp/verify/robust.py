@@ -97,8 +97,8 @@ def _record(out, i, values):
 
 @numba.njit(cache=True, parallel=True)
 def _rollouts(s, u_model, gap_err, speed_err, own_err, delay, lag, loss, err_mode,
-              delay_worst, robust, v0, a0, vp0, ap0, gap0, n_steps, seed, min_slack, n_viol,
-              n_empty, n_yield, n_done, first_bad, min_speed):
+              delay_worst, robust, bias, v0, a0, vp0, ap0, gap0, n_steps, seed, min_slack,
+              n_viol, n_empty, n_yield, n_done, first_bad, min_speed):
     """Roll every initial state ``i`` for ``n_steps`` periods; per state: the smallest
     true ``gap - delta`` seen [m], the periods with a violation, with an empty row set
     (``hard_infeasible``), with the speed floor yielding, and the periods run;
@@ -136,7 +136,7 @@ def _rollouts(s, u_model, gap_err, speed_err, own_err, delay, lag, loss, err_mod
             m_sent[slot] = t
             d = delay if delay_worst else delay * _u01(seed, i, k, 4)
             m_arr[slot] = t + d if _u01(seed, i, k, 5) >= loss else np.inf
-            m_cmd[slot] = up
+            m_cmd[slot] = up + bias  # bias > 0: an optimistic (dishonest) announcement
             m_act[slot] = ap
             # the newest message received by now
             best = -1
@@ -277,7 +277,8 @@ def _initial_states(p: Params, lag: float, n: int, seed: int):
 
 def robust_rollouts(params: Params, model: Uncertainty, *, true: Uncertainty | None = None,
                     loss: float = 0.0, errors: str = "worst", delay_worst: bool = False,
-                    robust: bool = True, predecessor: str = "communicated",
+                    robust: bool = True, announce_bias: float = 0.0,
+                    predecessor: str = "communicated",
                     states: int = 10_000, steps: int = 20, seed: int = 0) -> RobustRollouts:
     """Closed-loop rollouts of the robust (or nominal) controller under imperfections.
 
@@ -297,6 +298,9 @@ def robust_rollouts(params: Params, model: Uncertainty, *, true: Uncertainty | N
         Every message arrives exactly ``true.comm_delay`` late (else uniform up to it).
     robust : bool
         ``False``: the nominal controller (control experiment).
+    announce_bias : float
+        The vehicle ahead announces this much more [m/s^2] than it commands (> 0: an
+        optimistic, wrong announcement; outside the model, for the control experiment).
     predecessor : {"communicated", "worst_case"}
     states, steps : int
         Initial states and periods per rollout.
@@ -326,7 +330,8 @@ def robust_rollouts(params: Params, model: Uncertainty, *, true: Uncertainty | N
     min_speed = np.empty(states)
     _rollouts(s, np.array(model.packed()), true.gap_error, true.speed_error,
               float(true.packed()[4]), true.comm_delay, true.actuator_lag, float(loss),
-              ERR_MODES.index(errors), bool(delay_worst), bool(robust), v, a, vp, ap, gap,
+              ERR_MODES.index(errors), bool(delay_worst), bool(robust),
+              float(announce_bias), v, a, vp, ap, gap,
               int(steps), int(seed), min_slack, n_viol, n_empty, n_yield, n_done, first_bad,
               min_speed)
     worst = float(min_slack.min()) if states else math.inf

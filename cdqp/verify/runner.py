@@ -32,6 +32,7 @@ import numpy as np
 
 from ..errors import ConfigError, ParameterError
 from ..params import Params
+from ..uncertainty import Uncertainty
 
 __all__ = ["VerifyConfig", "load_config", "run_verification"]
 
@@ -71,6 +72,14 @@ class VerifyConfig:
         planted bug: the checks must then fail). 0 in normal use.
     progress : bool
         Show progress bars (tqdm, on stderr).
+    uncertainty : Uncertainty
+        The bounds of the robust checks (docs/robustness.md). The default: gap error
+        0.3 m, speed error of the vehicle ahead 0.3 m/s (own speed exact: Theorem R),
+        messages up to 0.3 s late, actuator lag 0.5 s.
+    loss : float
+        Probability that a message is lost in the robust checks, in ``[0, 1)``.
+    robust_steps : int
+        Periods per robust closed-loop rollout.
     """
 
     samples: int = 1_000_000
@@ -88,6 +97,11 @@ class VerifyConfig:
     workers: int = 2
     safety_offset: float = 0.0
     progress: bool = True
+    uncertainty: Uncertainty = field(default_factory=lambda: Uncertainty(
+        gap_error=0.3, speed_error=0.3, own_speed_error=0.0, comm_delay=0.3,
+        actuator_lag=0.5))
+    loss: float = 0.3
+    robust_steps: int = 20
 
     def __post_init__(self) -> None:
         if int(self.samples) < 1:
@@ -117,6 +131,14 @@ class VerifyConfig:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int | np.integer) \
                 or not 0 <= int(self.seed) < 2**63:
             raise ParameterError("seed", self.seed, "must be an integer in [0, 2**63)")
+        if not isinstance(self.uncertainty, Uncertainty):
+            raise ParameterError("uncertainty", type(self.uncertainty).__name__,
+                                 "must be a cdqp.Uncertainty")
+        self.uncertainty.check(self.params)
+        if not (math.isfinite(self.loss) and 0.0 <= self.loss < 1.0):
+            raise ParameterError("loss", self.loss, "must be in [0, 1)")
+        if int(self.robust_steps) < 1:
+            raise ParameterError("robust_steps", self.robust_steps, "must be >= 1")
         if not math.isfinite(self.safety_offset):
             raise ParameterError("safety_offset", self.safety_offset, "must be finite")
         p = self.params
