@@ -570,7 +570,7 @@ def _robust_case(u: Uncertainty, names: tuple[str, ...]) -> Uncertainty:
 
 def _scaled(u: Uncertainty, factor: float) -> Uncertainty:
     return Uncertainty(u.gap_error * factor, u.speed_error * factor, u.comm_delay,
-                       u.actuator_lag * factor, own_speed_error=u.own_speed_error * factor)
+                       u.actuator_lag * factor, own_speed_error=(u.own_speed_error or 0.0) * factor)
 
 
 def _robust_entry(name: str, claim: str, res: RB.RobustRollouts, details: dict[str, Any],
@@ -691,21 +691,21 @@ def control_robust(ctx: VerifyContext) -> Iterator[CheckResult]:
              "curve": curve}, empty_counts=False))
     # a wrong announcement voids the communicated model
     curve = {}
-    res = None
+    ann: RB.RobustRollouts | None = None
     for dt in sorted({ctx.dt0, max(cfg.dts)}):
         for bias in (0.05, 0.1, 0.2, 0.5):
-            res = RB.robust_rollouts(ctx.base.replace(dt=dt), Uncertainty(), robust=False,
+            ann = RB.robust_rollouts(ctx.base.replace(dt=dt), Uncertainty(), robust=False,
                                      announce_bias=bias, errors="uniform", states=n,
                                      steps=steps, seed=cfg.seed + 990)
             curve[f"dt={dt:g}/bias={bias:g}"] = {
-                "violating_states_share": res.states_violating / n,
-                "worst_depth_m": res.worst_depth}
-    assert res is not None
+                "violating_states_share": ann.states_violating / n,
+                "worst_depth_m": ann.worst_depth}
+    assert ann is not None
     yield CheckResult("control", _robust_entry(
         f"control/optimistic_announcement/dt={max(cfg.dts):g}",
         _FAIL + "the vehicle ahead announces 0.5 m/s^2 more than it commands (the "
         "communicated model's guarantee is void); details.curve: by period and bias",
-        res, {"bias_m_s2": 0.5, "curve": curve}, empty_counts=False))
+        ann, {"bias_m_s2": 0.5, "curve": curve}, empty_counts=False))
 
 
 # ---- the registry ----------------------------------------------------------------------------
