@@ -6,7 +6,9 @@
 * :func:`simulate` — the compiled fleet step; :func:`summarize` and :func:`write_run`
   turn a :class:`SimResult` into ``summary.json``, Parquet files and figures;
 * :class:`IDMParams` — the Intelligent Driver Model of ``nominal="idm"``, whose
-  acceleration cdqp's safety filter projects (compared with the paper's controller).
+  acceleration cdqp's safety filter projects (compared with the paper's controller);
+* :class:`SimUncertainty` — the ``[uncertainty]`` table: sensor errors, message delay and
+  loss, actuator lag, and the controller that faces them (``docs/robustness.md``).
 
 Heavy optional parts (plots, Parquet) are imported only when used.
 """
@@ -23,6 +25,7 @@ from .scenario import (
     draw_candidates,
     entry_feasible,
 )
+from .imperfections import SimUncertainty
 
 __all__ = [
     "Candidates",
@@ -30,6 +33,7 @@ __all__ = [
     "IDMParams",
     "Scenario",
     "SimResult",
+    "SimUncertainty",
     "draw_candidates",
     "entry_feasible",
     "load_scenario",

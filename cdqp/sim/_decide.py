@@ -12,9 +12,10 @@ import math
 import numba
 
 from .. import kernel as K
+from .. import robust as R
 from .._infra.numba_cache import invalidate_stale_cache
 
-invalidate_stale_cache(__file__, *K.SOURCES)
+invalidate_stale_cache(__file__, *R.SOURCES)
 
 #: reasons a newcomer is discarded (index = code returned by :func:`entry_code`)
 ENTRY_REASONS = ("", "speed_out_of_bounds", "unsafe_to_vehicle_ahead",
@@ -45,6 +46,27 @@ def decide_vehicle(s, v, has_ahead, gap, v_ahead, a_comm, p, s_exit, t_f, t, rel
     a, status, role, act, dropped, cond, _viol, _lo, _hi, rel = K.decide(
         rows, relaxed, s.leader_policy)
     return a, status, role, act, dropped, cond, rel, rows.g
+
+
+@numba.njit(cache=True)
+def decide_vehicle_robust(s, u, v, has_ahead, gap, v_ahead, a_comm, p, s_exit, t_f, t,
+                          relaxed, tasks, nominal, a_own, age, a_actual):
+    """One vehicle's decision on the robust rows (:func:`cdqp.robust.decide_robust`):
+    the paper's policy (``tasks < 0``) or the filter of ``nominal``, from *measured*
+    ``v``/``gap``/``v_ahead`` (``u``: the packed :class:`cdqp.Uncertainty`; ``a_own``
+    the true actual acceleration, ``age``/``a_actual`` the message's). Returns
+    :func:`decide_vehicle`'s tuple."""
+    ratio = 0.0
+    if has_ahead:
+        ratio = K.flow_ratio_builtin(s.drag_code, s.mp0, s.mp1, s.mp2, s.mp3, v,
+                                     gap if gap > 0.0 else 0.0)
+    else:
+        gap = 0.0
+        v_ahead = 0.0
+    x = K.Sample(v, has_ahead, gap, v_ahead, a_comm, ratio, True, p, s_exit, t_f, t)
+    a, status, role, act, dropped, cond, _viol, _lo, _hi, rel, g = R.decide_robust(
+        s, u, x, a_own, age, a_actual, relaxed, tasks, nominal)
+    return a, status, role, act, dropped, cond, rel, g
 
 
 #: smallest gap [m] the IDM's interaction term divides by (a guard: the filter keeps
@@ -96,14 +118,21 @@ def filter_vehicle(s, v, has_ahead, gap, v_ahead, a_comm, p, s_exit, t_f, t, rel
 
 
 @numba.njit(cache=True)
-def _pair_ok(s, v, gap, v_ahead):
+def _pair_ok(s, v, gap, v_ahead, lag, a):
     """Whether a follower at ``(v, gap, v_ahead)`` is safe and has a hard-feasible action.
 
     Safe: the form's safety function is ``<= 0``. Feasible: the interval of the hard
     rows of Problem 1 is non-empty when the vehicle ahead does its worst (``a_min``).
+    With an actuator lag ``lag`` [s] and actual acceleration ``a``, of the virtual state
+    ``z = v + lag a``, ``gap - lag (v - v_min)`` (docs/robustness.md, Lemma R1).
     """
     if gap < s.delta:
         return False
+    if lag > 0.0:
+        gap = gap - lag * max(v - s.v_min, 0.0)
+        v = v + lag * a
+        if not (s.v_min - K.SPEED_TOL_K <= v <= s.v_max + K.SPEED_TOL_K):
+            return False
     if s.form == K.FORM_SAMPLED:
         g = K.rear_safety_sampled(v, gap, v_ahead, s.v_min, s.a_min, s.delta, s.dt)
     else:
@@ -117,15 +146,17 @@ def _pair_ok(s, v, gap, v_ahead):
 
 @numba.njit(cache=True)
 def entry_code(s, length, p0, v0, has_ahead, p_ahead, v_ahead, has_behind, p_behind,
-               v_behind):
+               v_behind, lag=0.0, a_behind=0.0):
     """Compiled discard test (:class:`cdqp.kernel.Settings` ``s``, vehicle length [m]);
-    returns an index into ``ENTRY_REASONS`` (0 = admit)."""
+    returns an index into ``ENTRY_REASONS`` (0 = admit). With an actuator lag ``lag``
+    [s] the pairs are judged in the lag's safe set (the newcomer enters with actual
+    acceleration 0, the vehicle behind has ``a_behind``)."""
     if not (s.v_min - 1e-9 <= v0 <= s.v_max + 1e-9):
         return 1
     if has_ahead:
-        if not _pair_ok(s, v0, p_ahead - length - p0, v_ahead):
+        if not _pair_ok(s, v0, p_ahead - length - p0, v_ahead, lag, 0.0):
             return 2
     if has_behind:
-        if not _pair_ok(s, v_behind, p0 - length - p_behind, v0):
+        if not _pair_ok(s, v_behind, p0 - length - p_behind, v0, lag, a_behind):
             return 3
     return 0

@@ -33,17 +33,32 @@ import numba
 import numpy as np
 
 from .. import kernel as K
+from .. import robust as R
 from .._infra.numba_cache import invalidate_stale_cache
 from ..drag import compiled_coefficient
+from ..verify.zoh import _u01
 from . import _decide
-from ._decide import decide_vehicle, entry_code, filter_vehicle, idm_accel
+from ._decide import (
+    decide_vehicle,
+    decide_vehicle_robust,
+    entry_code,
+    filter_vehicle,
+    idm_accel,
+)
 
-invalidate_stale_cache(__file__, *K.SOURCES, _decide.__file__)
+invalidate_stale_cache(__file__, *R.SOURCES, _decide.__file__)
 
 # ---- layouts ---------------------------------------------------------------------------
 # vehicle floats
 P, V, A, S, TF, E_ACC, E0_ACC, TON_ACC, DIST_ACC, PT_ACC, MING_ACC = range(11)
 NVF = 11
+# with imperfections (SimConfig.imperfect) vf has more rows: the actual acceleration
+# (actuator lag) and the vehicle's last ``msg_slots`` broadcast messages, each
+# (command, actual acceleration at sending, sending time, arrival time; inf: lost)
+AACT = NVF
+MSG0 = NVF + 1
+M_CMD, M_ACT, M_SENT, M_ARR = range(4)
+NMSG = 4
 # vehicle ints
 ID, ROLE, PID, RELAXED, LATE, EMERG, EXITING = range(7)
 NVI = 7
@@ -84,8 +99,8 @@ O_MODM = O_PHIST + MAX_PLATOON + 1
 N_CNT = O_MODM + N_MASKS
 # run-wide float accumulators
 G_MIN_GAP, G_MIN_GAP_BETWEEN, G_V_OVER, G_V_UNDER, G_A_OVER, G_A_UNDER, G_ENERGY, \
-    G_ENERGY_BASE, G_VTIME, G_PTIME, G_NOM_ABS, G_NOM_MAX = range(12)
-NG = 12
+    G_ENERGY_BASE, G_VTIME, G_PTIME, G_NOM_ABS, G_NOM_MAX, G_MARGIN, G_MARGIN_N = range(14)
+NG = 14
 # the run's configuration: the controller's packed kernel settings plus the simulator's own
 class SimConfig(NamedTuple):
     """What the compiled simulator reads: the controller's :class:`cdqp.kernel.Settings`
@@ -114,6 +129,20 @@ class SimConfig(NamedTuple):
     nominal: int
     #: the filter's task bits (:func:`cdqp.kernel.decide_filter`)
     tasks: int
+    #: whether imperfections are simulated (``Scenario.uncertainty.active``; then ``vf``
+    #: has the rows from ``AACT`` on)
+    imperfect: bool
+    #: the robust controller faces them (else the nominal one)
+    robust: bool
+    #: the bounds, :meth:`cdqp.Uncertainty.packed` as a float64 array
+    u: object
+    #: message loss probability, error mode (``imperfections.ERROR_MODES`` index),
+    #: whether every delay is the longest, the error seed, message slots per vehicle
+    loss: float
+    err_mode: int
+    delay_longest: bool
+    seed: int
+    msg_slots: int
 
 
 # nominal drivers (index into cdqp.sim.scenario.NOMINALS)
@@ -126,8 +155,8 @@ EVENT_NAMES = ("entry", "exit", "discard", "split", "merge", "deadline_relaxed",
                "collision", "deadline_miss")
 EVENTS_PER_VEHICLE_STEP = 7
 # records
-R_T, R_P, R_V, R_A, R_AAPP, R_GAP, R_G, R_ANOM = range(8)
-NRF = 8
+R_T, R_P, R_V, R_A, R_AAPP, R_GAP, R_G, R_ANOM, R_GM, R_VM, R_VAM, R_AGE = range(12)
+NRF = 12
 RI_VID, RI_ROLE, RI_PID, RI_STATUS, RI_ACT, RI_DROP, RI_COND, RI_INPL = range(8)
 NRI = 8
 # external decisions (Python backends)
@@ -241,7 +270,7 @@ def remove_exited(t_now, vf, vi, sf, si, cnt, ev_f, ev_i, bufn):
                            EV_DEADLINE_MISS, 0)
             continue
         if j != i:
-            for f in range(NVF):
+            for f in range(vf.shape[0]):
                 vf[f, j] = vf[f, i]
             for f in range(NVI):
                 vi[f, j] = vi[f, i]
@@ -280,7 +309,9 @@ def admit(k, vf, vi, sf, si, cnt, c, cand, ev_f, ev_i, bufn):
         va = vf[V, j - 1] if has_a else 0.0
         pb = vf[P, j] if has_b else 0.0
         vb = vf[V, j] if has_b else 0.0
-        code = entry_code(c.s, L, p0, v0, has_a, pa, va, has_b, pb, vb)
+        lag = c.u[3] if c.imperfect else 0.0
+        ab = vf[AACT, j] if c.imperfect and has_b else 0.0
+        code = entry_code(c.s, L, p0, v0, has_a, pa, va, has_b, pb, vb, lag, ab)
         if code != 0:
             si[STATE, vid] = DISCARDED
             si[REASON, vid] = code
@@ -288,7 +319,7 @@ def admit(k, vf, vi, sf, si, cnt, c, cand, ev_f, ev_i, bufn):
             push_event(ev_f, ev_i, bufn, t, p0, vid, EV_DISCARD, code)
             continue
         for q in range(n, j, -1):
-            for f in range(NVF):
+            for f in range(vf.shape[0]):
                 vf[f, q] = vf[f, q - 1]
             for f in range(NVI):
                 vi[f, q] = vi[f, q - 1]
@@ -303,6 +334,11 @@ def admit(k, vf, vi, sf, si, cnt, c, cand, ev_f, ev_i, bufn):
         for f in range(E_ACC, MING_ACC):
             vf[f, j] = 0.0
         vf[MING_ACC, j] = math.inf
+        if c.imperfect:
+            vf[AACT, j] = 0.0
+            for q in range(c.msg_slots):
+                vf[MSG0 + NMSG * q + M_SENT, j] = -math.inf
+                vf[MSG0 + NMSG * q + M_ARR, j] = math.inf
         vi[ID, j] = vid
         vi[ROLE, j] = -1
         vi[PID, j] = -1
@@ -324,6 +360,60 @@ def _flush_platoon(cnt, size):
         if size > MAX_PLATOON:
             size = MAX_PLATOON
         cnt[O_PHIST + size] += 1
+
+
+#: instants per period at which the true gap is checked under an actuator lag (the
+#: motion is then not piecewise quadratic)
+LAG_SUB = 20
+
+
+@numba.njit(cache=True)
+def _measure_err(bound, mode, worst_sign, r):
+    """A measurement error within ``bound`` (``imperfections.ERROR_MODES``; ``r`` a
+    uniform number in [0, 1))."""
+    if bound <= 0.0:
+        return 0.0
+    if mode == 0:
+        return bound * (2.0 * r - 1.0)
+    if mode == 1:
+        return bound * worst_sign
+    return bound if r < 0.5 else -bound
+
+
+@numba.njit(cache=True)
+def newest_message(vf, j, t, slots):
+    """The newest message of vehicle slot ``j`` that has arrived by ``t``:
+    ``(command, actual acceleration, age)``, NaNs if none."""
+    best = -1
+    best_sent = -math.inf
+    for q in range(slots):
+        base = MSG0 + NMSG * q
+        if vf[base + M_ARR, j] <= t + 1e-9 and vf[base + M_SENT, j] > best_sent:
+            best = q
+            best_sent = vf[base + M_SENT, j]
+    if best < 0:
+        return math.nan, math.nan, 0.0
+    base = MSG0 + NMSG * best
+    age = t - best_sent
+    if age < 1e-9:
+        age = 0.0
+    return vf[base + M_CMD, j], vf[base + M_ACT, j], age
+
+
+@numba.njit(cache=True)
+def lag_min_gap(gap, p_a, v_a, aa_a, u_a, p, v, aa, u, dt, lag):
+    """Smallest true gap [m] over one period under the actuator lag, checked at
+    ``LAG_SUB`` instants (both vehicles from their snapshot: positions, speeds, actual
+    accelerations ``aa``, commands ``u``)."""
+    m = gap
+    for j in range(1, LAG_SUB + 1):
+        tj = dt * j / LAG_SUB
+        pa1, _va1, _aa1 = R.lag_step(0.0, v_a, aa_a, u_a, tj, lag)
+        pf1, _vf1, _af1 = R.lag_step(0.0, v, aa, u, tj, lag)
+        g = gap + pa1 - pf1
+        if g < m:
+            m = g
+    return m
 
 
 @numba.njit(cache=True)
@@ -363,8 +453,11 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, c, ev_f, ev_i, rec_f, rec_i, bufn,
     n = cnt[C_N]
     prev_p = 0.0
     prev_v = 0.0
+    prev_aact = 0.0
     prev_id = -1
     chain = 0
+    imperfect = c.imperfect
+    lag = c.u[3] if imperfect else 0.0
     for i in range(n):
         p = vf[P, i]
         v = vf[V, i]
@@ -378,7 +471,50 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, c, ev_f, ev_i, rec_f, rec_i, bufn,
             v_a = prev_v
             a_a = vf[A, i - 1]  # decided earlier in this pass
         a_nom = math.nan
-        if use_external:
+        aact = 0.0
+        v_m = v
+        gap_m = gap
+        va_m = v_a
+        age = 0.0
+        if imperfect:
+            aact = vf[AACT, i]
+            # what the vehicle measures and has received (docs/robustness.md)
+            v_m = v + _measure_err(c.u[4], c.err_mode, -1.0, _u01(c.seed, vid, k, 1))
+            if v_m < 0.0:
+                v_m = 0.0
+            a_msg = math.nan
+            a_act_msg = math.nan
+            if has_ahead:
+                gap_m = gap + _measure_err(c.u[0], c.err_mode, 1.0, _u01(c.seed, vid, k, 2))
+                va_m = v_a + _measure_err(c.u[1], c.err_mode, 1.0,
+                                          _u01(c.seed, vid, k, 3))
+                if va_m < 0.0:
+                    va_m = 0.0
+                if communicated:
+                    a_msg, a_act_msg, age = newest_message(vf, i - 1, t, c.msg_slots)
+            if use_external:
+                pass  # (the Python path refuses imperfections: engine.simulate)
+            elif c.robust:
+                if idm:
+                    a_nom = idm_accel(v_m, has_ahead, gap_m, va_m, c.idm_v0, c.idm_T,
+                                      c.idm_a, c.idm_b, c.idm_s0, c.idm_exponent)
+                a, status, role, act, dropped, cond, rel, gval = decide_vehicle_robust(
+                    c.s, c.u, v_m, has_ahead, gap_m, va_m, a_msg, p, vf[S, i], vf[TF, i],
+                    t, vi[RELAXED, i] != 0, tasks if idm else -1, a_nom, aact, age,
+                    a_act_msg)
+            elif idm:  # the nominal filter, believing the measurements and the message
+                a_nom = idm_accel(v_m, has_ahead, gap_m, va_m, c.idm_v0, c.idm_T,
+                                  c.idm_a, c.idm_b, c.idm_s0, c.idm_exponent)
+                a, status, role, act, dropped, cond, rel, gval = filter_vehicle(
+                    c.s, v_m, has_ahead, gap_m, va_m, a_msg, p, vf[S, i], vf[TF, i], t,
+                    vi[RELAXED, i] != 0, tasks, a_nom)
+            else:
+                a, status, role, act, dropped, cond, rel, gval = decide_vehicle(
+                    c.s, v_m, has_ahead, gap_m, va_m, a_msg, p, vf[S, i], vf[TF, i], t,
+                    vi[RELAXED, i] != 0)
+        if imperfect and not use_external:
+            pass
+        elif use_external:
             a = xf[X_A, i]
             gval = xf[X_G, i]
             status = xi[XI_STATUS, i]
@@ -419,6 +555,15 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, c, ev_f, ev_i, rec_f, rec_i, bufn,
                 if abs(change) > gl[G_NOM_MAX]:
                     gl[G_NOM_MAX] = abs(change)
         vf[A, i] = a
+        if imperfect:
+            # broadcast this period's command (and the actual acceleration now)
+            base = MSG0 + NMSG * (k % c.msg_slots)
+            vf[base + M_CMD, i] = a
+            vf[base + M_ACT, i] = aact
+            vf[base + M_SENT, i] = t
+            d = c.u[2] if c.delay_longest else c.u[2] * _u01(c.seed, vid, k, 4)
+            lost = c.loss > 0.0 and _u01(c.seed, vid, k, 5) < c.loss
+            vf[base + M_ARR, i] = math.inf if lost else t + d
         # ---- roles, platoons, events --------------------------------------------------
         prev_role = vi[ROLE, i]
         if role == K.LEADER:
@@ -472,7 +617,16 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, c, ev_f, ev_i, rec_f, rec_i, bufn,
                 gl[G_MIN_GAP] = gap
             if gap < vf[MING_ACC, i]:
                 vf[MING_ACC, i] = gap
-            mg = min_gap_in_step(gap, v, v_a, a, a_a, dt)
+            if lag > 0.0:
+                mg = lag_min_gap(gap, prev_p, v_a, prev_aact, a_a, p, v, aact, a, dt, lag)
+            else:
+                mg = min_gap_in_step(gap, v, v_a, a, a_a, dt)
+            if imperfect:
+                # the gap the controller did not count on (measurement and lag margins)
+                e_own = c.u[4]
+                worst = gap_m - c.u[0] - lag * max(v_m + e_own - v_min, 0.0)
+                gl[G_MARGIN] += gap - worst
+                gl[G_MARGIN_N] += 1.0
             if mg < gl[G_MIN_GAP_BETWEEN]:
                 gl[G_MIN_GAP_BETWEEN] = mg
             if gap < delta - COLLISION_TOL:
@@ -499,7 +653,12 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, c, ev_f, ev_i, rec_f, rec_i, bufn,
             rec_f[R_P, j] = p
             rec_f[R_V, j] = v
             rec_f[R_A, j] = a
-            rec_f[R_AAPP, j] = a  # applied = commanded (no actuator model, no clipping)
+            # applied: the command, or under an actuator lag the actual acceleration now
+            rec_f[R_AAPP, j] = aact if imperfect else a
+            rec_f[R_GM, j] = gap_m if has_ahead else math.nan
+            rec_f[R_VM, j] = v_m
+            rec_f[R_VAM, j] = va_m if has_ahead else math.nan
+            rec_f[R_AGE, j] = age if has_ahead else math.nan
             rec_f[R_GAP, j] = gap if has_ahead else math.nan
             rec_f[R_G, j] = gval
             rec_f[R_ANOM, j] = a_nom
@@ -513,7 +672,13 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, c, ev_f, ev_i, rec_f, rec_i, bufn,
             rec_i[RI_INPL, j] = 1 if in_pl else 0
             bufn[0] = j + 1
         # ---- energy and motion (exact zero-order hold) ---------------------------------
-        ds = v * dt + 0.5 * a * dt * dt
+        if imperfect:
+            p_lag, v_lag, a_lag = R.lag_step(p, v, aact, a, dt, lag)
+            ds = p_lag - p
+            vf[AACT, i] = a_lag
+        else:
+            ds = v * dt + 0.5 * a * dt * dt
+            v_lag = 0.0
         f_free = kdrag * v * v
         e_base = f_free * ds
         e = e_base * compiled_coefficient(code, mp0, mp1, mp2, mp3, gap) if has_ahead else e_base
@@ -525,7 +690,7 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, c, ev_f, ev_i, rec_f, rec_i, bufn,
         gl[G_ENERGY_BASE] += e_base
         gl[G_VTIME] += dt
         p_new = p + ds
-        v_new = v + a * dt
+        v_new = v_lag if imperfect else v + a * dt
         vf[P, i] = p_new
         vf[V, i] = v_new
         if v_new - v_max > gl[G_V_OVER]:
@@ -538,6 +703,7 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, c, ev_f, ev_i, rec_f, rec_i, bufn,
             sf[EXIT_T, vid] = t + crossing_time(vf[S, i] - p, v, a)
         prev_p = p
         prev_v = v
+        prev_aact = aact
         prev_id = vid
     _flush_platoon(cnt, chain)
     cnt[C_STEPS] += 1

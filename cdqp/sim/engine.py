@@ -124,10 +124,10 @@ class SimResult:
         return None if t is None else t.to_pandas()
 
 
-def _config(sc: Scenario, record_every: int) -> SK.SimConfig:
+def _config(sc: Scenario, record_every: int, seed: int = 0) -> SK.SimConfig:
     """The compiled simulator's configuration: the controller's packed kernel settings
     (:func:`cdqp.kernel.make_settings`, as :class:`cdqp.Controller` builds them) and the
-    scenario's own numbers."""
+    scenario's own numbers (``seed``: of the simulated imperfections)."""
     p = sc.params
     settings = K.make_settings(p, sc.drag, FORMS.index(sc.form),
                                PREDECESSOR_MODELS.index(sc.predecessor),
@@ -138,7 +138,25 @@ def _config(sc: Scenario, record_every: int) -> SK.SimConfig:
         settings, float(p.vehicle_length), float(sc.drag.k), float(sc.platoon_gap),
         float(sc.platoon_speed_tol), float(idm.v0), float(idm.T), float(idm.a),
         float(idm.b), float(idm.s0), float(idm.exponent), int(record_every),
-        int(sc.n_steps), NOMINALS.index(sc.nominal), _task_bits(sc.filter_tasks))
+        int(sc.n_steps), NOMINALS.index(sc.nominal), _task_bits(sc.filter_tasks),
+        *_imperfections(sc, seed))
+
+
+def _imperfections(sc: Scenario, seed: int) -> tuple:
+    """The :class:`~cdqp.sim._kernel.SimConfig` fields of ``sc.uncertainty``."""
+    from .imperfections import ERROR_MODES
+
+    unc = sc.uncertainty
+    u = np.array(unc.bounds.packed(), dtype=np.float64)
+    slots = math.ceil(unc.comm_delay / sc.params.dt) + 2
+    return (bool(unc.active), unc.controller == "robust", u, float(unc.loss),
+            ERROR_MODES.index(unc.errors), unc.delays == "longest",
+            int(seed) % (1 << 62), int(slots) if unc.active else 1)
+
+
+def _rows_vf(c: SK.SimConfig) -> int:
+    """Rows of the vehicle float array (more with imperfections: ``SK.AACT`` on)."""
+    return SK.MSG0 + SK.NMSG * c.msg_slots if c.imperfect else SK.NVF
 
 
 def _task_bits(tasks: str | tuple[str, ...]) -> int:
@@ -252,7 +270,15 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
     n_init = int(np.count_nonzero(candidates.initial))
     cap = max(16, min(m, math.ceil(scenario.road_length / (p.delta + p.vehicle_length))
                       + 8))
-    vf = np.zeros((SK.NVF, cap))
+    if scenario.uncertainty.active and use_python:
+        raise ConfigError("backend", scenario.backend,
+                          "imperfections ([uncertainty]) are simulated with the compiled "
+                          "closed form only (backend = 'closed_form')")
+    seed_int = int(seed) if isinstance(seed, int | np.integer) else (
+        int(np.random.default_rng(seed).integers(1 << 62))
+        if scenario.uncertainty.active else 0)
+    c = _config(scenario, record_every, seed_int)
+    vf = np.zeros((_rows_vf(c), cap))
     vi = np.zeros((SK.NVI, cap), np.int64)
     sf = np.zeros((SK.NSF, m))
     sf[SK.EXIT_T] = np.nan
@@ -264,7 +290,6 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
     gl = np.zeros(SK.NG)
     gl[SK.G_MIN_GAP] = np.inf
     gl[SK.G_MIN_GAP_BETWEEN] = np.inf
-    c = _config(scenario, record_every)
     if record_every:
         rows = (n_steps // record_every + 1) * max(1, min(cap, 4 * (m + 1)))
         n_rec = int(min(max(rows, 1024), 1 << 16))  # grows by flushing when full
@@ -312,7 +337,7 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
         k = int(k_next)
         if reason == SK.NEED_VEHICLES:
             new = 2 * vf.shape[1]
-            vf = np.concatenate([vf, np.zeros((SK.NVF, new - vf.shape[1]))], axis=1)
+            vf = np.concatenate([vf, np.zeros((vf.shape[0], new - vf.shape[1]))], axis=1)
             vi = np.concatenate([vi, np.zeros((SK.NVI, new - vi.shape[1]), np.int64)],
                                 axis=1)
         elif reason in (SK.NEED_RECORDS, SK.NEED_EVENTS):
@@ -455,6 +480,10 @@ def _assemble(scenario: Scenario, seed: int | np.random.Generator, candidates: C
                    "conditions": ri[SK.RI_COND], "in_platoon": ri[SK.RI_INPL] != 0}
         if scenario.nominal != "paper":
             records["a_nominal"] = rf[SK.R_ANOM]
+        if scenario.uncertainty.record_measured:
+            records.update({"gap_measured": rf[SK.R_GM], "speed_measured": rf[SK.R_VM],
+                            "speed_ahead_measured": rf[SK.R_VAM],
+                            "a_ahead_age": rf[SK.R_AGE]})
     vehicles = {name: sf[j].copy() for j, name in enumerate(SK.SF_NAMES)}
     vehicles["state"] = si[SK.STATE].copy()
     vehicles["deadline_missed"] = si[SK.MISSED] != 0
@@ -489,6 +518,9 @@ def _assemble(scenario: Scenario, seed: int | np.random.Generator, candidates: C
               "vehicle_time": float(gl[SK.G_VTIME]), "platoon_time": float(gl[SK.G_PTIME]),
               "nominal_abs_change": float(gl[SK.G_NOM_ABS]),
               "nominal_max_abs_change": float(gl[SK.G_NOM_MAX])}
+    if scenario.uncertainty.active:
+        n_m = float(gl[SK.G_MARGIN_N])
+        totals["margin_held_mean"] = float(gl[SK.G_MARGIN]) / n_m if n_m else math.nan
     return SimResult(
         scenario=scenario, seed=seed if isinstance(seed, (int, np.integer)) else None,
         candidates=candidates, records=records, events=events, vehicles=vehicles,

@@ -195,7 +195,32 @@ def summarize(result: SimResult) -> dict[str, Any]:
     }
     if sc.nominal != "paper":
         _add_nominal(summary, result)
+    if sc.uncertainty.active:
+        _add_uncertainty(summary, result)
     return summary
+
+
+def _add_uncertainty(summary: dict[str, Any], result: SimResult) -> None:
+    """The ``uncertainty`` block of a run with imperfections (in place): what was
+    simulated, which controller faced it, the true minimum gap's slack over ``delta``
+    and the margin the controller held back (docs/robustness.md)."""
+    sc = result.scenario
+    unc = sc.uncertainty
+    safety = summary["safety"]
+    block = {
+        **unc.as_dict(),
+        "guaranteed": unc.controller == "robust" and unc.bounds.guaranteed,
+        "true_min_gap_m": safety["min_gap_m"],
+        "true_min_slack_m": (safety["min_gap_m"] - safety["delta_m"]
+                             if safety["min_gap_m"] is not None else None),
+        "margin_held_mean_m": _f(result.totals.get("margin_held_mean", math.nan)),
+        "speed_floor_yields_vehicle_steps": result.activity["conditions"].get(
+            "speed_floor_yields", 0),
+    }
+    # keep config and timing last
+    tail = {k: summary.pop(k) for k in ("config", "timing")}
+    summary["uncertainty"] = block
+    summary.update(tail)
 
 
 def _add_nominal(summary: dict[str, Any], result: SimResult) -> None:
@@ -350,5 +375,16 @@ def summary_table(summary: dict[str, Any]) -> str:
         rows.insert(-2, ("nominals modified by the filter",
                          f"{nom['modified_vehicle_steps']} "
                          f"({100 * nom['modified_share']:.1f} % of vehicle-steps)"))
+    unc = s.get("uncertainty")
+    if unc is not None:  # runs with imperfections
+        bounds = ", ".join(f"{k} {unc[k]:g}" for k in ("gap_error", "speed_error",
+                                                       "comm_delay", "actuator_lag",
+                                                       "loss") if unc[k])
+        margin = unc["margin_held_mean_m"]
+        rows.insert(1, ("imperfections", f"{bounds} ({unc['errors']} errors); "
+                                         f"{unc['controller']} controller"))
+        at = next(j for j, (k, _) in enumerate(rows) if k == "collisions") + 1
+        rows.insert(at, ("margin held back (mean)",
+                         f"{margin:.3f} m" if margin is not None else "n/a"))
     w = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)

@@ -73,6 +73,10 @@ def trajectories_table(result: HasRecords):
         "active_mask": r["active"].astype(np.int32),
         "dropped": _names_column(r["dropped"], K.ROW_NAMES),
         "conditions": _names_column(r["conditions"], K.COND_NAMES),
+        # what the vehicle measured and how old its message was ([uncertainty]
+        # record_measured = true; the other columns are the true state)
+        **{k: r[k] for k in ("gap_measured", "speed_measured", "speed_ahead_measured",
+                             "a_ahead_age") if k in r},
     })
 
 

@@ -34,6 +34,7 @@ from ..drag import DragModel, ZabatDrag, check_assumption1
 from ..errors import ConfigError, ParameterError
 from ..params import FORMS, LEADER_POLICIES, PREDECESSOR_MODELS, Params
 from ._decide import ENTRY_REASONS, entry_code
+from .imperfections import SimUncertainty, uncertainty_from
 
 __all__ = [
     "FILTER_TASKS",
@@ -225,6 +226,10 @@ class Scenario:
         (default) none — a pure safety filter; ``"flow"`` / ``"deadline"`` those rows
         (giving way for a period when they conflict); ``"paper"`` all of them with the
         paper's policy (splits, deadline relaxation, late leaders).
+    uncertainty : SimUncertainty
+        The imperfections simulated (the ``[uncertainty]`` table: sensor errors,
+        message delay and loss, actuator lag) and which controller faces them
+        (docs/robustness.md); all off by default. Sampled form only.
 
     Raises
     ------
@@ -253,6 +258,7 @@ class Scenario:
     nominal: str = "paper"
     idm: IDMParams = field(default_factory=IDMParams)
     filter_tasks: str | tuple[str, ...] = ()
+    uncertainty: SimUncertainty = field(default_factory=SimUncertainty)
 
     def __post_init__(self) -> None:
         def put(name: str, value: Any) -> None:
@@ -365,6 +371,18 @@ class Scenario:
         if self.idm.v0 is None:
             put("idm", dataclasses.replace(self.idm, v0=p.v_max))
         put("filter_tasks", _as_tasks("filter_tasks", self.filter_tasks))
+        if not isinstance(self.uncertainty, SimUncertainty):
+            raise ConfigError("uncertainty", self.uncertainty,
+                              "must be a cdqp.sim.SimUncertainty")
+        if self.uncertainty.active:
+            if self.form != "sampled":
+                raise ConfigError("uncertainty", self.uncertainty.as_dict(),
+                                  "imperfections are simulated with the sampled form only "
+                                  "(the robust rows are derived for it)")
+            try:
+                self.uncertainty.bounds.check(p)
+            except ParameterError as exc:
+                raise ConfigError(f"uncertainty.{exc.field}", exc.value, exc.rule) from None
 
     # ---- derived ----------------------------------------------------------------
     @property
@@ -544,10 +562,13 @@ def _draw_initial(scenario: Scenario, rng: np.random.Generator) -> tuple[np.ndar
 
 
 def _min_safe_gap(scenario: Scenario, v: float, v_ahead: float) -> float:
-    """Smallest gap [m] (plus 1 mm) at which the form's safety function is <= 0."""
+    """Smallest gap [m] (plus 1 mm) at which the form's safety function is <= 0 (under
+    an actuator lag, of the lag's virtual state at actual acceleration 0: the gap
+    ``tau (v - v_min)`` more; docs/robustness.md, Lemma R1)."""
     p = scenario.params
     g0 = _safety(scenario, v, 0.0, v_ahead)  # g is affine in gap with slope -1
-    return max(g0, 0.0) + p.safety_eps + 1e-3
+    lag = scenario.uncertainty.actuator_lag
+    return max(g0, 0.0) + p.safety_eps + 1e-3 + lag * max(v - p.v_min, 0.0)
 
 
 def _safety(scenario: Scenario, v: float, gap: float, v_ahead: float) -> float:
@@ -672,6 +693,9 @@ def scenario_from_dict(data: Mapping[str, Any], base: Scenario | None = None) ->
             value = _idm_from(value, base)
         if key == "filter_tasks":
             value = _as_tasks(key, value)
+        if key == "uncertainty":
+            value = uncertainty_from(dict(value) if isinstance(value, Mapping) else value,
+                                     base.uncertainty)
         if key == "drag":
             if not isinstance(value, Mapping):
                 raise ConfigError("drag", value, "must be a table with a 'name' key")
@@ -750,6 +774,10 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
             continue
         if f.name == "idm" and paper and value == IDMParams(v0=scenario.params.v_max):
             continue
+        if f.name == "uncertainty":
+            if value == SimUncertainty():
+                continue  # (the ideal world's config is the one it was before)
+            value = value.as_dict()
         if f.name == "params":
             value = value.as_dict()
         elif f.name == "drag":
