@@ -462,7 +462,7 @@ class Controller:
         ratio = self._ratio(v, gap) if has_ahead and need_ratio else 0.0
         x = K.Sample(v, has_ahead, gap, v_ahead, a_ahead, ratio, has_dl, pos, exit_pos,
                      deadline, t)
-        if self.robust:
+        if self.robust or (st.a_ahead_age and self._form == K.FORM_SAMPLED):
             from . import robust as R
 
             return R.robust_rows_nb(self.settings, self._upacked, x,
@@ -598,6 +598,10 @@ class Controller:
         f = None if self.strict else kernel_fields(state)  # a plain dict: no dataclass
         if f is None:
             s = as_state(state)
+            if s.a_ahead_age and self._form == K.FORM_SAMPLED:
+                # a message from an earlier period says no more than Lemma R2 allows
+                # (docs/robustness.md): the robust rows, with every bound 0
+                return self._decide_robust(s, tasks, nominal)
             if self.strict:
                 s.check(self.params, self._form == K.FORM_SAMPLED)
             f = state_fields(s)
@@ -940,7 +944,9 @@ class Controller:
             arrays = _alloc(n)
         kernel: Any
         args: tuple
-        if self.robust:
+        aged = (robust_in[1] is not None and self._form == K.FORM_SAMPLED
+                and bool(np.any(np.asarray(robust_in[1]) != 0)))
+        if self.robust or aged:
             from . import robust as R
 
             has_ahead_r = ~np.isnan(gap) if use_gap else np.zeros(n, np.bool_)
@@ -956,7 +962,7 @@ class Controller:
             _run_chunked(kernel, n, args)
         res = BatchResult(*arrays, backend=self.backend_name,  # type: ignore[misc, arg-type]
                           a_nominal=nominal if use_nom else None)
-        if self.robust and not self.backend.is_closed_form and not _closed:
+        if (self.robust or aged) and not self.backend.is_closed_form and not _closed:
             # a QP backend on the robust rows: vehicle by vehicle (the scalar path)
             return _pack([self._batch_entry_robust(i, v, gap, v_ahead, a_ahead, rob, use_gap,
                                                    use_a, tasks, nominal)

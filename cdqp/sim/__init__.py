@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from .config import load_scenario
 from .engine import SimResult, simulate
+from .imperfections import SimUncertainty
 from .scenario import (
     Candidates,
     EntryDecision,
@@ -25,7 +26,6 @@ from .scenario import (
     draw_candidates,
     entry_feasible,
 )
-from .imperfections import SimUncertainty
 
 __all__ = [
     "Candidates",

@@ -1,0 +1,238 @@
+"""The robust rows (docs/robustness.md): the uncertainty model, Lemmas R1-R2 against
+direct computation, Theorem R in closed loop (>= 1e5 vehicle-steps per imperfection and
+together, zero violations), the control experiments failing, bit-identity at zero."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cdqp import Controller, Params, Uncertainty
+from cdqp import robust as R
+from cdqp.errors import ParameterError, StateError
+from cdqp.verify.robust import robust_rollouts
+
+P = Params()
+ALL = Uncertainty(gap_error=0.3, speed_error=0.3, own_speed_error=0.0, comm_delay=0.3,
+                  actuator_lag=0.5)
+
+
+# ---- the model --------------------------------------------------------------------------
+
+
+def test_uncertainty_validation_names_the_field():
+    with pytest.raises(ParameterError) as e:
+        Uncertainty(gap_error=-0.1)
+    assert e.value.field == "gap_error"
+    with pytest.raises(ParameterError) as e:
+        Uncertainty(comm_delay=math.nan)
+    assert e.value.field == "comm_delay"
+    with pytest.raises(ParameterError) as e:
+        Uncertainty(gap_eror=0.1)
+    assert e.value.field == "gap_eror"
+    with pytest.raises(ParameterError) as e:
+        Uncertainty(speed_error=7.0).check(P)  # (v_max - v_min)/2 = 6.5
+    assert e.value.field == "speed_error"
+    assert Uncertainty(speed_error=0.2).own_speed_error == 0.2
+    assert Uncertainty(speed_error=0.2).replace(speed_error=0.4).own_speed_error == 0.4
+    assert Uncertainty(speed_error=0.2, own_speed_error=0.0).guaranteed
+    assert Uncertainty().is_zero and not ALL.is_zero
+
+
+def test_controller_options():
+    with pytest.raises(ParameterError) as e:
+        Controller(form="continuous", uncertainty=ALL)
+    assert e.value.field == "form"
+    with pytest.raises(ParameterError):
+        Controller(uncertainty={"gap_error": 0.1})  # type: ignore[arg-type]
+    ctl = Controller(uncertainty=Uncertainty(actuator_lag=0.3))
+    with pytest.raises(StateError) as e:
+        ctl.solve({"v": 25.0, "gap": 20.0, "v_ahead": 25.0})
+    assert e.value.field == "a"
+    with pytest.raises(StateError) as e:
+        ctl.solve({"v": 25.0, "gap": 20.0, "v_ahead": 25.0, "a": 0.0, "a_ahead_age": 0.1})
+    assert e.value.field == "a_ahead_age"  # a message age without a message
+    with pytest.raises(StateError) as e:
+        ctl.solve({"v": 25.0, "gap": 20.0, "v_ahead": 25.0, "a": 0.0, "a_ahead": 0.0,
+                   "a_ahead_age": -0.1})
+    assert e.value.field == "a_ahead_age"
+    assert "uncertainty=" in repr(ctl) and "uncertainty=" not in repr(Controller())
+
+
+def _random_states(n, seed=0):
+    rng = np.random.default_rng(seed)
+    v = rng.uniform(18.0, 35.0, n)
+    gap = rng.uniform(-1.0, 60.0, n)
+    va = rng.uniform(18.0, 35.0, n)
+    aa = rng.uniform(-3.5, 2.5, n)
+    aa[rng.random(n) < 0.2] = np.nan
+    return v, gap, va, aa
+
+
+def test_all_bounds_zero_is_the_nominal_controller_bit_for_bit():
+    v, gap, va, aa = _random_states(20000)
+    nominal, zero = Controller(), Controller(uncertainty=Uncertainty())
+    assert not zero.robust
+    a, b = nominal.solve_batch(v, gap, va, aa), zero.solve_batch(v, gap, va, aa)
+    for x, y in zip(a.arrays(), b.arrays(), strict=True):
+        assert np.array_equal(x, y, equal_nan=True)
+    for i in range(0, 20000, 997):
+        st = {"v": v[i], "gap": gap[i], "v_ahead": va[i]}
+        if not math.isnan(aa[i]):
+            st["a_ahead"] = aa[i]
+        assert nominal.filter(st, 1.0) == zero.filter(st, 1.0)
+        # this period's message (age 0) is Assumption 3 itself
+        if "a_ahead" in st:
+            assert nominal.solve({**st, "a_ahead_age": 0.0}) == nominal.solve(st)
+
+
+def test_an_aged_message_says_nothing_without_lag():
+    ctl = Controller()
+    st = {"v": 25.0, "gap": 6.0, "v_ahead": 23.0, "a_ahead": 1.0}
+    fresh = ctl.rows(st).bounds
+    stale = ctl.rows({**st, "a_ahead_age": 0.1}).bounds
+    worst = ctl.rows({k: x for k, x in st.items() if k != "a_ahead"}).bounds
+    assert stale[5] == worst[5] < fresh[5]
+
+
+def test_robust_batch_equals_scalar_and_a_qp_backend():
+    rng = np.random.default_rng(3)
+    n = 400
+    v, gap, va, aa = _random_states(n, 3)
+    a = rng.uniform(-1.0, 1.0, n)
+    age = rng.choice([0.0, 0.1, 0.2], n)
+    act = rng.uniform(-1.0, 1.0, n)
+    ahead = ~np.isnan(aa)
+    ctl = Controller(uncertainty=ALL)
+    b = ctl.solve_batch(v, gap, va, aa, a=a, a_ahead_age=np.where(ahead, age, 0.0),
+                        a_ahead_actual=np.where(ahead, act, np.nan))
+    qp = Controller(uncertainty=ALL, backend="osqp")
+    for i in range(n):
+        st = {"v": v[i], "gap": gap[i], "v_ahead": va[i], "a": a[i]}
+        if ahead[i]:
+            st.update(a_ahead=aa[i], a_ahead_age=age[i], a_ahead_actual=act[i])
+        r = ctl.solve(st)
+        assert r.accel == b.accel[i] and r.status == b[i].status
+        if i % 40 == 0 and r.status != "emergency":
+            assert abs(qp.solve(st).accel - r.accel) < 1e-5
+
+
+# ---- Lemma R1: the lag as a change of coordinates --------------------------------------
+
+
+def test_lag_step_is_exact_and_a_double_integrator_in_z_q():
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        p, v, a, u = rng.uniform(0, 100), rng.uniform(20, 33), rng.uniform(-3, 2), \
+            rng.uniform(-3, 2)
+        tau, dt = rng.uniform(0.05, 1.0), rng.choice([0.05, 0.1, 0.5])
+        p1, v1, a1 = R.lag_step(p, v, a, u, dt, tau)
+        # settling speed and lead point: z' = u, q' = z
+        z0, q0 = v + tau * a, p + tau * v
+        assert math.isclose(v1 + tau * a1, z0 + u * dt, abs_tol=1e-9)
+        assert math.isclose(p1 + tau * v1, q0 + z0 * dt + 0.5 * u * dt * dt, abs_tol=1e-9)
+        # against a fine explicit integration of tau a' = u - a
+        h = dt / 20000
+        pp, vv, aa = p, v, a
+        for _ in range(20000):
+            pp += vv * h + 0.5 * aa * h * h
+            vv += aa * h
+            aa += (u - aa) / tau * h
+        assert abs(pp - p1) < 1e-4 and abs(vv - v1) < 1e-4 and abs(aa - a1) < 1e-3
+
+
+# ---- Lemma R2: what a message still tells -----------------------------------------------
+
+
+def test_message_bound_holds_for_every_later_command_sequence():
+    rng = np.random.default_rng(2)
+    dt = 0.1
+    for _ in range(300):
+        tau = rng.uniform(0.1, 1.0)
+        cmd, a0 = rng.uniform(-3, 2), rng.uniform(-3, 2)
+        age = dt * rng.integers(0, 6)
+        lb = R.message_bound(cmd, a0, age, tau, dt, P.a_min)
+        lb = P.a_min if math.isnan(lb) else lb
+        # the vehicle ahead: the message's command for one period, then the harshest
+        # (a_min) or random commands; its actual acceleration over [age, age + dt]
+        for policy in ("min", "random"):
+            a = a0
+            h = dt / 200
+            t = 0.0
+            lowest = math.inf
+            while t < age + dt - 1e-12:
+                u = cmd if t < dt else (P.a_min if policy == "min"
+                                        else rng.uniform(P.a_min, P.a_max))
+                a = u + (a - u) * math.exp(-h / tau)
+                t += h
+                if t >= age - 1e-12:
+                    lowest = min(lowest, a)
+            assert lowest >= lb - 1e-9
+    assert math.isnan(R.message_bound(1.0, math.nan, 0.0, 0.5, dt, P.a_min))
+    assert R.message_bound(1.0, math.nan, 0.0, 0.0, dt, P.a_min) == 1.0
+    assert math.isnan(R.message_bound(1.0, math.nan, 0.1, 0.0, dt, P.a_min))
+
+
+# ---- Theorem R in closed loop --------------------------------------------------------------
+
+CASES = {
+    "gap_error": Uncertainty(gap_error=0.3),
+    "speed_error_ahead": Uncertainty(speed_error=0.3, own_speed_error=0.0),
+    "comm_delay": Uncertainty(comm_delay=0.3),
+    "actuator_lag": Uncertainty(actuator_lag=0.5),
+    "all": ALL,
+}
+
+
+@pytest.mark.parametrize("dt", [0.1, 0.5])
+@pytest.mark.parametrize("name", list(CASES))
+def test_theorem_r_closed_loop(name, dt):
+    p = P.replace(dt=dt)
+    u = CASES[name]
+    total = 0
+    for errors, seed in (("extreme", 1), ("worst", 2)):
+        r = robust_rollouts(p, u, loss=0.3, errors=errors, delay_worst=errors == "worst",
+                            states=3000, steps=20, seed=seed)
+        assert r.violations == 0, (errors, r.first_bad[~np.isnan(r.first_bad[:, 0])][:1])
+        assert r.empty == 0
+        assert r.floor_yields == 0
+        assert r.min_slack >= -1e-9
+        total += r.steps
+    assert total >= 100_000
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_the_nominal_controller_under_the_same_imperfections_fails(name):
+    r = robust_rollouts(P, CASES[name], loss=0.3, errors="extreme", robust=False,
+                        states=3000, steps=20, seed=1)
+    assert r.violations > 0
+
+
+@pytest.mark.parametrize("name", ["gap_error", "speed_error_ahead", "actuator_lag"])
+def test_the_robust_controller_beyond_its_bounds_fails(name):
+    u = CASES[name]
+    big = Uncertainty(u.gap_error * 4, u.speed_error * 4, 0.0, u.actuator_lag * 4,
+                      own_speed_error=0.0)
+    r = robust_rollouts(P, u, true=big, errors="worst", states=3000, steps=20, seed=4)
+    assert r.violations > 0
+
+
+def test_an_optimistic_announcement_voids_the_communicated_model():
+    ok = robust_rollouts(P.replace(dt=0.5), Uncertainty(), robust=False, states=3000,
+                         steps=20)
+    bad = robust_rollouts(P.replace(dt=0.5), Uncertainty(), robust=False,
+                          announce_bias=0.5, states=3000, steps=20)
+    assert ok.violations == 0 < bad.violations
+
+
+def test_own_speed_error_makes_the_floor_give_way_and_says_so():
+    """Proposition R5: reported (speed_floor_yields, status recovery), not hidden."""
+    u = Uncertainty(speed_error=0.3)
+    r = robust_rollouts(P, u, errors="extreme", states=3000, steps=20, seed=5)
+    assert r.floor_yields > 0
+    assert r.violations == 0  # (two vehicles: the vehicle ahead never dips)
+    ctl = Controller(uncertainty=u)
+    res = ctl.solve({"v": 20.2, "gap": P.delta + 0.01, "v_ahead": 20.0})
+    assert "speed_floor_yields" in res.conditions and res.status == "recovery"
