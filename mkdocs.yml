@@ -13,6 +13,7 @@ nav:
   - Design: design.md
   - Derivation: derivation.md
   - Safety filter: filter.md
+  - Robustness: robustness.md
   - Simulator: simulator.md
   - Verification: verification.md
   - QP backends: solvers.md

@@ -371,7 +371,7 @@ LAG_SUB = 20
 def _measure_err(bound, mode, worst_sign, r):
     """A measurement error within ``bound`` (``imperfections.ERROR_MODES``; ``r`` a
     uniform number in [0, 1))."""
-    if bound <= 0.0:
+    if bound <= 0.0 or mode == 3:
         return 0.0
     if mode == 0:
         return bound * (2.0 * r - 1.0)

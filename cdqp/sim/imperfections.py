@@ -21,8 +21,9 @@ __all__ = ["CONTROLLERS", "DELAY_MODES", "ERROR_MODES", "SimUncertainty"]
 
 #: how measurement errors are drawn within their bounds: uniformly, with the worst sign
 #: every period (gap long, own speed slow, speed ahead fast: what makes a controller
-#: bold), or with a random extreme sign
-ERROR_MODES = ("uniform", "worst", "extreme")
+#: bold), with a random extreme sign, or not at all ("none": exact sensors, while the
+#: robust controller still holds its margins: the margins' own cost)
+ERROR_MODES = ("uniform", "worst", "extreme", "none")
 #: how message delays are drawn: uniformly up to ``comm_delay``, or always the longest
 DELAY_MODES = ("uniform", "longest")
 #: which controller faces the imperfections: the robust one built for the bounds, or the
@@ -42,7 +43,7 @@ class SimUncertainty:
         robust controller is built for them. ``own_speed_error`` None: ``speed_error``.
     loss : float
         Probability in ``[0, 1)`` that a message is lost.
-    errors : {"uniform", "worst", "extreme"}
+    errors : {"uniform", "worst", "extreme", "none"}
         How measurement errors are drawn (see :data:`ERROR_MODES`).
     delays : {"uniform", "longest"}
         How message delays are drawn.

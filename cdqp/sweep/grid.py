@@ -17,8 +17,9 @@ Layout (``examples/sweep_grid.toml``)::
 
 Keys in ``[set]`` and ``[axes]`` are the override keys of :func:`cdqp.sim.load_scenario`
 (dotted, or nested tables: ``[axes.params] v_min = [...]`` is ``params.v_min``). A key
-must name a scenario field, a ``params.*`` field or a ``drag.*`` field; whether a
-*value* is valid is checked when the run runs, so one impossible value fails its runs
+must name a scenario field, or a ``params.*``, ``drag.*``, ``idm.*`` or
+``uncertainty.*`` field; whether a *value* is valid is checked when the run runs, so one
+impossible value fails its runs
 (recorded, with the error) and not the sweep. Setting ``drag.name`` starts that run's
 drag table afresh (the other model's fields do not carry over).
 """
@@ -143,7 +144,8 @@ def _flatten(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 def _check_key(section: str, key: str, value: Any) -> None:
-    """A key must name a scenario field, ``params.<field>`` or ``drag.<field>``."""
+    """A key must name a scenario field, or a field of one of its tables (``params``,
+    ``drag``, ``idm``, ``uncertainty``)."""
     from ..params import Params
     from ..sim.scenario import Scenario
 
@@ -161,6 +163,15 @@ def _check_key(section: str, key: str, value: Any) -> None:
     elif parts[0] == "drag":
         if len(parts) != 2:
             raise ConfigError(where, value, "must be drag.name or drag.<model field>")
+    elif parts[0] in ("uncertainty", "idm"):
+        from ..sim.imperfections import SimUncertainty
+        from ..sim.scenario import IDMParams
+
+        table = SimUncertainty if parts[0] == "uncertainty" else IDMParams
+        names = {f.name for f in fields(table)}
+        if len(parts) != 2 or parts[1] not in names:
+            raise ConfigError(where, value, f"must be {parts[0]}.<field> with a field of "
+                              f"{sorted(names)}")
     elif len(parts) != 1:
         raise ConfigError(where, value, f"'{parts[0]}' is not a table")
 
