@@ -128,7 +128,7 @@ def figure(table: list[dict], path: Path, n_seeds: int) -> None:
             part = [r for r in table if r["bound"] == axis and r["errors"] == errors]
             x = np.array([r["value"] for r in part])
             color, label = styles[errors]
-            for i, (key, ylabel, _) in enumerate(METRICS):
+            for i, (key, _ylabel, _) in enumerate(METRICS):
                 ax = axs[i, j]
                 med = np.array([r[f"{key}.median"] for r in part])
                 lo = np.array([r[f"{key}.min"] for r in part])
