@@ -1,7 +1,7 @@
 """The price of robustness (docs/robustness.md, §9): the paper scenario under each
 imperfection, the robust controller built for it, one Dask sweep per bound.
 
-    python examples/robustness_price.py --out runs/robustness_price [--seeds 4]
+    python examples/robustness_price.py --out runs/robustness_price [--seeds 4] [--quick]
 
 Writes ``<out>/<bound>/`` (each a resumable ``cdqp sweep`` directory with its
 ``results.parquet``), ``<out>/price.csv`` (medians and ranges over seeds) and the figure
@@ -58,7 +58,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, default=4, help="seeds per value (default 4)")
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--figure", type=Path, default=None)
+    ap.add_argument("--quick", action="store_true",
+                    help="only the first and the last value of each bound (a smoke test)")
     args = ap.parse_args(argv)
+    if args.quick:
+        for axis, (values, label) in list(AXES.items()):
+            AXES[axis] = ([values[0], values[-1]], label)
     import pyarrow.parquet as pq
     from distributed import Client, LocalCluster
 

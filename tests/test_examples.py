@@ -35,6 +35,20 @@ def test_simulate_paper(tmp_path):
     assert "worst-case predecessor" in out
 
 
+def test_robustness_price(tmp_path):
+    """The price-of-robustness sweeps (docs/robustness.md §9), smallest form."""
+    import csv
+
+    _run("robustness_price.py", "--out", "price", "--seeds", "1", "--quick",
+         "--workers", "2", cwd=tmp_path)
+    rows = list(csv.DictReader((tmp_path / "price/price.csv").open()))
+    assert len(rows) == 2 * 7  # 5 bounds (2 of them two ways) x 2 values
+    assert all(int(r["collisions"]) == 0 and int(r["runs"]) == 1 for r in rows)
+    base = [r for r in rows if float(r["value"]) == 0.0]
+    assert len({r["platoons.share_of_vehicle_time.median"] for r in base}) == 1
+    assert (tmp_path / "price/robustness_price.png").stat().st_size > 10_000
+
+
 def test_control_platoon(tmp_path):
     pytest.importorskip("control")
     out = _run("control_platoon.py", cwd=tmp_path)
