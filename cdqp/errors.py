@@ -13,6 +13,7 @@ from typing import Any
 __all__ = [
     "BackendError",
     "CdqpError",
+    "ContinuousFormWarning",
     "ConfigError",
     "DragModelError",
     "ParameterError",
@@ -24,6 +25,13 @@ __all__ = [
 
 class CdqpError(Exception):
     """Base class of every error cdqp raises on purpose."""
+
+
+class ContinuousFormWarning(UserWarning):
+    """The paper's continuous-time form (Definition 1 verbatim) run at a sampling period:
+    its boundary implications only bite *on* the boundary, which a held acceleration
+    crosses between two samples, so ``gap >= delta`` is not guaranteed there
+    (docs/derivation.md §2.1; ``cdqp verify`` shows the violations)."""
 
 
 class ParameterError(CdqpError, ValueError):

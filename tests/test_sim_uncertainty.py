@@ -87,3 +87,19 @@ def test_the_table_round_trips_and_bad_keys_are_named():
     with pytest.raises(ConfigError) as e:
         _run(["uncertainty.gap_error=0.1", "backend=osqp"], duration=1.0)
     assert e.value.field == "backend"
+
+
+def test_the_continuous_form_at_a_sampling_period_warns_once(tmp_path):
+    import subprocess
+    import sys
+
+    from cdqp.errors import ContinuousFormWarning
+
+    sc = load_scenario("paper", ["form=continuous", "duration=5"])
+    with pytest.warns(ContinuousFormWarning, match="docs/derivation.md"):
+        simulate(sc, 0, record_every=0)
+    proc = subprocess.run([sys.executable, "-m", "cdqp", "simulate", "paper", "--out",
+                           str(tmp_path / "run"), "--no-figures", "--no-progress", "--set",
+                           "form=continuous", "--set", "duration=5", "--set",
+                           "nominal=idm"], capture_output=True, text=True, check=True)
+    assert proc.stderr.count("warning: form='continuous'") == 1  # IDM + its reference

@@ -71,10 +71,15 @@ def run(args: argparse.Namespace) -> int:
     check_out_dir(out)  # before the run, not after it
     long_run = scenario.n_steps * 50 > 200_000 or scenario.backend != "closed_form"
     printed: Counter = Counter()
-    with captured_solver_output(printed):  # OSQP prints on solves with no active row
+    import warnings
+
+    with captured_solver_output(printed), warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")  # (then said once each, below)
         result = simulate(scenario, args.seed, record_every=args.record_every,
                           progress=long_run and not args.no_progress
                           and sys.stderr.isatty(), compile_notice=not args.no_progress)
+    for message in dict.fromkeys(str(w.message) for w in seen):
+        print(f"warning: {message}", file=sys.stderr)
     summary = write_run(result, out, figures=not args.no_figures)
     print(summary_table(summary))
     if "comparison" in summary:  # IDM runs: beside the paper's controller, same traffic

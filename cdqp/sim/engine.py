@@ -259,6 +259,15 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
         raise ConfigError("record_every", record_every,
                           "must be a whole number of periods in [0, 2^31] (0: off)")
     record_every = int(record_every)
+    if scenario.form == "continuous":
+        import warnings
+
+        from ..errors import ContinuousFormWarning
+
+        warnings.warn(f"form='continuous' at dt={scenario.params.dt} s: the paper's "
+                      "Definition 1 applied once per period does not keep gap >= delta "
+                      "between samples (docs/derivation.md §2.1); use form='sampled' for "
+                      "the guarantee", ContinuousFormWarning, stacklevel=2)
     if candidates is None:
         candidates = draw_candidates(scenario, seed)
     use_python = (scenario.backend != "closed_form" if python_decisions is None
