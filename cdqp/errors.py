@@ -13,8 +13,8 @@ from typing import Any
 __all__ = [
     "BackendError",
     "CdqpError",
-    "ContinuousFormWarning",
     "ConfigError",
+    "ContinuousFormWarning",
     "DragModelError",
     "ParameterError",
     "StateError",
