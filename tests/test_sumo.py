@@ -391,3 +391,33 @@ def test_libsumo_pyarrow_notice_is_kept_out_of_the_output():
                           check=True)
     assert "pyarrow is installed with version" not in proc.stdout + proc.stderr
     assert "NOTICE" in proc.stdout
+
+
+SENSE_AND_LOSE = ["duration=60", "uncertainty.gap_error=0.3", "uncertainty.speed_error=0.3",
+                  "uncertainty.own_speed_error=0.0", "uncertainty.comm_delay=0.2",
+                  "uncertainty.loss=0.2", "uncertainty.errors=extreme"]
+
+
+def test_sensor_error_and_message_loss_in_sumo(tmp_path):
+    """[uncertainty] in SUMO (docs/robustness.md): the robust controller, deciding from
+    measurements and late or lost messages, has no collision by SUMO's check; the
+    nominal controller under the same imperfections has some."""
+    robust = S.cosimulate(load_scenario("paper", SENSE_AND_LOSE), 0, out_dir=tmp_path / "r")
+    assert robust.n_collisions == 0 and robust.min_sumo_gap >= 2.5 - 1e-9
+    nominal = S.cosimulate(load_scenario("paper", [*SENSE_AND_LOSE,
+                                                   "uncertainty.controller=nominal"]), 0,
+                           out_dir=tmp_path / "n")
+    assert nominal.n_collisions > 0
+
+
+def test_what_sumo_cannot_carry_is_refused(tmp_path):
+    from cdqp.errors import ConfigError
+
+    with pytest.raises(ConfigError) as e:
+        S.cosimulate(load_scenario("paper", ["uncertainty.actuator_lag=0.3", "duration=1"]),
+                     0, out_dir=tmp_path / "a")
+    assert e.value.field == "uncertainty.actuator_lag"
+    with pytest.raises(ConfigError) as e:
+        S.cosimulate(load_scenario("paper", ["uncertainty.gap_error=0.3", "duration=1"]), 0,
+                     out_dir=tmp_path / "b", mode="filter")
+    assert e.value.field == "uncertainty"

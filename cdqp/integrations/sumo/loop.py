@@ -94,9 +94,17 @@ class _Loop:
         self.T = T
         self.tc = tc
         self.net = net
+        self.unc = scenario.uncertainty
+        robust_kw: dict[str, Any] = {}
+        if self.unc.active and self.unc.controller == "robust":
+            robust_kw["uncertainty"] = self.unc.bounds
         self.ctl: Controller = controller_class(
             self.p, scenario.drag, form=scenario.form, predecessor=scenario.predecessor,
-            leader_policy=scenario.leader_policy, backend=scenario.backend)
+            leader_policy=scenario.leader_policy, backend=scenario.backend, **robust_kw)
+        #: seed of the measurement errors and message fates ([uncertainty])
+        self.noise_seed = 0
+        #: per vehicle: its last messages ``(sent, arrival, command)`` ([uncertainty])
+        self.messages: dict[int, list[tuple[float, float, float]]] = {}
         self.communicated = scenario.predecessor == "communicated"
         m = len(cand)
         self.state = np.zeros(m, np.int8)
@@ -329,8 +337,12 @@ class _Loop:
         exit_pos = np.array([self.cand.exit_position[i] for i in ids])
         deadline = self.deadline[ids]
         relaxed = np.array([self.relaxed[i] for i in ids], dtype=bool)
-        res = self._solve_chain(v, gap_ctl, v_ahead, ahead, pos, exit_pos, deadline, t,
-                                relaxed)
+        if self.unc.active:
+            res = self._solve_imperfect(k, ids, v, gap_ctl, v_ahead, ahead, pos, exit_pos,
+                                        deadline, t, relaxed)
+        else:
+            res = self._solve_chain(v, gap_ctl, v_ahead, ahead, pos, exit_pos, deadline, t,
+                                    relaxed)
         a = res.accel
         role, pid, in_pl = self._platoons(ids, res, has, gap, v, v_ahead, ahead)
         self._command(ids, newcomers, pos, v, a)
@@ -346,6 +358,75 @@ class _Loop:
         return self.ctl.solve_chain(v, gap, v_ahead, ahead, position=pos,
                                     exit_position=exit_pos, deadline=deadline, t=t,
                                     deadline_relaxed=relaxed)
+
+    def _solve_imperfect(self, k: int, ids: list[int], v: np.ndarray, gap: np.ndarray,
+                         v_ahead: np.ndarray, ahead: np.ndarray, pos: np.ndarray,
+                         exit_pos: np.ndarray, deadline: np.ndarray, t: float,
+                         relaxed: np.ndarray) -> BatchResult:
+        """The decisions under the scenario's ``[uncertainty]``: front to back, each
+        vehicle from *measured* speed, gap and speed ahead (errors drawn within the
+        bounds as :class:`cdqp.sim.SimUncertainty` says) and from the newest message of
+        its SUMO leader that has arrived, with its age; every vehicle broadcasts its
+        command (lost with probability ``loss``, delayed up to ``comm_delay``). The
+        robust controller (docs/robustness.md) or, for ``controller = "nominal"``, the
+        nominal one believing what it measures and receives."""
+        from ...controller import _alloc, _pack
+
+        unc = self.unc
+        own = unc.bounds.packed()[4]
+        mode = unc.errors
+        seed = self.noise_seed
+        draws: dict[int, np.ndarray] = {}
+
+        def u01(vid: int, j: int) -> float:
+            """Uniform in [0, 1), a function of (seed, vehicle, period, use): runs are
+            reproducible."""
+            if vid not in draws:
+                draws[vid] = np.random.default_rng((seed, vid, k)).random(6)
+            return float(draws[vid][j])
+
+        def err(bound: float, worst_sign: float, vid: int, j: int) -> float:
+            if bound <= 0.0 or mode == "none":
+                return 0.0
+            r = u01(vid, j)
+            if mode == "uniform":
+                return bound * (2.0 * r - 1.0)
+            if mode == "worst":
+                return bound * worst_sign
+            return bound if r < 0.5 else -bound
+
+        order, bad = K.chain_order(np.asarray(ahead, np.int64))
+        assert bad < 0  # (SUMO's leaders are a chain)
+        n = len(ids)
+        results: list[Any] = [None] * n
+        for j in (int(x) for x in order):
+            vid = ids[j]
+            st: dict[str, Any] = {
+                "v": max(0.0, float(v[j]) + err(own, -1.0, vid, 1)), "a": 0.0,
+                "position": float(pos[j]), "exit_position": float(exit_pos[j]),
+                "deadline": float(deadline[j]), "t": t,
+                "deadline_relaxed": bool(relaxed[j])}
+            if not math.isnan(gap[j]):
+                st["gap"] = max(0.0, float(gap[j]) + err(unc.gap_error, 1.0, vid, 2))
+                st["v_ahead"] = max(0.0, float(v_ahead[j])
+                                    + err(unc.speed_error, 1.0, vid, 3))
+                if self.communicated:
+                    got = [m for m in self.messages.get(ids[int(ahead[j])], ())
+                           if m[1] <= t + 1e-9]
+                    if got:
+                        sent, _arr, cmd = max(got)
+                        st["a_ahead"] = cmd
+                        if unc.controller == "robust":
+                            st["a_ahead_age"] = max(0.0, t - sent)
+            r = self.ctl.solve(st)
+            results[j] = r
+            d = unc.comm_delay * (1.0 if unc.delays == "longest" else u01(vid, 4))
+            lost = unc.loss > 0.0 and u01(vid, 5) < unc.loss
+            keep = [m for m in self.messages.get(vid, ()) if m[0] > t - unc.comm_delay
+                    - 2 * self.p.dt]
+            self.messages[vid] = [*keep, (t, math.inf if lost else t + d, r.accel)]
+        like = BatchResult(*_alloc(n), backend=self.ctl.backend_name)  # type: ignore[misc, arg-type]
+        return _pack(results, like)
 
     def _close_previous(self, obs: Observed, t: float) -> None:
         """Fill ``accel_applied`` of the last rows from SUMO; remove exited vehicles."""

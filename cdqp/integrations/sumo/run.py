@@ -177,12 +177,23 @@ def cosimulate(scenario: Scenario, seed: int = 0, *, out_dir: str | Path,
         not insert where it was told.
     ConfigError
         On an unknown mode, a car-following model given in ``control`` mode, a
-        ``sigma > 0`` in ``filter`` mode or unknown filter tasks.
+        ``sigma > 0`` in ``filter`` mode, unknown filter tasks, or imperfections SUMO
+        cannot carry (``[uncertainty]``: sensor errors, message delay and loss in
+        ``control`` mode; no actuator lag).
     """
     from ...sim import draw_candidates, entry_feasible
 
     if mode not in MODES:
         raise ConfigError("mode", mode, f"must be one of {list(MODES)}")
+    unc = scenario.uncertainty
+    if unc.active and mode != "control":
+        raise ConfigError("uncertainty", unc.as_dict(), "imperfections are simulated in "
+                          "mode 'control' only (cdqp decides; in 'filter'/'sumo' SUMO's "
+                          "model sees SUMO's exact state)")
+    if unc.actuator_lag > 0:
+        raise ConfigError("uncertainty.actuator_lag", unc.actuator_lag,
+                          "is not simulated in cdqp sumo (SUMO applies the commanded speed "
+                          "within the step); use cdqp simulate, which integrates the lag")
     nominal = getattr(scenario, "nominal", "paper")
     if nominal != "paper":
         raise ConfigError("nominal", nominal, "is a cdqp simulate option; in cdqp sumo "
@@ -240,6 +251,7 @@ def cosimulate(scenario: Scenario, seed: int = 0, *, out_dir: str | Path,
         cand = draw_candidates(scenario, seed)
         if mode == "control":
             loop: _Loop = _Loop(scenario, cand, entry_feasible, T, tc, net)
+            loop.noise_seed = int(seed)
         else:
             assert car_following is not None  # set above for every mode but control
             loop = _FilterLoop(scenario, cand, entry_feasible, T, tc, net, mode=mode,
