@@ -837,6 +837,20 @@ def clip(x, lo, hi):
     return min(max(x, lo), hi)
 
 
+@register_jitable(inline="always")
+def into_hard(a, lo_h, hi_h):
+    """``a`` (a point chosen in an interval of the hard rows narrowed by task rows, so
+    ``a <= hi_h``) put back into the hard interval ``[lo_h, hi_h]``: it changes only an
+    answer of an interval empty by rounding (``lo > hi`` within ``FEAS_TOL``) whose task
+    upper row lies below a hard lower row. The hard row wins (``lo_h``; ``hi_h``, the
+    safety side, when the hard interval is itself empty by rounding): a task row may be
+    missed by ``FEAS_TOL`` for one period, but a hard bound (the speed floor) must not
+    be, or the state drifts further out period after period (docs/derivation.md, §5,
+    "Tolerances"). With ``a <= hi_h`` this is ``clip(a, lo_h, hi_h)``, without a branch
+    (numba's IR inliner trips over one)."""
+    return max(a, min(lo_h, hi_h))
+
+
 @register_jitable
 def decide(rows, relaxed, leader_policy):
     """The paper's policy on top of Problem 1 (paper §III and §IV; docs/derivation.md).
@@ -855,7 +869,9 @@ def decide(rows, relaxed, leader_policy):
        again, when the deadline returns.
     4. The action is the point of the final interval closest to 0 for followers; for
        leaders ``brake`` (the paper's simulation: lowest feasible, i.e. ``a_min`` until
-       ``v_min``) or ``cruise`` (closest to 0).
+       ``v_min``) or ``cruise`` (closest to 0). An empty interval's answer is put back
+       into the hard rows' interval (:func:`into_hard`): a task row never wins over a
+       hard one.
 
     Returns
     -------
@@ -884,16 +900,17 @@ def decide_target(rows, relaxed, leader_policy, nominal):
     if not relaxed and not rows.passed:
         if has_ahead:
             if not g > SAFE_TOL:
-                lo, hi = interval(bounds, HARD_MASK)
-                if not lo > hi + FEAS_TOL:  # hard rows consistent: no emergency
+                lo_h, hi_h = interval(bounds, HARD_MASK)
+                if not lo_h > hi_h + FEAS_TOL:  # hard rows consistent: no emergency
                     lo, hi = interval(bounds, FOLLOWER_MASK)
                     a = clip(nominal, lo, hi) if filt else closest_to_zero(lo, hi)
+                    a = into_hard(a, lo_h, hi_h)
                     if not lo > hi + FEAS_TOL and -INF < a < INF:
                         act = active_rows_at(bounds, FOLLOWER_MASK, a, lo, hi)
                         return (a, OPTIMAL, FOLLOWER, act, 0, 0, 0, lo, hi, False)
         else:
-            lo, hi = interval(bounds, LEADER_HARD_MASK)
-            if not lo > hi + FEAS_TOL:
+            lo_h, hi_h = interval(bounds, LEADER_HARD_MASK)
+            if not lo_h > hi_h + FEAS_TOL:
                 lo, hi = interval(bounds, LEADER_ALONE_MASK)
                 if filt:
                     a = clip(nominal, lo, hi)
@@ -901,6 +918,7 @@ def decide_target(rows, relaxed, leader_policy, nominal):
                     a = lo if leader_policy == LEADER_BRAKE else closest_to_zero(lo, hi)
                     if a > hi:
                         a = hi
+                a = into_hard(a, lo_h, hi_h)
                 if not lo > hi + FEAS_TOL and -INF < a < INF:
                     act = active_rows_at(bounds, LEADER_ALONE_MASK, a, lo, hi)
                     return (a, OPTIMAL, LEADER, act, 0, 0, 0, lo, hi, False)
@@ -985,6 +1003,7 @@ def decide_general_target(rows, relaxed, leader_policy, nominal):
         if lo <= hi + FEAS_TOL:
             role = FOLLOWER
             a = clip(nominal, lo, hi) if filt else closest_to_zero(lo, hi)
+            a = into_hard(a, lo_h, hi_h)
             act = active_rows_at(bounds, mask, a, lo, hi)
             status = RELAXED if dropped else OPTIMAL
             return (a, status, role, act, dropped & present, cond, 0, lo, hi, relaxed)
@@ -1032,6 +1051,7 @@ def decide_general_target(rows, relaxed, leader_policy, nominal):
         a = closest_to_zero(lo, hi)
     if a > hi:
         a = hi
+    a = into_hard(a, lo_h, hi_h)
     act = active_rows_at(bounds, mask, a, lo, hi)
     status = RELAXED if dropped & present else OPTIMAL
     return (a, status, LEADER, act, dropped & present, cond, 0, lo, hi, relaxed)
@@ -1087,7 +1107,7 @@ def decide_filter(rows, relaxed, tasks, nominal):
         if not lo_h > hi_h + FEAS_TOL:
             lo, hi = interval(bounds, keep)
             if not lo > hi + FEAS_TOL:
-                a = clip(nominal, lo, hi)
+                a = into_hard(clip(nominal, lo, hi), lo_h, hi_h)
                 if -INF < a < INF:
                     act = active_rows_at(bounds, keep, a, lo, hi)
                     cond = (1 << DEADLINE_PASSED) if passed else 0
@@ -1119,7 +1139,7 @@ def decide_filter(rows, relaxed, tasks, nominal):
             dropped |= mask & FLOW_MASK
             mask &= ~FLOW_MASK
             lo, hi = interval(bounds, mask)
-    a = clip(nominal, lo, hi)
+    a = into_hard(clip(nominal, lo, hi), lo_h, hi_h)
     act = active_rows_at(bounds, mask, a, lo, hi)
     status = RELAXED if dropped else OPTIMAL
     return (a, status, FOLLOWER if has_ahead else LEADER, act, dropped, cond, 0, lo, hi,
@@ -1531,8 +1551,8 @@ def write_batch(out, i, res):
 def decide_sample(s, x, relaxed, tasks, nominal):
     """One vehicle's whole decision: rows, the paper's policy (``tasks < 0``) or the
     filter of ``nominal``, the out-of-model conditions, the answer clamped to
-    ``[a_min, a_max]`` (an interval empty by rounding answers its ``hi``, which may lie
-    below ``a_min`` by an ulp). The body of :func:`solve_one` and of every vehicle of
+    ``[a_min, a_max]`` (a hard interval empty by rounding answers its ``hi``, which may
+    lie below ``a_min`` by an ulp). The body of :func:`solve_one` and of every vehicle of
     :func:`solve_batch_kernel`. Returns ``(a, status, role, active, dropped, cond,
     violated, lo, hi, relaxed, g)``."""
     rows = build_rows(s, x)

@@ -15,8 +15,8 @@ import numpy as np
 
 from .errors import ParameterError
 
-__all__ = ["FORMS", "LEADER_POLICIES", "PREDECESSOR_MODELS", "Params", "as_real",
-           "check_finite"]
+__all__ = ["FORMS", "LEADER_POLICIES", "PREDECESSOR_MODELS", "SAFETY_EPS_MIN", "Params",
+           "as_real", "check_finite"]
 
 #: Forms of the safe set: the paper's continuous-time form, or the sampled-data form.
 FORMS = ("sampled", "continuous")
@@ -24,6 +24,14 @@ FORMS = ("sampled", "continuous")
 PREDECESSOR_MODELS = ("communicated", "worst_case")
 #: How a platoon leader picks its action among the feasible ones (paper §III, end).
 LEADER_POLICIES = ("brake", "cruise")
+#: Smallest accepted ``Params.safety_eps`` [m]: the kernel's tolerance on the safety
+#: function (``cdqp.kernel.SAFE_TOL``, also the simulator's collision allowance). A
+#: smaller rounding margin is below the resolution at which cdqp itself judges a state
+#: safe, and leaves the rounding of the state update uncovered (``safety_eps = 0`` let
+#: the gap fall below ``delta``); docs/derivation.md §3.1.
+SAFETY_EPS_MIN = 1e-9
+#: Smallest positive normal float64 (a derived quantity below it has lost precision)
+_TINY = float(np.finfo(np.float64).tiny)
 
 
 def as_real(field: str, value: Any, exc: type[ParameterError] = ParameterError) -> float:
@@ -73,12 +81,23 @@ class Params:
     safety_eps : float
         Numerical margin [m] added to ``delta`` when the sampled safety row is built, so
         that rounding in the state update can never push a vehicle out of the certified
-        set. It is not used to judge whether a state is safe.
+        set. It is not used to judge whether a state is safe. Must lie in
+        ``[SAFETY_EPS_MIN, delta)``, ``SAFETY_EPS_MIN = 1e-9`` m (cdqp's tolerance on the
+        safety function): a smaller margin, 0 included, does not cover the rounding of
+        the state update, and the gap falls below ``delta``. It must also lie far above
+        the rounding of the positions the gaps are computed from (about
+        ``numpy.spacing(position)``): the simulator refuses a road too long to keep it
+        (``Scenario.road_length``); docs/derivation.md §3.1.
 
     Raises
     ------
     ParameterError
-        If a value is not finite or breaks its rule; the message names the field.
+        If a value is not finite or breaks its rule, or if a quantity the kernel derives
+        from the parameters (``2|a_min|``, ``|a_min| dt``, ``|a_min| dt^2``,
+        ``v_max^2``, ``v_max^2/|a_min|``, ``v_max dt``,
+        ``a_max dt``) overflows float64, or a divisor (``2|a_min|``) is not a normal
+        float; the message names the field (of a product, the one farthest from its
+        default).
 
     Examples
     --------
@@ -130,8 +149,47 @@ class Params:
             raise ParameterError("dt", self.dt, "must be > 0 [s]")
         if self.vehicle_length < 0:
             raise ParameterError("vehicle_length", self.vehicle_length, "must be >= 0 [m]")
-        if not 0 <= self.safety_eps < self.delta:
-            raise ParameterError("safety_eps", self.safety_eps, "must be in [0, delta) [m]")
+        if not SAFETY_EPS_MIN <= self.safety_eps < self.delta:
+            raise ParameterError(
+                "safety_eps", self.safety_eps,
+                f"must be in [{SAFETY_EPS_MIN:g}, delta={self.delta}) [m]: the rounding "
+                f"margin must be at least cdqp's safety tolerance {SAFETY_EPS_MIN:g} m to "
+                "cover the rounding of the state update (docs/derivation.md §3.1)")
+        self._check_derived()
+
+    def _check_derived(self) -> None:
+        """Refuse parameters whose derived quantities overflow float64 (computed as the
+        kernel computes them), or whose divisor ``2|a_min|`` is not a normal float: the
+        rows would silently become inf/NaN (``a_min=-9e307`` made ``2|a_min|`` inf and
+        the gap fell 0.65 m below ``delta``)."""
+        brake, dt, v_max, a_max = -self.a_min, self.dt, self.v_max, self.a_max
+        derived = (
+            ("2|a_min|", 2.0 * brake, ("a_min",)),
+            ("|a_min| dt/2", 0.5 * brake * dt, ("a_min", "dt")),
+            ("|a_min| dt^2/8", brake * dt * dt * 0.125, ("a_min", "dt")),
+            ("v_max^2", v_max * v_max, ("v_max",)),
+            # (the kernel's v_hat (v_min - v)/a_min is up to twice v_max^2/(2|a_min|))
+            ("v_max^2/|a_min|", v_max * v_max / brake, ("v_max", "a_min")),
+            ("v_max dt", v_max * dt, ("v_max", "dt")),
+            ("a_max dt", a_max * dt, ("a_max", "dt")),
+        )
+        for name, value, involved in derived:
+            if math.isfinite(value) and (name != "2|a_min|" or value >= _TINY):
+                continue
+            field = max(involved, key=self._oddness)
+            others = ", ".join(f"{f}={getattr(self, f)!r}" for f in involved if f != field)
+            what = "overflows float64" if not math.isfinite(value) else \
+                "is not a normal float64 (it divides)"
+            raise ParameterError(field, getattr(self, field),
+                                 f"{name} = {value!r} {what}"
+                                 + (f" (with {others})" if others else "")
+                                 + "; the quantities the kernel derives from the "
+                                 "parameters must be finite, its divisors normal")
+
+    def _oddness(self, name: str) -> float:
+        """How far (in decades) field ``name`` lies from its default."""
+        default = _DEFAULTS[name]
+        return abs(math.log10(abs(getattr(self, name)) / abs(default)))
 
     def replace(self, **changes: Any) -> Params:
         """Return a copy with ``changes`` applied (validated again).
@@ -155,3 +213,7 @@ class Params:
     def brake(self) -> float:
         """``|a_min|`` [m/s^2]."""
         return -self.a_min
+
+
+_DEFAULTS: dict[str, float] = {f.name: float(f.default)  # type: ignore[arg-type]
+                               for f in fields(Params)}

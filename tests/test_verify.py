@@ -537,8 +537,9 @@ def test_check_registry_switches_and_order(monkeypatch):
     from cdqp.verify import checks
 
     names = [c.name for c in checks.CHECKS]
-    assert names[0] == "theorem1/sampled" and names[-2:] == ["control/filter",
-                                                            "control/theorem1"]
+    assert names[0] == "theorem1/sampled" and names[-3:] == ["control/filter",
+                                                            "control/theorem1",
+                                                            "control/robust"]
     cont = next(c for c in checks.CHECKS if c.name == "theorem1/continuous")
     assert cont.requires == ("continuous_samples",)
     assert not cont.enabled(_tiny()) and cont.enabled(_tiny(continuous_samples=3))

@@ -181,7 +181,10 @@ class Scenario:
         Label written into outputs.
     road_length : float
         Length of the single lane [m]; every vehicle not leaving at an off-ramp exits
-        here.
+        here. At most :func:`max_road_length` (about 5.4e8 m with the default
+        ``safety_eps``): positions must have a float64 spacing far below
+        ``params.safety_eps`` (:data:`POSITION_ROUNDING_FACTOR`), or rounding them
+        would push gaps below ``delta``.
     on_ramps, off_ramps : tuple of float
         Positions of the on- and off-ramps [m], strictly inside ``(0, road_length)``.
     include_start : bool
@@ -283,6 +286,16 @@ class Scenario:
         L = _as_float("road_length", self.road_length)
         if L <= 0:
             raise ConfigError("road_length", L, "must be > 0 [m]")
+        L_max = max_road_length(self.params)
+        if L > L_max:  # (the ramps lie inside (0, road_length): kept too)
+            p = self.params
+            raise ConfigError(
+                "road_length", L,
+                f"must be at most {L_max!r} m with params.safety_eps={p.safety_eps!r}: "
+                f"positions up to road_length + v_max*dt need a float64 spacing "
+                f"(numpy.spacing) of at most safety_eps/{POSITION_ROUNDING_FACTOR:g}, so "
+                f"that rounding a position stays far below the safety row's margin (here "
+                f"the spacing is {float(np.spacing(L + p.v_max * p.dt)):.3g} m)")
         put("road_length", L)
         for key in ("on_ramps", "off_ramps"):
             ramps = _as_floats(key, getattr(self, key))
@@ -648,6 +661,31 @@ def entry_feasible(scenario: Scenario | Params, position: float, speed: float,
 MAX_CANDIDATES = 1e7
 #: the most control periods one run may have (run time: the paper's run has 1400)
 MAX_STEPS = 1e7
+#: positions must have a float64 spacing at most ``safety_eps`` / this: a period's gap
+#: carries the rounding of two position updates and two subtractions (a few spacings),
+#: kept an order of magnitude below the safety row's rounding margin
+POSITION_ROUNDING_FACTOR = 16.0
+
+
+def max_road_length(params: Params) -> float:
+    """Largest ``road_length`` [m] whose positions (up to ``road_length + v_max dt``, the
+    farthest a vehicle gets before it exits) have a float64 spacing of at most
+    ``params.safety_eps / POSITION_ROUNDING_FACTOR``: beyond it the rounding of the
+    state update is not far below the safety row's rounding margin (at 1e10 m the
+    spacing is 1.9e-6 m and the gap fell below ``delta``)."""
+    reach = params.v_max * params.dt
+    step = params.safety_eps / POSITION_ROUNDING_FACTOR  # the spacing allowed
+    # spacing(x) = 2**(k - 52) on [2**k, 2**(k+1)): positions must stay below 2**(k+1)
+    k = math.floor(math.log2(step)) + 52
+    while float(np.spacing(2.0 ** k)) > step:
+        k -= 1
+    while float(np.spacing(2.0 ** (k + 1))) <= step:
+        k += 1
+    top = 2.0 ** (k + 1)
+    L = top - reach
+    while L > 0.0 and (L + reach >= top or float(np.spacing(L + reach)) > step):
+        L = math.nextafter(L, 0.0)
+    return L
 
 _FLOAT_KEYS = ("road_length", "duration", "initial_gap_extra", "platoon_gap",
                "platoon_speed_tol")

@@ -675,10 +675,12 @@ def control_robust(ctx: VerifyContext) -> Iterator[CheckResult]:
             continue
         curve = {}
         last = None
+        # long enough for a lag's excess to show (it acts over several time constants)
+        long_steps = max(steps, math.ceil(6.0 / p.dt))
         for factor in (1.0, 1.5, 2.0, 3.0, 4.0):
             res = RB.robust_rollouts(p, u, true=_scaled(u, factor), errors="worst",
                                      loss=cfg.loss if "comm_delay" in names else 0.0,
-                                     states=n, steps=steps, seed=cfg.seed + 980 + k)
+                                     states=n, steps=long_steps, seed=cfg.seed + 980 + k)
             curve[f"{factor:g}x"] = {"violating_states_share": res.states_violating / n,
                                      "worst_depth_m": res.worst_depth}
             last = res
@@ -688,7 +690,7 @@ def control_robust(ctx: VerifyContext) -> Iterator[CheckResult]:
             _FAIL + "the robust controller in a world with 4x its bounds (errors of the "
             "worst sign); the degradation with the excess is in details.curve", last,
             {"dt": p.dt, "bounds": _bounds(u), "true_bounds": _bounds(_scaled(u, 4.0)),
-             "curve": curve}, empty_counts=False))
+             "steps_per_state": long_steps, "curve": curve}, empty_counts=False))
     # a wrong announcement voids the communicated model
     curve = {}
     ann: RB.RobustRollouts | None = None

@@ -131,14 +131,6 @@ class VerifyConfig:
         if isinstance(self.seed, bool) or not isinstance(self.seed, int | np.integer) \
                 or not 0 <= int(self.seed) < 2**63:
             raise ParameterError("seed", self.seed, "must be an integer in [0, 2**63)")
-        if not isinstance(self.uncertainty, Uncertainty):
-            raise ParameterError("uncertainty", type(self.uncertainty).__name__,
-                                 "must be a cdqp.Uncertainty")
-        self.uncertainty.check(self.params)
-        if not (math.isfinite(self.loss) and 0.0 <= self.loss < 1.0):
-            raise ParameterError("loss", self.loss, "must be in [0, 1)")
-        if int(self.robust_steps) < 1:
-            raise ParameterError("robust_steps", self.robust_steps, "must be >= 1")
         if not math.isfinite(self.safety_offset):
             raise ParameterError("safety_offset", self.safety_offset, "must be finite")
         p = self.params
@@ -151,6 +143,14 @@ class VerifyConfig:
             raise ParameterError("params.a_min/a_max", (p.a_min, p.a_max),
                                  "must be within 1e-3..1e3 m/s^2 in size for the "
                                  "verifier's integrators")
+        if not isinstance(self.uncertainty, Uncertainty):
+            raise ParameterError("uncertainty", type(self.uncertainty).__name__,
+                                 "must be a cdqp.Uncertainty")
+        self.uncertainty.check(self.params)
+        if not (math.isfinite(self.loss) and 0.0 <= self.loss < 1.0):
+            raise ParameterError("loss", self.loss, "must be in [0, 1)")
+        if int(self.robust_steps) < 1:
+            raise ParameterError("robust_steps", self.robust_steps, "must be >= 1")
 
     @classmethod
     def quick(cls, **changes: Any) -> VerifyConfig:
