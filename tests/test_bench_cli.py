@@ -39,12 +39,15 @@ def test_bench_controller_quick(tmp_path, capsys):
     assert sorted(parts) == ["filter kernel, bench states", "filter kernel, followers only",
                              "filter kernel, leaders only", "filter validation",
                              "kernel, bench states", "kernel, followers only",
-                             "kernel, leaders only", "validation"]
+                             "kernel, leaders only", "robust kernel, bench states",
+                             "robust kernel, followers only", "robust kernel, leaders only",
+                             "validation"]
     assert all(_positive(x) for x in parts.values())
     lows = data["breakdown_min_ns_per_vehicle_one_thread"]
     assert sorted(lows) == sorted(parts) and all(0 < lows[k] <= parts[k] for k in parts)
     assert "batch ns/veh" in text
     _check_filter_figures(data, text)
+    _check_robust_figures(data, text)
 
 
 def _check_filter_figures(data, text):
@@ -86,6 +89,80 @@ def _check_filter_figures(data, text):
     assert t["filter_batch_per_vehicle_met"] == (t["filter_batch_per_vehicle"] <= 1.1)
     assert "filter(VehicleState, a_nom)" in text and "filter_batch" in text
     assert "target filter/solve per call <= 1.10" in text
+
+
+def _check_robust_figures(data, text):
+    """The robust rows (issue 12): solve and solve_batch with the bench's one fixed
+    Uncertainty, every bound non-zero, measured in the same run as the nominal ones,
+    with their robust/nominal ratios and the 1.5x target reported (never asserted)."""
+    from cdqp import Uncertainty
+    from cdqp.bench.controller import ROBUST_STATE, ROBUST_UNCERTAINTY
+
+    u = data["robust_uncertainty"]
+    assert u == Uncertainty(**ROBUST_UNCERTAINTY).as_dict()
+    assert all(u[k] > 0 for k in ("gap_error", "speed_error", "comm_delay", "actuator_lag"))
+    assert data["robust_state"] == ROBUST_STATE
+    for form in ("state", "mapping"):
+        r, s = data[f"robust_solve_{form}_s"], data[f"solve_{form}_s"]
+        assert _positive(r["median"]) and r["min"] <= r["median"] <= r["max"]
+        ratio = data["robust_over_nominal"][form]
+        assert ratio["of_medians"] == pytest.approx(r["median"] / s["median"])
+        assert ratio["of_mins"] == pytest.approx(r["min"] / s["min"])
+        assert ratio["paired_min"] <= ratio["paired_median"] <= ratio["paired_max"]
+    for r in data["batch"]:
+        for key in ("robust_ns_per_vehicle_reuse", "robust_ns_per_vehicle_alloc",
+                    "robust_ns_per_vehicle_copy"):
+            assert _positive(r[key])
+        assert (r["robust_ns_per_vehicle_reuse_min"] <= r["robust_ns_per_vehicle_reuse"]
+                <= r["robust_ns_per_vehicle_reuse_max"])
+        reuse = r["robust_over_nominal_reuse"]
+        assert reuse["of_medians"] == pytest.approx(r["robust_ns_per_vehicle_reuse"]
+                                                    / r["ns_per_vehicle_reuse"])
+        assert reuse["of_mins"] == pytest.approx(r["robust_ns_per_vehicle_reuse_min"]
+                                                 / r["ns_per_vehicle_reuse_min"])
+        assert r["robust_over_nominal_alloc"]["of_medians"] == pytest.approx(
+            r["robust_ns_per_vehicle_alloc"] / r["ns_per_vehicle_alloc"])
+    t = data["targets"]
+    assert t["robust_ratio"] == 1.5 and t["robust_batch_n"] == 10**4
+    assert t["robust_per_call"] == data["robust_over_nominal"]["state"]["of_medians"]
+    assert t["robust_per_call_mapping"] == (
+        data["robust_over_nominal"]["mapping"]["of_medians"])
+    assert t["robust_batch_per_vehicle"] == (
+        data["batch"][-1]["robust_over_nominal_reuse"]["of_medians"])
+    for key in ("robust_per_call", "robust_per_call_mapping", "robust_batch_per_vehicle"):
+        assert t[key + "_met"] == (t[key] <= 1.5)
+    assert "robust solve(VehicleState)" in text and "robust_batch" in text
+    assert "robust/nom. per vehicle (reuse)" in text
+    assert "target robust/nominal per call (VehicleState) <= 1.50" in text
+    assert "target robust/nominal solve_batch per vehicle at N = 10000 <= 1.50" in text
+
+
+def test_robust_bench_inputs_are_in_the_model():
+    """The robust batch fields: own accelerations in [a_min, a_max], ages from
+    {0, dt, 2 dt} (2 dt = the bench's comm_delay bound), an actual acceleration ahead
+    in [a_min, a_max]; none where nothing is communicated; accepted by solve_batch."""
+    import numpy as np
+
+    from cdqp import Controller, Params, Uncertainty
+    from cdqp.bench.controller import ROBUST_STATE, ROBUST_UNCERTAINTY, _robust_inputs, _states
+
+    p = Params()
+    assert ROBUST_UNCERTAINTY["comm_delay"] == pytest.approx(2 * p.dt)
+    v, gap, va, aa = _states(p, 2000, np.random.default_rng(0))
+    a, age, act = _robust_inputs(p, aa, np.random.default_rng(1))
+    sent = ~np.isnan(aa)
+    assert ((p.a_min <= a) & (a <= p.a_max)).all()
+    assert set(np.round(age[sent] / p.dt).tolist()) == {0.0, 1.0, 2.0}
+    assert (age[~sent] == 0).all() and np.isnan(act[~sent]).all()
+    assert ((p.a_min <= act[sent]) & (act[sent] <= p.a_max)).all()
+    ctl = Controller(p, uncertainty=Uncertainty(**ROBUST_UNCERTAINTY))
+    assert ctl.robust
+    res = ctl.solve_batch(v, gap, va, aa, a=a, a_ahead_age=age, a_ahead_actual=act)
+    assert np.isfinite(res.accel).all()
+    # the per-call state: the same kind of work as the nominal one (interior, no row)
+    r = ctl.solve({"v": 28.0, "gap": 35.0, "v_ahead": 24.0, "a_ahead": -1.0,
+                   **ROBUST_STATE})
+    assert r.status == "optimal" and r.active == () and r.accel == 0.0
 
 
 def test_bench_simulator_quick(tmp_path, capsys):

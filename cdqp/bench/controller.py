@@ -25,11 +25,11 @@ order that alternates between repeats, so a slow moment of a shared machine hits
   guaranteed case of Theorem R, docs/robustness.md), on the same states plus the robust
   fields — per call :data:`ROBUST_STATE`; in the batch own accelerations ``a`` uniform
   in ``[a_min, a_max]``, message ages drawn from ``{0, dt, 2 dt}`` (``2 dt`` is the
-  ``comm_delay`` bound) and ``a_ahead_actual`` uniform in ``[a_min, a_max]`` (0 and NaN:
-  not sent, where ``a_ahead`` is NaN), from their own random stream so the nominal
-  states are those of earlier runs; the ratio robust/nominal per call and per vehicle,
-  a numpy copy of the robust batch's bytes (+24 B: ``a``, age, ``a_ahead_actual``), and
-  the robust kernel in the one-thread breakdown.
+  ``comm_delay`` bound) and ``a_ahead_actual`` uniform in ``[a_min, a_max]`` (age 0 and
+  ``a_ahead_actual`` NaN where ``a_ahead`` is NaN: no message), from their own random
+  stream so the nominal states are those of earlier runs; the ratio robust/nominal per
+  call and per vehicle, a numpy copy of the robust batch's bytes (+24 B: ``a``, age,
+  ``a_ahead_actual``), and the robust kernel in the one-thread breakdown.
 
 The targets reported against (not asserted anywhere): ``filter`` within 10% of
 ``solve`` per call, ``filter_batch`` within 10% of ``solve_batch`` per vehicle at
@@ -72,7 +72,7 @@ ROBUST_UNCERTAINTY = {"gap_error": 0.2, "speed_error": 0.1, "comm_delay": 0.2,
 #: the robust fields added to the per-call state: own actual acceleration [m/s^2], the
 #: message one period old [s], the actual acceleration it carries [m/s^2] (the answer
 #: stays interior, accel 0 with no active row, as the nominal one)
-ROBUST_STATE = {"a": 0.5, "a_ahead_age": 0.1, "a_ahead_actual": -0.5}
+ROBUST_STATE: dict[str, Any] = {"a": 0.5, "a_ahead_age": 0.1, "a_ahead_actual": -0.5}
 #: the robust batch also reads a, a_ahead_age, a_ahead_actual (3 x 8 B)
 BYTES_PER_VEHICLE_ROBUST = BYTES_PER_VEHICLE + 24
 #: the target: robust / nominal per call and per vehicle of solve_batch at 10^6
@@ -137,9 +137,9 @@ def _robust_inputs(p: Params, aa: np.ndarray, rng: np.random.Generator
     ``{0, dt, 2 dt}``, actual accelerations ahead uniform in ``[a_min, a_max]``; where
     nothing is communicated (``aa`` NaN) age 0 and ``a_ahead_actual`` NaN."""
     n = aa.shape[0]
-    a = rng.uniform(p.a_min, p.a_max, n)
-    age = rng.integers(0, 3, n) * p.dt
-    act = rng.uniform(p.a_min, p.a_max, n)
+    a = np.asarray(rng.uniform(p.a_min, p.a_max, n), dtype=float)
+    age = np.asarray(rng.integers(0, 3, n) * p.dt, dtype=float)
+    act = np.asarray(rng.uniform(p.a_min, p.a_max, n), dtype=float)
     silent = np.isnan(aa)
     age[silent] = 0.0
     act[silent] = np.nan
@@ -285,7 +285,7 @@ def run_controller_benchmark(quick: bool = False, out_dir: str | Path | None = N
         v, gap, va, aa = _states(p, n, rng)
         nom = _nominal(p, n, rng)
         ra, rage, ract = _robust_inputs(p, aa, rrng)
-        rob = {"a": ra, "a_ahead_age": rage, "a_ahead_actual": ract}
+        rob: dict[str, Any] = {"a": ra, "a_ahead_age": rage, "a_ahead_actual": ract}
         out = ctl.solve_batch(v, gap, va, aa)  # compile + buffers
         fout = ctl.filter_batch(nom, v, gap, va, aa)
         rout = rctl.solve_batch(v, gap, va, aa, **rob)
