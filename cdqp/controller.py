@@ -47,7 +47,14 @@ from .drag import DragModel, ZabatDrag, check_assumption1
 from .errors import ParameterError, StateError
 from .params import FORMS, LEADER_POLICIES, PREDECESSOR_MODELS, Params, check_finite
 from .problem import Problem1
-from .state import VehicleState, as_state, kernel_fields, robust_fields, state_fields
+from .state import (
+    VehicleState,
+    as_state,
+    kernel_fields,
+    robust_fields,
+    robust_kernel_fields,
+    state_fields,
+)
 from .uncertainty import Uncertainty
 
 __all__ = ["BatchResult", "Controller", "Result"]
@@ -417,7 +424,10 @@ class Controller:
             if self._form != K.FORM_SAMPLED:
                 raise ParameterError("form", form, "must be 'sampled' with an Uncertainty "
                                      "(the robust rows are derived for the sampled form)")
-        self._upacked = np.array(self.uncertainty.packed(), dtype=np.float64)
+        #: the bounds as the compiled code reads them (a tuple; an array for the scalar
+        #: path's native entry point)
+        self._utuple = self.uncertainty.packed_at(self.params.dt)
+        self._upacked = np.array(self._utuple, dtype=np.float64)
 
     def __repr__(self) -> str:
         return (f"Controller(params={self.params!r}, drag={type(self.drag).__name__}, "
@@ -465,7 +475,7 @@ class Controller:
         if self.robust or (st.a_ahead_age and self._form == K.FORM_SAMPLED):
             from . import robust as R
 
-            return R.robust_rows_nb(self.settings, self._upacked, x,
+            return R.robust_rows_nb(self.settings, self._utuple, x,
                                     *self._robust_fields(st))
         return K.build_rows(self.settings, x)
 
@@ -632,12 +642,19 @@ class Controller:
 
     def _decide_robust(self, state, tasks: int, nominal: float | None) -> Result:
         """:meth:`_decide_one` on the robust rows (docs/robustness.md)."""
-        s = as_state(state)
-        if self.strict:
-            s.check(self.params, True)
-        v, has_ahead, gap, v_ahead, a_ahead, has_dl, pos, exit_pos, deadline, t, rel_in = \
-            state_fields(s)
-        a_own, age, a_act = self._robust_fields(s)
+        f = None if self.strict else robust_kernel_fields(state)  # a plain dict
+        if f is None:
+            s = as_state(state)
+            if self.strict:
+                s.check(self.params, True)
+            f = (*state_fields(s), *self._robust_fields(s))
+        elif f[11] != f[11]:  # (NaN) no own acceleration given
+            if self.uncertainty.actuator_lag > 0:
+                raise StateError("a", None, "is required with actuator_lag > 0 (the own "
+                                 "actual acceleration [m/s^2])")
+            f = (*f[:11], 0.0, *f[12:])
+        (v, has_ahead, gap, v_ahead, a_ahead, has_dl, pos, exit_pos, deadline, t, rel_in,
+         a_own, age, a_act) = f
         ratio = 0.0
         if (has_ahead and self.settings.drag_code == 0
                 and (tasks < 0 or tasks & (K.TASK_FLOW | K.TASK_PAPER))):
@@ -650,7 +667,7 @@ class Controller:
         message = ""
         solve_time = 0.0
         if not self.backend.is_closed_form and status != K.EMERGENCY:
-            rows = self.rows(s, tasks < 0 or bool(tasks & (K.TASK_FLOW | K.TASK_PAPER)))
+            rows = self.rows(state, tasks < 0 or bool(tasks & (K.TASK_FLOW | K.TASK_PAPER)))
             res = (a, status, role, act, dropped, cond, violated, lo, hi, relaxed)
             problem, target = self._final(rows, res, tasks, nom)
             a, act, status, message, solve_time = self._solve_with_backend(
@@ -816,8 +833,8 @@ class Controller:
                            deadline_relaxed, out, None, False, code, nominal,
                            robust_in=(a, a_ahead_age, a_ahead_actual))
 
-    def _robust_arrays(self, n: int, has_ahead: np.ndarray, use_a: bool,
-                       robust_in: tuple) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _robust_arrays(self, n: int, use_a: bool, robust_in: tuple
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The robust batch's ``(a, a_ahead_age, a_ahead_actual)`` arrays, validated
         (finite ``a``, required under lag; ages finite and ``>= 0``; both message fields
         only where ``a_ahead`` is given)."""
@@ -949,10 +966,9 @@ class Controller:
         if self.robust or aged:
             from . import robust as R
 
-            has_ahead_r = ~np.isnan(gap) if use_gap else np.zeros(n, np.bool_)
-            rob = self._robust_arrays(n, has_ahead_r, use_a, robust_in)
+            rob = self._robust_arrays(n, use_a, robust_in)
             kernel = R.solve_batch_robust
-            args = (self.settings, self._upacked, inp, *rob, tasks, K.BatchOutputs(*arrays))
+            args = (self.settings, self._utuple, inp, *rob, tasks, K.BatchOutputs(*arrays))
         else:
             kernel = K.solve_batch_kernel
             args = (self.settings, inp, tasks, K.BatchOutputs(*arrays))

@@ -1487,64 +1487,55 @@ def solve_batch_kernel(start, stop, s, inp, tasks, out):
 
 
 
-@register_jitable
-def batch_sample(i, s, inp, out_a, need_ratio):
-    """Vehicle ``i`` of a validated batch as a :class:`Sample`, with its ``relaxed``
-    flag, read from the record (the robust batch of :mod:`cdqp.robust`). The same reading
-    as :func:`solve_batch_kernel`'s loop, which keeps the arrays in locals instead: it is
-    the hot path, and numba runs it about 1.4x faster that way (measured)."""
+@register_jitable(inline="always")
+def batch_sample_arrays(i, s, v, gap, v_ahead, a_ahead, ahead, ratio_in, position,
+                        exit_position, deadline, t, relaxed_in, use_gap, use_a, chain,
+                        use_dl, use_relaxed, out_a, need_ratio):
+    """Vehicle ``i`` of a validated batch (:class:`BatchInputs`' fields, held in the
+    caller's locals) as a :class:`Sample`, with its ``relaxed`` flag: the robust batch
+    of :mod:`cdqp.robust`. The same reading as :func:`solve_batch_kernel`'s loop, which
+    is the hot path and keeps it written out (measured faster that way). In a chain the
+    ``a_ahead`` is the action just written to ``out_a`` for the vehicle ahead."""
     has_ahead = False
     g_i = 0.0
     va_i = 0.0
-    if inp.use_gap:
-        g_i = inp.gap[i]
+    if use_gap:
+        g_i = gap[i]
         if not math.isnan(g_i):
             has_ahead = True
-            va_i = inp.v_ahead[i]
+            va_i = v_ahead[i]
         else:
             g_i = 0.0
     aa_i = math.nan
-    if inp.use_a:
-        aa_i = inp.a_ahead[i]
-    elif inp.chain and has_ahead:
-        j = inp.ahead[i]
+    if use_a:
+        aa_i = a_ahead[i]
+    elif chain and has_ahead:
+        j = ahead[i]
         if 0 <= j < i:
             aa_i = out_a[j]
     r = 0.0
     if has_ahead and need_ratio:
         if s.drag_code == 0:
-            r = inp.ratio[i]
+            r = ratio_in[i]
         else:
-            r = flow_ratio_builtin(s.drag_code, s.mp0, s.mp1, s.mp2, s.mp3, inp.v[i],
+            r = flow_ratio_builtin(s.drag_code, s.mp0, s.mp1, s.mp2, s.mp3, v[i],
                                    g_i if g_i > 0.0 else 0.0)
     has_dl = False
-    p_i = s_i = d_i = t_i = 0.0
-    if inp.use_dl:
-        d_i = inp.deadline[i]
+    p_i = 0.0
+    s_i = 0.0
+    d_i = 0.0
+    t_i = 0.0
+    if use_dl:
+        d_i = deadline[i]
         if not math.isnan(d_i):
             has_dl = True
-            p_i = inp.position[i]
-            s_i = inp.exit_position[i]
-            t_i = inp.t[i]
-    rel = inp.relaxed[i] if inp.use_relaxed else False
-    return Sample(inp.v[i], has_ahead, g_i, va_i, aa_i, r, has_dl, p_i, s_i, d_i, t_i), rel
-
-
-@register_jitable
-def write_batch(out, i, res):
-    """Write one vehicle's decision ``res`` (:func:`decide_sample`'s tuple) to ``out``."""
-    a, status, role, act, dropped, cond, violated, lo, hi, rel_out, g = res
-    out.accel[i] = a
-    out.status[i] = status
-    out.role[i] = role
-    out.active[i] = act
-    out.dropped[i] = dropped
-    out.conditions[i] = cond
-    out.violated[i] = violated
-    out.lo[i] = lo
-    out.hi[i] = hi
-    out.relaxed[i] = rel_out
-    out.g[i] = g
+            p_i = position[i]
+            s_i = exit_position[i]
+            t_i = t[i]
+    rel = False
+    if use_relaxed:
+        rel = relaxed_in[i]
+    return Sample(v[i], has_ahead, g_i, va_i, aa_i, r, has_dl, p_i, s_i, d_i, t_i), rel
 
 
 @register_jitable

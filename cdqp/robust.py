@@ -29,7 +29,6 @@ from __future__ import annotations
 import math
 
 import numba
-import numpy as np
 from numba.cpython.unsafe.tuple import tuple_setitem
 from numba.extending import register_jitable
 
@@ -39,7 +38,8 @@ from ._infra.numba_cache import invalidate_stale_cache
 SOURCES = (__file__, *K.SOURCES)
 invalidate_stale_cache(*SOURCES)
 
-__all__ = ["lag_step", "message_bound", "robust_rows", "solve_one_robust", "virtual_state"]
+__all__ = ["lag_step", "message_bound", "robust_rows", "solve_batch_robust", "solve_one_robust",
+           "virtual_state"]
 
 NAN = math.nan
 #: bit of ``oom`` that :func:`robust_rows` owns (the floor giving way)
@@ -47,7 +47,7 @@ _YIELD = 1 << K.SPEED_FLOOR_YIELDS
 
 
 @register_jitable
-def message_bound(a_cmd, a_actual, age, lag, dt, a_min):
+def message_bound(a_cmd, a_actual, age, lag, dt, a_min, e_dt=-1.0):
     r"""Lower bound [m/s^2] on the vehicle ahead's actual acceleration over the coming
     period, from its last message (docs/robustness.md, Lemma R2); NaN when the message
     tells nothing the worst case ``a_min`` does not.
@@ -62,6 +62,8 @@ def message_bound(a_cmd, a_actual, age, lag, dt, a_min):
     ``a_min`` no faster than ``e^{-t/tau}``: over the coming period it is at least
     ``a_min + (min(a_actual, a_e) - a_min) e^{-age/tau}``. Without ``a_actual`` the
     actual acceleration at the message's start may be ``a_min``: nothing is known.
+    ``e_dt``: ``e^{-dt/tau}`` if the caller has it (:meth:`cdqp.Uncertainty.packed_at`),
+    else (-1) computed.
     """
     if math.isnan(a_cmd):
         return NAN
@@ -69,7 +71,9 @@ def message_bound(a_cmd, a_actual, age, lag, dt, a_min):
         return a_cmd if age <= 0.0 else NAN
     if math.isnan(a_actual):
         return NAN
-    a_e = a_cmd + (a_actual - a_cmd) * math.exp(-dt / lag)
+    if e_dt < 0.0:
+        e_dt = math.exp(-dt / lag)
+    a_e = a_cmd + (a_actual - a_cmd) * e_dt
     m = a_actual if a_actual < a_e else a_e
     lb = m if age <= 0.0 else a_min + (m - a_min) * math.exp(-age / lag)
     if abs(lb - a_min) <= K.ANNOUNCE_TOL:
@@ -96,7 +100,7 @@ def virtual_state(s, u, x, a_own, age, a_actual):
     """The worst and the most favourable virtual states consistent with the measured
     sample ``x`` (docs/robustness.md, §2-§4).
 
-    ``u`` is :meth:`cdqp.Uncertainty.packed` as a tuple or array; ``a_own`` the own
+    ``u`` is :meth:`cdqp.Uncertainty.packed_at`'s tuple; ``a_own`` the own
     actual acceleration [m/s^2] (used with lag); ``age``/``a_actual`` the message's age
     [s] and the vehicle ahead's actual acceleration at its start (NaN: not sent).
 
@@ -138,7 +142,7 @@ def virtual_state(s, u, x, a_own, age, a_actual):
         va_lo, va_hi, ok_a = _clamp_box(va_lo, va_hi, v_min, v_max)
         consistent = consistent and ok_a
         if s.pred_model == K.PRED_COMMUNICATED:
-            a_p = message_bound(x.a_ahead, a_actual, age, lag, s.dt, s.a_min)
+            a_p = message_bound(x.a_ahead, a_actual, age, lag, s.dt, s.a_min, u[5])
             if (not math.isnan(a_p) and a_p >= s.a_min
                     and va_lo + a_p * s.dt < v_min - K.SPEED_TOL_K):
                 a_p = NAN  # it may reach v_min inside the period: the worst case bounds it
@@ -222,13 +226,14 @@ def solve_one_robust(packed, upacked, v, has_ahead, gap, v_ahead, a_ahead, ratio
                      has_deadline, position, exit_position, deadline, t, relaxed, tasks,
                      nominal, a_own, age, a_actual):
     """:func:`cdqp.kernel.solve_one` with an :class:`~cdqp.Uncertainty` (``upacked``,
-    its :meth:`~cdqp.Uncertainty.packed` as an array) and the robust state fields."""
+    :meth:`~cdqp.Uncertainty.packed_at` as a float64 array) and the robust state fields."""
     s = K.unpack_settings(packed)
+    u = (upacked[0], upacked[1], upacked[2], upacked[3], upacked[4], upacked[5])
     if has_ahead and s.drag_code != 0 and (tasks < 0 or (tasks & (K.TASK_FLOW
                                                                   | K.TASK_PAPER)) != 0):
         ratio = K.flow_ratio_builtin(s.drag_code, s.mp0, s.mp1, s.mp2, s.mp3, v,
                                      gap if gap > 0.0 else 0.0)
-    return decide_robust(s, upacked, K.Sample(v, has_ahead, gap, v_ahead, a_ahead, ratio,
+    return decide_robust(s, u, K.Sample(v, has_ahead, gap, v_ahead, a_ahead, ratio,
                                               has_deadline, position, exit_position,
                                               deadline, t),
                          a_own, age, a_actual, relaxed, tasks, nominal)
@@ -250,26 +255,57 @@ def lag_step(p, v, a, u, dt, lag):
     return p1, v1, a1
 
 
-@register_jitable
-def lag_at(p, v, a, u, t, lag):
-    """:func:`lag_step` at a time ``t`` inside the period (for in-period checks)."""
-    return lag_step(p, v, a, u, t, lag)
-
-
-def pack_uncertainty(u) -> np.ndarray:
-    """``u.packed()`` as the float64 array the compiled code reads."""
-    return np.array(u.packed(), dtype=np.float64)
-
-
 @numba.njit(cache=True, nogil=True)
 def solve_batch_robust(start, stop, s, u, inp, a_own, age, a_actual, tasks, out):
-    """:func:`cdqp.kernel.solve_batch_kernel` on the robust rows: ``u`` the packed
-    :class:`~cdqp.Uncertainty`, ``a_own``/``age``/``a_actual`` shape (N,) (0, 0, NaN
-    where not given)."""
-    need_ratio = tasks < 0 or (tasks & (K.TASK_FLOW | K.TASK_PAPER)) != 0
+    """:func:`cdqp.kernel.solve_batch_kernel` on the robust rows: ``u``
+    :meth:`~cdqp.Uncertainty.packed_at`'s tuple, ``a_own``/``age``/``a_actual`` shape
+    (N,) (0, 0, NaN where not given). The arrays are read into locals first, as there
+    (about 2x faster than through the records)."""
+    v = inp.v
+    gap = inp.gap
+    v_ahead = inp.v_ahead
+    a_ahead = inp.a_ahead
+    ahead = inp.ahead
+    ratio_in = inp.ratio
+    position = inp.position
+    exit_position = inp.exit_position
+    deadline = inp.deadline
+    t = inp.t
+    relaxed_in = inp.relaxed
     nominal = inp.nominal
+    use_gap = inp.use_gap
+    use_a = inp.use_a
+    chain = inp.chain
+    use_dl = inp.use_dl
+    use_relaxed = inp.use_relaxed
     out_a = out.accel
+    out_status = out.status
+    out_role = out.role
+    out_active = out.active
+    out_dropped = out.dropped
+    out_cond = out.conditions
+    out_violated = out.violated
+    out_lo = out.lo
+    out_hi = out.hi
+    out_relaxed = out.relaxed
+    out_g = out.g
+    need_ratio = tasks < 0 or (tasks & (K.TASK_FLOW | K.TASK_PAPER)) != 0
     for i in range(start, stop):
-        x, rel = K.batch_sample(i, s, inp, out_a, need_ratio)
-        K.write_batch(out, i, decide_robust(s, u, x, a_own[i], age[i], a_actual[i], rel,
-                                            tasks, nominal[i] if tasks >= 0 else math.nan))
+        x, rel = K.batch_sample_arrays(i, s, v, gap, v_ahead, a_ahead, ahead, ratio_in,
+                                       position, exit_position, deadline, t, relaxed_in,
+                                       use_gap, use_a, chain, use_dl, use_relaxed, out_a,
+                                       need_ratio)
+        a, status, role, act, dropped, cond, violated, lo, hi, rel_out, g = decide_robust(
+            s, u, x, a_own[i], age[i], a_actual[i], rel, tasks,
+            nominal[i] if tasks >= 0 else math.nan)
+        out_a[i] = a
+        out_status[i] = status
+        out_role[i] = role
+        out_active[i] = act
+        out_dropped[i] = dropped
+        out_cond[i] = cond
+        out_violated[i] = violated
+        out_lo[i] = lo
+        out_hi[i] = hi
+        out_relaxed[i] = rel_out
+        out_g[i] = g

@@ -274,6 +274,40 @@ def kernel_fields(state: Any) -> tuple | None:
             t, relaxed)
 
 
+def robust_kernel_fields(state: Any) -> tuple | None:
+    """:func:`kernel_fields` plus ``(a, a_ahead_age, a_ahead_actual)`` (``a`` NaN when
+    absent, age 0, actual NaN), straight from a plain ``dict`` of finite Python floats
+    that :class:`VehicleState` would accept; ``None`` for anything else (then
+    :func:`as_state` normalises or names the error)."""
+    if type(state) is not dict:
+        return None
+    if not state.keys() <= _FIELD_NAMES:
+        return None
+    rest = {k: state[k] for k in ROBUST_FIELDS if k in state}
+    if rest:
+        state = {k: x for k, x in state.items() if k not in rest}
+    f = kernel_fields(state)
+    if f is None:
+        return None
+    a = rest.get("a")
+    age = rest.get("a_ahead_age")
+    act = rest.get("a_ahead_actual")
+    if a is None:
+        a = _NAN
+    elif type(a) is not float or not (-_INF < a < _INF):
+        return None
+    communicated = "a_ahead" in state and state["a_ahead"] is not None
+    if age is None:
+        age = 0.0
+    elif (type(age) is not float or not (0.0 <= age < _INF)) or not communicated:
+        return None
+    if act is None:
+        act = _NAN
+    elif (type(act) is not float or not (-_INF < act < _INF)) or not communicated:
+        return None
+    return (*f, a, age, act)
+
+
 def state_fields(s: VehicleState) -> tuple:
     """:func:`kernel_fields` of a :class:`VehicleState` (always defined)."""
     has_ahead = s.gap is not None

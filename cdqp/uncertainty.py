@@ -140,6 +140,13 @@ class Uncertainty:
         """The bounds as a plain ``{name: value}`` dict."""
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
+    def packed_at(self, dt: float) -> tuple[float, float, float, float, float, float]:
+        """What the compiled code reads at the control period ``dt`` [s]: :meth:`packed`
+        and ``e^{-dt/tau}`` (-1 without lag), a tuple of floats (numba passes a tuple in
+        registers; an array would be reference-counted at every call)."""
+        tau = self.actuator_lag
+        return (*self.packed(), math.exp(-dt / tau) if tau > 0 else -1.0)
+
     def packed(self) -> tuple[float, float, float, float, float]:
         """``(gap_error, speed_error, comm_delay, actuator_lag, own_speed_error)`` for the
         compiled code."""

@@ -236,3 +236,31 @@ def test_own_speed_error_makes_the_floor_give_way_and_says_so():
     ctl = Controller(uncertainty=u)
     res = ctl.solve({"v": 20.2, "gap": P.delta + 0.01, "v_ahead": 20.0})
     assert "speed_floor_yields" in res.conditions and res.status == "recovery"
+
+
+def test_the_robust_dict_fast_path_equals_the_state_path():
+    """A plain dict of floats is read without building a VehicleState; anything odd goes
+    through VehicleState's validator, so answers and errors are the same."""
+    from cdqp import VehicleState
+
+    ctl = Controller(uncertainty=ALL)
+    rng = np.random.default_rng(9)
+    for _ in range(500):
+        st = {"v": float(rng.uniform(18, 35)), "a": float(rng.uniform(-3, 2))}
+        if rng.random() < 0.9:
+            st.update(gap=float(rng.uniform(-1, 60)), v_ahead=float(rng.uniform(18, 35)))
+            if rng.random() < 0.8:
+                st["a_ahead"] = float(rng.uniform(-3.5, 2.5))
+                if rng.random() < 0.7:
+                    st["a_ahead_age"] = float(rng.choice([0.0, 0.1, 0.3]))
+                if rng.random() < 0.5:
+                    st["a_ahead_actual"] = float(rng.uniform(-3, 2))
+        assert ctl.solve(st) == ctl.solve(VehicleState(**st))
+        assert ctl.filter(st, 1.0) == ctl.filter(VehicleState(**st), 1.0)
+    for bad, field in (({"v": 25.0, "a": math.nan}, "a"),
+                       ({"v": 25.0, "a": 0.0, "gap": 9.0, "v_ahead": 25.0,
+                         "a_ahead_age": 0.1}, "a_ahead_age"),
+                       ({"v": 25.0, "a": "0"}, "a")):
+        with pytest.raises(StateError) as e:
+            ctl.solve(bad)
+        assert e.value.field == field

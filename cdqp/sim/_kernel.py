@@ -134,8 +134,8 @@ class SimConfig(NamedTuple):
     imperfect: bool
     #: the robust controller faces them (else the nominal one)
     robust: bool
-    #: the bounds, :meth:`cdqp.Uncertainty.packed` as a float64 array
-    u: object
+    #: the bounds, :meth:`cdqp.Uncertainty.packed_at`'s tuple
+    u: tuple
     #: message loss probability, error mode (``imperfections.ERROR_MODES`` index),
     #: whether every delay is the longest, the error seed, message slots per vehicle
     loss: float

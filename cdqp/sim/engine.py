@@ -147,7 +147,7 @@ def _imperfections(sc: Scenario, seed: int) -> tuple:
     from .imperfections import ERROR_MODES
 
     unc = sc.uncertainty
-    u = np.array(unc.bounds.packed(), dtype=np.float64)
+    u = unc.bounds.packed_at(sc.params.dt)
     slots = math.ceil(unc.comm_delay / sc.params.dt) + 2
     return (bool(unc.active), unc.controller == "robust", u, float(unc.loss),
             ERROR_MODES.index(unc.errors), unc.delays == "longest",

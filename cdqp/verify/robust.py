@@ -328,7 +328,7 @@ def robust_rollouts(params: Params, model: Uncertainty, *, true: Uncertainty | N
     n_done = np.empty(states, np.int64)
     first_bad = np.full((states, 11), np.nan)
     min_speed = np.empty(states)
-    _rollouts(s, np.array(model.packed()), true.gap_error, true.speed_error,
+    _rollouts(s, model.packed_at(params.dt), true.gap_error, true.speed_error,
               float(true.packed()[4]), true.comm_delay, true.actuator_lag, float(loss),
               ERR_MODES.index(errors), bool(delay_worst), bool(robust),
               float(announce_bias), v, a, vp, ap, gap,
