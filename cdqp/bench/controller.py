@@ -200,7 +200,7 @@ def _breakdown(ctl: Controller, rng: np.random.Generator, repeat: int = 9,
     }
     if rctl is not None:
         rob = _robust_inputs(p, aa, rrng if rrng is not None else rng)
-        upacked = R.pack_uncertainty(rctl.uncertainty)
+        upacked = rctl.uncertainty.packed_at(p.dt)
 
         def robust_args(gap_, va_, aa_):
             return (0, n, rctl.settings, upacked, inputs(gap_, va_, aa_, dummy), *rob, -1,
