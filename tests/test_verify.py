@@ -167,6 +167,10 @@ def test_runner_counts_follow_config():
     ("[params]\nv_min = 32.5\n", "params.v_max"),
     ("[params]\na_min = -1e300\n", "a_min"),
     ("[verify]\nhorizon = 1e18\n", "horizon"),
+    ("[uncertainty]\ngap_error = -1\n", "uncertainty.gap_error"),
+    ("[uncertainty]\nbogus = 1\n", "uncertainty.bogus"),
+    ("[uncertainty]\nactuator_lag = \"x\"\n", "uncertainty.actuator_lag"),
+    ("[verify]\nloss = 1.5\n", "loss"),
 ])
 def test_bad_config_values_exit_2_naming_the_key(tmp_path, capsys, text, needle):
     cfg = tmp_path / "bad.toml"

@@ -172,9 +172,10 @@ class VerifyConfig:
 def load_config(path: str | os.PathLike) -> dict[str, Any]:
     """Read a TOML or JSON verify configuration into ``VerifyConfig`` keyword arguments.
 
-    The file has an optional ``[params]`` table (fields of :class:`cdqp.Params`) and an
-    optional ``[verify]`` table (fields of :class:`VerifyConfig`; ``dt`` may be given
-    for ``dts``).
+    The file has an optional ``[params]`` table (fields of :class:`cdqp.Params`), an
+    optional ``[uncertainty]`` table (fields of :class:`cdqp.Uncertainty`: the bounds of
+    the robust checks) and an optional ``[verify]`` table (fields of
+    :class:`VerifyConfig`; ``dt`` may be given for ``dts``).
 
     Raises
     ------
@@ -199,12 +200,12 @@ def load_config(path: str | os.PathLike) -> dict[str, Any]:
         raise ConfigError("config", str(p), f"is not valid TOML/JSON: {exc}") from None
     if not isinstance(data, dict):
         raise ConfigError("config", str(p), "must be a table of tables")
-    unknown = sorted(set(data) - {"params", "verify"})
+    unknown = sorted(set(data) - {"params", "verify", "uncertainty"})
     if unknown:
         raise ConfigError(unknown[0], data[unknown[0]],
-                          "unknown section; known: ['params', 'verify']")
+                          "unknown section; known: ['params', 'uncertainty', 'verify']")
     out: dict[str, Any] = {}
-    for section in ("params", "verify"):
+    for section in ("params", "verify", "uncertainty"):
         if section in data and not isinstance(data[section], dict):
             raise ConfigError(section, data[section], "must be a table")
     if "params" in data:
@@ -214,13 +215,22 @@ def load_config(path: str | os.PathLike) -> dict[str, Any]:
             raise ConfigError("params", data["params"], str(exc)) from None
         except ParameterError as exc:
             raise ConfigError(f"params.{exc.field}", exc.value, exc.rule) from None
+    if "uncertainty" in data:
+        table = dict(data["uncertainty"])
+        for k, x in table.items():
+            if not _is_number(x):
+                raise ConfigError(f"uncertainty.{k}", x, "must be a number")
+        try:
+            out["uncertainty"] = Uncertainty(**table)
+        except ParameterError as exc:
+            raise ConfigError(f"uncertainty.{exc.field}", exc.value, exc.rule) from None
     verify = dict(data.get("verify", {}))
     if "dt" in verify:
         verify["dts"] = verify.pop("dt")
     if "dts" in verify:  # one period or a list of them (checked by _check_type below)
         dts = verify["dts"]
         verify["dts"] = tuple(dts) if isinstance(dts, list | tuple) else (dts,)
-    allowed = {f.name for f in fields(VerifyConfig)} - {"params"}
+    allowed = {f.name for f in fields(VerifyConfig)} - {"params", "uncertainty"}
     bad = sorted(set(verify) - allowed)
     if bad:
         raise ConfigError(f"verify.{bad[0]}", verify[bad[0]],
@@ -236,7 +246,7 @@ def load_config(path: str | os.PathLike) -> dict[str, Any]:
 #: the most control periods one rollout may have (run time)
 MAX_ROLLOUT_STEPS = 1e6
 
-_INT_KEYS = ("samples", "continuous_samples", "seed", "workers")
+_INT_KEYS = ("samples", "continuous_samples", "seed", "workers", "robust_steps")
 _STR_KEYS = ("drag", "backend")
 _BOOL_KEYS = ("progress",)
 
