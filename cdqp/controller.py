@@ -485,7 +485,17 @@ class Controller:
         if self.uncertainty.actuator_lag > 0 and s.a is None:
             raise StateError("a", None, "is required with actuator_lag > 0 (the own "
                              "actual acceleration [m/s^2])")
+        if s.a_ahead is not None and s.a_ahead_age is None:
+            self._age_required()
         return robust_fields(s)
+
+    def _age_required(self) -> None:
+        """Under a delay bound a message without its age would be taken as this
+        period's: refuse it (docs/robustness.md, Lemma R2)."""
+        if self.uncertainty.comm_delay > 0:
+            raise StateError("a_ahead_age", None, "is required with a_ahead when "
+                             "comm_delay > 0 (how old the message is [s]; 0 for this "
+                             "period's; no message: leave a_ahead out)")
 
     def problem(self, state: VehicleState | Mapping[str, Any]) -> Problem1:
         """Problem 1 as built for ``state``, before the policy (for inspection).
@@ -648,11 +658,16 @@ class Controller:
             if self.strict:
                 s.check(self.params, True)
             f = (*state_fields(s), *self._robust_fields(s))
-        elif f[11] != f[11]:  # (NaN) no own acceleration given
-            if self.uncertainty.actuator_lag > 0:
-                raise StateError("a", None, "is required with actuator_lag > 0 (the own "
-                                 "actual acceleration [m/s^2])")
-            f = (*f[:11], 0.0, *f[12:])
+        else:
+            if f[11] != f[11]:  # (NaN) no own acceleration given
+                if self.uncertainty.actuator_lag > 0:
+                    raise StateError("a", None, "is required with actuator_lag > 0 (the "
+                                     "own actual acceleration [m/s^2])")
+                f = (*f[:11], 0.0, *f[12:])
+            if f[12] != f[12]:  # no message age
+                if f[4] == f[4]:  # (a message)
+                    self._age_required()
+                f = (*f[:12], 0.0, f[13])
         (v, has_ahead, gap, v_ahead, a_ahead, has_dl, pos, exit_pos, deadline, t, rel_in,
          a_own, age, a_act) = f
         ratio = 0.0
@@ -850,6 +865,8 @@ class Controller:
             if bad.any():
                 j = int(np.argmax(bad))
                 raise StateError(f"a[{j}]", float(a_own[j]), "must be finite [m/s^2]")
+        if age_in is None and use_a:
+            self._age_required()
         age = np.zeros(n) if age_in is None else _as_1d("a_ahead_age", age_in, n)
         act = np.full(n, np.nan) if act_in is None else _as_1d("a_ahead_actual", act_in, n)
         for name, arr, nan_ok in (("a_ahead_age", age, False),

@@ -275,8 +275,8 @@ def kernel_fields(state: Any) -> tuple | None:
 
 
 def robust_kernel_fields(state: Any) -> tuple | None:
-    """:func:`kernel_fields` plus ``(a, a_ahead_age, a_ahead_actual)`` (``a`` NaN when
-    absent, age 0, actual NaN), straight from a plain ``dict`` of finite Python floats
+    """:func:`kernel_fields` plus ``(a, a_ahead_age, a_ahead_actual)`` (NaN each when
+    absent), straight from a plain ``dict`` of finite Python floats
     that :class:`VehicleState` would accept; ``None`` for anything else (then
     :func:`as_state` normalises or names the error)."""
     if type(state) is not dict:
@@ -298,7 +298,7 @@ def robust_kernel_fields(state: Any) -> tuple | None:
         return None
     communicated = "a_ahead" in state and state["a_ahead"] is not None
     if age is None:
-        age = 0.0
+        age = _NAN  # (the caller decides: 0, or required under a delay bound)
     elif (type(age) is not float or not (0.0 <= age < _INF)) or not communicated:
         return None
     if act is None:

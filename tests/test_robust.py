@@ -192,11 +192,14 @@ def test_theorem_r_closed_loop(name, dt):
     p = P.replace(dt=dt)
     u = CASES[name]
     total = 0
-    for errors, seed in (("extreme", 1), ("worst", 2)):
+    for errors, seed, pred in (("extreme", 1, "communicated"),
+                               ("worst", 2, "communicated"),
+                               ("extreme", 3, "worst_case")):
         r = robust_rollouts(p, u, loss=0.3, errors=errors, delay_worst=errors == "worst",
-                            states=3000, steps=20, seed=seed)
+                            states=2000, steps=20, seed=seed, predecessor=pred)
         assert r.violations == 0, (errors, r.first_bad[~np.isnan(r.first_bad[:, 0])][:1])
-        assert r.empty == 0
+        assert r.empty == 0 and r.emergencies == 0
+        assert r.left_safe_set == 0  # the invariant itself, every period
         assert r.floor_yields == 0
         assert r.min_slack >= -1e-9
         total += r.steps
@@ -251,8 +254,7 @@ def test_the_robust_dict_fast_path_equals_the_state_path():
             st.update(gap=float(rng.uniform(-1, 60)), v_ahead=float(rng.uniform(18, 35)))
             if rng.random() < 0.8:
                 st["a_ahead"] = float(rng.uniform(-3.5, 2.5))
-                if rng.random() < 0.7:
-                    st["a_ahead_age"] = float(rng.choice([0.0, 0.1, 0.3]))
+                st["a_ahead_age"] = float(rng.choice([0.0, 0.1, 0.3]))
                 if rng.random() < 0.5:
                     st["a_ahead_actual"] = float(rng.uniform(-3, 2))
         assert ctl.solve(st) == ctl.solve(VehicleState(**st))
@@ -264,3 +266,23 @@ def test_the_robust_dict_fast_path_equals_the_state_path():
         with pytest.raises(StateError) as e:
             ctl.solve(bad)
         assert e.value.field == field
+
+
+def test_a_message_without_its_age_is_refused_under_a_delay_bound():
+    """Found by review: with comm_delay > 0 a missing age would be taken as this
+    period's, and an old command trusted (next state 0.85 m outside the set)."""
+    st = {"v": 30.0, "gap": 16.6742, "v_ahead": 25.0, "a_ahead": 2.0}
+    delayed = Controller(uncertainty=Uncertainty(comm_delay=0.3))
+    for state in (st, __import__("cdqp").VehicleState(**st)):
+        with pytest.raises(StateError) as e:
+            delayed.solve(state)
+        assert e.value.field == "a_ahead_age"
+    with pytest.raises(StateError) as e:
+        delayed.solve_batch(np.array([30.0]), np.array([16.6742]), np.array([25.0]),
+                            np.array([2.0]))
+    assert e.value.field == "a_ahead_age"
+    aged = delayed.solve({**st, "a_ahead_age": 0.2})
+    worst = delayed.solve({k: x for k, x in st.items() if k != "a_ahead"})
+    assert aged == worst  # the old message says nothing: the worst case
+    # without a delay bound the message is this period's (Assumption 3)
+    assert Controller(uncertainty=Uncertainty(gap_error=0.1)).solve(st).status == "optimal"

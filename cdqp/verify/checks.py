@@ -577,10 +577,12 @@ def _robust_entry(name: str, claim: str, res: RB.RobustRollouts, details: dict[s
                   *, empty_counts: bool = True) -> Entry:
     by_type = {"gap_below_delta": res.violations}
     if empty_counts:
-        by_type["empty_row_set"] = res.empty
+        by_type.update({"empty_row_set": res.empty, "emergency": res.emergencies,
+                        "left_safe_set": res.left_safe_set})
     info = {"steps_total": res.steps, "states_violating": res.states_violating,
             "worst_depth_m": res.worst_depth, "floor_yields": res.floor_yields,
-            "empty_row_sets": res.empty, "speed_floor_dip_m_s": res.floor_dip}
+            "empty_row_sets": res.empty, "emergencies": res.emergencies,
+            "left_safe_set": res.left_safe_set, "speed_floor_dip_m_s": res.floor_dip}
     info.update(details)
     worst = None
     bad = np.flatnonzero(~np.isnan(res.first_bad[:, 0]))
@@ -611,18 +613,24 @@ def check_robust(ctx: VerifyContext) -> Iterator[CheckResult]:
             if u.is_zero:
                 continue
             loss = cfg.loss if "comm_delay" in names else 0.0
-            for mode, delay_worst, n, off in (("extreme", False, ctx.n, 0),
-                                              ("worst", True, max(1, ctx.n // 4), 1)):
+            runs = [("extreme", False, ctx.n, 0, "communicated"),
+                    ("worst", True, max(1, ctx.n // 4), 1, "communicated")]
+            if name == "all":  # and without trusting any message
+                runs.append(("extreme", False, max(1, ctx.n // 4), 2, "worst_case"))
+            for mode, delay_worst, n, off, pred in runs:
                 res = RB.robust_rollouts(p, u, loss=loss, errors=mode,
                                          delay_worst=delay_worst, states=n,
-                                         steps=cfg.robust_steps,
+                                         steps=cfg.robust_steps, predecessor=pred,
                                          seed=cfg.seed + 900 + 10 * k + off)
+                tag = "" if pred == "communicated" else "/worst_case"
                 yield _check(_robust_entry(
-                    f"robust/{name}/{mode}/dt={dt:g}",
-                    "Theorem R: the true gap stays >= delta at every instant and the row "
-                    "set is never empty, for every error, delay, loss and lag within the "
-                    "bounds", res,
+                    f"robust/{name}/{mode}{tag}/dt={dt:g}",
+                    "Theorem R: the true gap stays >= delta at every instant, the row set "
+                    "is never empty (no emergency) and the true state stays in the lag's "
+                    "safe set, for every error, delay, loss and lag within the bounds",
+                    res,
                     {"dt": dt, "bounds": _bounds(u), "loss": loss, "errors": mode,
+                     "predecessor": pred,
                      "delays": "longest" if delay_worst else "uniform",
                      "steps_per_state": cfg.robust_steps}))
 

@@ -52,9 +52,15 @@ ERR_MODES = ("uniform", "worst", "extreme")
 GAP_TOL = 1e-9
 
 
+#: the vehicle ahead's behaviours: full braking, full throttle, random, held, and
+#: "bait and brake" (full throttle and full braking in turn, so that every message
+#: promises the opposite of what follows it)
+N_MODES = 5
+
+
 @numba.njit(cache=True)
-def _predecessor_command(mode, u_prev, z_p, s, r):
-    """The adversarial vehicle ahead's command for one period (within its rows); ``r``
+def _predecessor_command(mode, u_prev, z_p, s, r, k):
+    """The adversarial vehicle ahead's command for period ``k`` (within its rows); ``r``
     a uniform number in [0, 1)."""
     if mode == 0:
         u = s.a_min
@@ -62,8 +68,10 @@ def _predecessor_command(mode, u_prev, z_p, s, r):
         u = s.a_max
     elif mode == 2:
         u = s.a_min + (s.a_max - s.a_min) * r
-    else:
+    elif mode == 3:
         u = u_prev
+    else:
+        u = s.a_max if k % 2 == 0 else s.a_min
     lo = (s.v_min - z_p) / s.dt
     hi = (s.v_max - z_p) / s.dt
     if u < lo:
@@ -90,6 +98,39 @@ def _err(bound, mode, worst_sign, r):
 
 
 @numba.njit(cache=True)
+def _gap_at(t, gap, vp, ap, up, v, a, u, lag):
+    """True gap [m] at ``t`` into the period (both vehicles through the lag)."""
+    dpp, _v1, _a1 = R.lag_step(0.0, vp, ap, up, t, lag)
+    dpf, _v2, _a2 = R.lag_step(0.0, v, a, u, t, lag)
+    return gap + dpp - dpf
+
+
+@numba.njit(cache=True)
+def _refine_min(t_lo, t_hi, gap, vp, ap, up, v, a, u, lag):
+    """Minimum of the true gap on ``[t_lo, t_hi]`` by golden-section search (the gap is
+    unimodal between two samples of a fine grid around its smallest sample)."""
+    g = 0.6180339887498949
+    x1 = t_hi - g * (t_hi - t_lo)
+    x2 = t_lo + g * (t_hi - t_lo)
+    f1 = _gap_at(x1, gap, vp, ap, up, v, a, u, lag)
+    f2 = _gap_at(x2, gap, vp, ap, up, v, a, u, lag)
+    for _ in range(40):
+        if f1 < f2:
+            t_hi = x2
+            x2 = x1
+            f2 = f1
+            x1 = t_hi - g * (t_hi - t_lo)
+            f1 = _gap_at(x1, gap, vp, ap, up, v, a, u, lag)
+        else:
+            t_lo = x1
+            x1 = x2
+            f1 = f2
+            x2 = t_lo + g * (t_hi - t_lo)
+            f2 = _gap_at(x2, gap, vp, ap, up, v, a, u, lag)
+    return f1 if f1 < f2 else f2
+
+
+@numba.njit(cache=True)
 def _record(out, i, values):
     for j in range(len(values)):
         out[i, j] = values[j]
@@ -98,10 +139,12 @@ def _record(out, i, values):
 @numba.njit(cache=True, parallel=True)
 def _rollouts(s, u_model, gap_err, speed_err, own_err, delay, lag, loss, err_mode,
               delay_worst, robust, bias, v0, a0, vp0, ap0, gap0, n_steps, seed, min_slack,
-              n_viol, n_empty, n_yield, n_done, first_bad, min_speed):
+              n_viol, n_empty, n_yield, n_done, first_bad, min_speed, n_emerg, n_left):
     """Roll every initial state ``i`` for ``n_steps`` periods; per state: the smallest
     true ``gap - delta`` seen [m], the periods with a violation, with an empty row set
-    (``hard_infeasible``), with the speed floor yielding, and the periods run;
+    (``hard_infeasible``), with the speed floor yielding, and the periods run; the
+    periods answered ``emergency`` and those that ended outside the lag's safe set
+    (``n_emerg``, ``n_left``: both 0 under Theorem R);
     ``first_bad[i]`` the first bad period's inputs (period, measured ``v, gap, v_ahead``,
     own ``a``, message command, age, actual, true ``v, gap, v_ahead``; NaN if none), to
     replay it."""
@@ -115,7 +158,7 @@ def _rollouts(s, u_model, gap_err, speed_err, own_err, delay, lag, loss, err_mod
         ap = ap0[i]
         gap = gap0[i]
         up = ap
-        mode = int(4.0 * _u01(seed, i, 0, 0))
+        mode = int(N_MODES * _u01(seed, i, 0, 0))
         # message ring: send time, arrival time, command, actual acceleration
         m_sent = np.full(nbuf, -np.inf)
         m_arr = np.full(nbuf, np.inf)
@@ -126,12 +169,14 @@ def _rollouts(s, u_model, gap_err, speed_err, own_err, delay, lag, loss, err_mod
         viol = 0
         empty = 0
         yields = 0
+        emerg = 0
+        left = 0
         t = 0.0
         for k in range(n_steps):
             # the vehicle ahead decides and broadcasts (command, actual acceleration)
             if _u01(seed, i, k, 1) < 0.15:
-                mode = int(4.0 * _u01(seed, i, k, 2))
-            up = _predecessor_command(mode, up, vp + lag * ap, s, _u01(seed, i, k, 3))
+                mode = int(N_MODES * _u01(seed, i, k, 2))
+            up = _predecessor_command(mode, up, vp + lag * ap, s, _u01(seed, i, k, 3), k)
             slot = k % nbuf
             m_sent[slot] = t
             d = delay if delay_worst else delay * _u01(seed, i, k, 4)
@@ -176,30 +221,54 @@ def _rollouts(s, u_model, gap_err, speed_err, own_err, delay, lag, loss, err_mod
                                            a_act, v, gap, vp))
             if (cond >> K.SPEED_FLOOR_YIELDS) & 1:
                 yields += 1
+            if res[1] == K.EMERGENCY:
+                emerg += 1
             # the true motion over the period, checked inside it
             bad = False
             a0_k = a
             v0_k = v
             g0_k = gap
             vp0_k = vp
+            j_min = 0
+            g_min = gap
             for j in range(1, SUB + 1):
                 tj = dt * j / SUB
                 dpp, vpj, apj = R.lag_step(0.0, vp, ap, up, tj, lag)
                 dpf, vfj, afj = R.lag_step(0.0, v, a, u_f, tj, lag)
                 gj = gap + dpp - dpf
-                sl = gj - s.delta
-                if sl < worst_slack:
-                    worst_slack = sl
+                if gj < g_min:
+                    g_min = gj
+                    j_min = j
                 if vfj < slowest:
                     slowest = vfj
-                if sl < -GAP_TOL:
-                    bad = True
                 if j == SUB:
-                    gap = gj
-                    vp = vpj
-                    ap = apj
-                    v = vfj
-                    a = afj
+                    g_end = gj
+                    vp_end = vpj
+                    ap_end = apj
+                    v_end = vfj
+                    a_end = afj
+            # the minimum between the grid's instants, refined around its smallest one
+            if 0 < j_min < SUB:
+                g_ref = _refine_min(dt * (j_min - 1) / SUB, dt * (j_min + 1) / SUB, gap,
+                                    vp, ap, up, v, a, u_f, lag)
+                if g_ref < g_min:
+                    g_min = g_ref
+            sl = g_min - s.delta
+            if sl < worst_slack:
+                worst_slack = sl
+            if sl < -GAP_TOL:
+                bad = True
+            gap = g_end
+            vp = vp_end
+            ap = ap_end
+            v = v_end
+            a = a_end
+            # the next true state in the lag's safe set (Theorem R's invariant)
+            z = v + lag * a
+            sig = gap - lag * max(v - s.v_min, 0.0)
+            if K.rear_safety_sampled(z, sig, vp, s.v_min, s.a_min, s.delta, s.dt) \
+                    > K.SAFE_TOL or z < s.v_min - K.SPEED_TOL_K:
+                left += 1
             if bad:
                 viol += 1
                 if math.isnan(first_bad[i, 0]):
@@ -212,6 +281,8 @@ def _rollouts(s, u_model, gap_err, speed_err, own_err, delay, lag, loss, err_mod
             t = (k + 1) * dt
         min_slack[i] = worst_slack
         min_speed[i] = slowest
+        n_emerg[i] = emerg
+        n_left[i] = left
         n_viol[i] = viol
         n_empty[i] = empty
         n_yield[i] = yields
@@ -234,6 +305,10 @@ class RobustRollouts:
     empty: int
     #: periods in which the speed floor gave way to safety (own-speed error)
     floor_yields: int
+    #: periods answered ``emergency`` (0 from the safe set under Theorem R)
+    emergencies: int
+    #: periods that ended with the true state outside the lag's safe set ``T_tau``
+    left_safe_set: int
     #: smallest true ``gap - delta`` seen [m]
     min_slack: float
     #: depth of the worst violation [m] (0 if none)
@@ -328,14 +403,17 @@ def robust_rollouts(params: Params, model: Uncertainty, *, true: Uncertainty | N
     n_done = np.empty(states, np.int64)
     first_bad = np.full((states, 11), np.nan)
     min_speed = np.empty(states)
+    n_emerg = np.empty(states, np.int64)
+    n_left = np.empty(states, np.int64)
     _rollouts(s, model.packed_at(params.dt), true.gap_error, true.speed_error,
               float(true.packed()[4]), true.comm_delay, true.actuator_lag, float(loss),
               ERR_MODES.index(errors), bool(delay_worst), bool(robust),
               float(announce_bias), v, a, vp, ap, gap,
               int(steps), int(seed), min_slack, n_viol, n_empty, n_yield, n_done, first_bad,
-              min_speed)
+              min_speed, n_emerg, n_left)
     worst = float(min_slack.min()) if states else math.inf
     return RobustRollouts(states, int(n_done.sum()), int(n_viol.sum()),
                           int((n_viol > 0).sum()), int(n_empty.sum()), int(n_yield.sum()),
+                          int(n_emerg.sum()), int(n_left.sum()),
                           worst, max(0.0, -worst) if int(n_viol.sum()) else 0.0,
                           float(params.v_min - min_speed.min()) if states else 0.0, first_bad)
