@@ -635,20 +635,8 @@ class Controller:
         a, status, role, act, dropped, cond, violated, lo, hi, relaxed, g = _solve_one()(
             self._packed, v, has_ahead, gap, v_ahead, a_ahead, ratio, has_dl, pos,
             exit_pos, deadline, t, rel_in, tasks, nom)
-        message = ""
-        solve_time = 0.0
-        if not self.backend.is_closed_form and status != K.EMERGENCY:
-            s = as_state(state)
-            rows = self.rows(s, tasks < 0 or bool(tasks & (K.TASK_FLOW | K.TASK_PAPER)))
-            res = (a, status, role, act, dropped, cond, violated, lo, hi, relaxed)
-            problem, target = self._final(rows, res, tasks, nom)
-            a, act, status, message, solve_time = self._solve_with_backend(
-                rows.bounds, problem, target, lo, hi, status)
-        rows_of = K.ROW_NAMES_OF
-        return Result(a, K.STATUS_NAMES[status], K.ROLE_NAMES[role], rows_of[act],
-                      rows_of[dropped], K.COND_NAMES_OF[cond], rows_of[violated], lo, hi,
-                      relaxed, g, self.backend_name, message, solve_time, nominal,
-                      nominal is not None and a != nominal)
+        return self._result(state, (a, status, role, act, dropped, cond, violated, lo, hi,
+                                     relaxed, g), tasks, nominal)
 
     def _decide_robust(self, state, tasks: int, nominal: float | None) -> Result:
         """:meth:`_decide_one` on the robust rows (docs/robustness.md)."""
@@ -679,12 +667,20 @@ class Controller:
             _solve_one_robust()(self._packed, self._upacked, v, has_ahead, gap, v_ahead,
                                 a_ahead, ratio, has_dl, pos, exit_pos, deadline, t,
                                 rel_in, tasks, nom, a_own, age, a_act)
+        return self._result(state, (a, status, role, act, dropped, cond, violated, lo, hi,
+                                     relaxed, g), tasks, nominal)
+
+    def _result(self, state, res: tuple, tasks: int, nominal: float | None) -> Result:
+        """The :class:`Result` of one compiled decision ``res`` (``decide_sample``'s
+        tuple), re-solved by the QP backend unless it is the closed form or the answer
+        is an emergency (whose rows conflict: nothing to solve)."""
+        a, status, role, act, dropped, cond, violated, lo, hi, relaxed, g = res
         message = ""
         solve_time = 0.0
         if not self.backend.is_closed_form and status != K.EMERGENCY:
+            nom = math.nan if nominal is None else nominal
             rows = self.rows(state, tasks < 0 or bool(tasks & (K.TASK_FLOW | K.TASK_PAPER)))
-            res = (a, status, role, act, dropped, cond, violated, lo, hi, relaxed)
-            problem, target = self._final(rows, res, tasks, nom)
+            problem, target = self._final(rows, res[:10], tasks, nom)
             a, act, status, message, solve_time = self._solve_with_backend(
                 rows.bounds, problem, target, lo, hi, status)
         rows_of = K.ROW_NAMES_OF
