@@ -31,6 +31,7 @@ True
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import os
@@ -58,6 +59,9 @@ from .state import (
 from .uncertainty import Uncertainty
 
 __all__ = ["BatchResult", "Controller", "Result"]
+
+#: the fields a message from the vehicle ahead fills (unused by the worst-case model)
+_MESSAGE_FIELDS = ("a_ahead", "a_ahead_age", "a_ahead_actual")
 
 
 @dataclass(slots=True, unsafe_hash=True)
@@ -345,7 +349,9 @@ class Controller:
     predecessor : {"communicated", "worst_case"}
         What the vehicle assumes the vehicle ahead does over the coming period: its
         communicated ``a_ahead`` (Assumption 3; the worst case is used when a state
-        has no ``a_ahead``), or ``a_min`` (no communication).
+        has no ``a_ahead``), or ``a_min`` (no communication; then the message fields
+        ``a_ahead``, ``a_ahead_age``, ``a_ahead_actual`` of a state or a batch are
+        ignored, not validated).
     leader_policy : {"brake", "cruise"}
         A leader's choice among feasible actions: ``brake`` (the paper's simulation,
         ``a_min`` until ``v_min``) or ``cruise`` (closest to 0).
@@ -466,7 +472,7 @@ class Controller:
             Every bound of :data:`cdqp.kernel.ROWS`, the safety and deadline functions
             and the out-of-model conditions.
         """
-        st = as_state(state)
+        st = as_state(self._own(state))
         v, has_ahead, gap, v_ahead, a_ahead, has_dl, pos, exit_pos, deadline, t, _ = \
             state_fields(st)
         ratio = self._ratio(v, gap) if has_ahead and need_ratio else 0.0
@@ -478,6 +484,21 @@ class Controller:
             return R.robust_rows_nb(self.settings, self._utuple, x,
                                     *self._robust_fields(st))
         return K.build_rows(self.settings, x)
+
+    def _own(self, state: Any) -> Any:
+        """``state`` as this controller reads it: under the worst-case predecessor model
+        the message fields (``a_ahead``, ``a_ahead_age``, ``a_ahead_actual``) are not
+        used, so they are dropped, not validated (a stack may pass whatever it has)."""
+        if self._pred != K.PRED_WORST_CASE:
+            return state
+        if type(state) is dict or isinstance(state, Mapping):
+            if any(k in state for k in _MESSAGE_FIELDS):
+                return {k: x for k, x in state.items() if k not in _MESSAGE_FIELDS}
+            return state
+        if isinstance(state, VehicleState) and state.a_ahead is not None:
+            return dataclasses.replace(state, a_ahead=None, a_ahead_age=None,
+                                       a_ahead_actual=None)
+        return state
 
     def _robust_fields(self, s: VehicleState) -> tuple[float, float, float]:
         """The robust kernel's ``(a, a_ahead_age, a_ahead_actual)`` of ``s``; ``a`` is
@@ -512,7 +533,7 @@ class Controller:
         -------
         Problem1
         """
-        s = as_state(state)
+        s = as_state(self._own(state))
         if self.strict:
             s.check(self.params, self._form == K.FORM_SAMPLED)
         bounds = self.rows(s).bounds
@@ -613,6 +634,7 @@ class Controller:
 
     def _decide_one(self, state, tasks: int, nominal: float | None) -> Result:
         """:meth:`solve` (``tasks < 0``) or :meth:`filter` of ``nominal``."""
+        state = self._own(state)
         if self.robust:
             return self._decide_robust(state, tasks, nominal)
         f = None if self.strict else kernel_fields(state)  # a plain dict: no dataclass
@@ -716,7 +738,7 @@ class Controller:
         (Problem1, float)
             The rows kept and the objective's target [m/s^2].
         """
-        s = as_state(state)
+        s = as_state(self._own(state))
         if a_nominal is None:
             code, nominal = -1, math.nan
         else:
@@ -895,6 +917,9 @@ class Controller:
         if out is not None and not isinstance(out, BatchResult):
             raise StateError("out", type(out).__name__,
                              "must be a BatchResult from an earlier solve_batch call")
+        if self._pred == K.PRED_WORST_CASE:  # messages unused: ignored, not validated
+            a_ahead = None
+            robust_in = (robust_in[0], None, None)
         v = _as_1d("v", v)
         n = v.shape[0]
         dummy = np.zeros(1)

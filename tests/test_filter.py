@@ -239,6 +239,10 @@ def test_out_of_model_states_get_an_action_and_a_status(state, status, condition
         strict = Controller(P, strict=True, predecessor=ctl.predecessor)
         if 0.0 <= state.get("gap", 1.0) < P.delta and condition == "unsafe_state":
             assert strict.filter(state, nominal).status == "emergency"  # as before
+        elif condition == "announcement_out_of_model" and ctl is WORST:
+            # the worst-case model does not use a_ahead: ignored, not validated
+            bare = {k: x for k, x in state.items() if k != "a_ahead"}
+            assert strict.filter(state, nominal) == strict.filter(bare, nominal)
         else:
             with pytest.raises(StateError):
                 strict.filter(state, nominal)
