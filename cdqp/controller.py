@@ -373,6 +373,14 @@ class Controller:
         made robust to (docs/robustness.md, Theorem R; sampled form only). ``None`` or
         all bounds 0: the nominal controller, bit for bit. With ``actuator_lag > 0``
         every state needs its actual acceleration ``a``.
+    speed_tol : float
+        Speeds [m/s] within this distance of ``v_min``/``v_max`` count as on the bound
+        (not out of the model, not refused by ``strict``), in ``[0, 1e-3]``; default
+        1e-9, the rounding of ``v + a dt`` in float64. A caller whose states make a
+        float32 round trip (gymnasium) needs about 1e-6 times the speed: 5e-5 at
+        33 m/s. A state within the tolerance is answered as if on the bound, so the
+        vehicle ahead may sit that much below ``v_min``; its effect on the gap is of that
+        order over a braking manoeuvre.
 
     Raises
     ------
@@ -386,7 +394,8 @@ class Controller:
                  form: str = "sampled", predecessor: str = "communicated",
                  leader_policy: str = "brake", backend: str = "closed_form",
                  backend_options: Mapping[str, Any] | None = None,
-                 strict: bool = False, uncertainty: Uncertainty | None = None) -> None:
+                 strict: bool = False, uncertainty: Uncertainty | None = None,
+                 speed_tol: float = K.SPEED_TOL) -> None:
         self.params = params if params is not None else Params()
         if not isinstance(self.params, Params):
             raise ParameterError("params", type(self.params).__name__, "must be a Params")
@@ -415,8 +424,13 @@ class Controller:
         self.backend = get_backend(backend, **opts)
         self.backend_name = backend
         #: the packed settings every compiled kernel reads (built once)
+        tol = check_finite("speed_tol", speed_tol)
+        if not 0.0 <= tol <= 1e-3:
+            raise ParameterError("speed_tol", speed_tol, "must be in [0, 1e-3] m/s (a "
+                                 "rounding allowance, not a change of the model)")
+        self.speed_tol = tol
         self.settings: K.Settings = K.make_settings(self.params, self.drag, self._form,
-                                                    self._pred, self._leader)
+                                                    self._pred, self._leader, tol)
         self._packed = K.pack_settings(self.settings)  # (the scalar path's fast argument)
         if uncertainty is not None and not isinstance(uncertainty, Uncertainty):
             raise ParameterError("uncertainty", type(uncertainty).__name__,
@@ -440,7 +454,9 @@ class Controller:
                 f"form={self.form!r}, predecessor={self.predecessor!r}, "
                 f"leader_policy={self.leader_policy!r}, backend={self.backend_name!r}, "
                 f"strict={self.strict!r}"
-                + (f", uncertainty={self.uncertainty!r})" if self.robust else ")"))
+                + (f", uncertainty={self.uncertainty!r}" if self.robust else "")
+                + (f", speed_tol={self.speed_tol!r})" if self.speed_tol != K.SPEED_TOL
+                   else ")"))
 
     # ---- scalar path ---------------------------------------------------------------
     def _ratio(self, v: float, gap: float) -> float:
@@ -535,7 +551,7 @@ class Controller:
         """
         s = as_state(self._own(state))
         if self.strict:
-            s.check(self.params, self._form == K.FORM_SAMPLED)
+            s.check(self.params, self._form == K.FORM_SAMPLED, self.speed_tol)
         bounds = self.rows(s).bounds
         excl = K.FLOW_LEADER if s.has_ahead else K.FLOW
         mask = K.ALL_MASK & ~(1 << excl)
@@ -645,7 +661,7 @@ class Controller:
                 # (docs/robustness.md): the robust rows, with every bound 0
                 return self._decide_robust(s, tasks, nominal)
             if self.strict:
-                s.check(self.params, self._form == K.FORM_SAMPLED)
+                s.check(self.params, self._form == K.FORM_SAMPLED, self.speed_tol)
             f = state_fields(s)
         v, has_ahead, gap, v_ahead, a_ahead, has_dl, pos, exit_pos, deadline, t, rel_in = f
         ratio = 0.0
@@ -666,7 +682,7 @@ class Controller:
         if f is None:
             s = as_state(state)
             if self.strict:
-                s.check(self.params, True)
+                s.check(self.params, True, self.speed_tol)
             f = (*state_fields(s), *self._robust_fields(s))
         else:
             if f[11] != f[11]:  # (NaN) no own acceleration given

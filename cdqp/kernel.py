@@ -283,16 +283,21 @@ class Settings(NamedTuple):
     mp1: float
     mp2: float
     mp3: float
+    #: states within this distance [m/s] of a speed bound are taken as on it
+    #: (``Controller(speed_tol=...)``; default :data:`SPEED_TOL`)
+    speed_tol: float
 
 
 def make_settings(params: Any, drag: Any, form: int = 0, pred_model: int = 0,
-                  leader_policy: int = 0) -> Settings:
-    """:class:`Settings` of a :class:`cdqp.Params`, a drag model and the option codes."""
+                  leader_policy: int = 0, speed_tol: float = SPEED_TOL) -> Settings:
+    """:class:`Settings` of a :class:`cdqp.Params`, a drag model, the option codes and
+    the speed tolerance [m/s]."""
     p = params
-    mp = tuple(float(x) for x in drag.kernel_params())
+    mp0, mp1, mp2, mp3 = (float(x) for x in drag.kernel_params())
     return Settings(int(form), int(pred_model), int(leader_policy), float(p.v_min),
                     float(p.v_max), float(p.a_min), float(p.a_max), float(p.delta),
-                    float(p.dt), float(p.safety_eps), int(drag.kernel_code), *mp)
+                    float(p.dt), float(p.safety_eps), int(drag.kernel_code), mp0, mp1, mp2,
+                    mp3, float(speed_tol))
 
 
 @register_jitable
@@ -300,7 +305,7 @@ def worst_case_of(s):
     """``s`` with the worst-case predecessor model (compiled code too)."""
     return Settings(s.form, PRED_WORST_CASE, s.leader_policy, s.v_min, s.v_max, s.a_min,
                     s.a_max, s.delta, s.dt, s.safety_eps, s.drag_code, s.mp0, s.mp1, s.mp2,
-                    s.mp3)
+                    s.mp3, s.speed_tol)
 
 
 class Sample(NamedTuple):
@@ -577,8 +582,9 @@ def build_rows(s, x):
     sampled = form == FORM_SAMPLED
     oom = 0
     lo_accel = a_min
-    below = v < v_min - SPEED_TOL_K
-    above = v > v_max + SPEED_TOL_K
+    tol = s.speed_tol
+    below = v < v_min - tol
+    above = v > v_max + tol
     stop = -v / dt  # no reversing: v + a dt >= 0 (binds only when v < |a_min| dt)
     if stop > lo_accel:
         lo_accel = stop
@@ -607,24 +613,24 @@ def build_rows(s, x):
     g = -INF
     if has_ahead:
         floor = v_min
-        if v_ahead > v_max + SPEED_TOL_K:
+        if v_ahead > v_max + tol:
             oom |= 1 << AHEAD_ABOVE_MAX  # only makes the follower safer: accepted
-        if v_ahead < v_min - SPEED_TOL_K:
+        if v_ahead < v_min - tol:
             oom |= 1 << AHEAD_BELOW_MIN
             floor = 0.0
         communicated = s.pred_model == PRED_COMMUNICATED and not math.isnan(a_ahead)
         if communicated:
             v_next = v_ahead + a_ahead * dt
             if a_ahead > a_max + ANNOUNCE_TOL or (
-                    sampled and v_next > max(v_max, v_ahead) + SPEED_TOL_K + ANNOUNCE_TOL):
+                    sampled and v_next > max(v_max, v_ahead) + tol + ANNOUNCE_TOL):
                 # more optimistic than the model allows: the worst case instead
                 oom |= 1 << ANNOUNCEMENT_OUT_OF_MODEL
                 communicated = False
             elif a_ahead < a_min - ANNOUNCE_TOL or (
-                    sampled and v_next < v_min - SPEED_TOL_K - ANNOUNCE_TOL):
+                    sampled and v_next < v_min - tol - ANNOUNCE_TOL):
                 # harder than the worst case: used as announced
                 oom |= 1 << ANNOUNCEMENT_OUT_OF_MODEL
-                if sampled and v_next < v_min - SPEED_TOL_K - ANNOUNCE_TOL:
+                if sampled and v_next < v_min - tol - ANNOUNCE_TOL:
                     floor = 0.0
         a_p = a_ahead if communicated else a_min
         flow = x.ratio * (v - v_ahead)
@@ -1316,8 +1322,8 @@ def validate_batch(start, stop, s, inp, strict):
     accepts physical states outside the model (speeds outside their bounds, a negative
     gap, an out-of-model announcement): only malformed numbers are refused.
     """
-    v_lo = s.v_min - SPEED_TOL_K
-    v_hi = s.v_max + SPEED_TOL_K
+    v_lo = s.v_min - s.speed_tol
+    v_hi = s.v_max + s.speed_tol
     a_lo = s.a_min
     a_hi = s.a_max
     dt = s.dt
@@ -1570,7 +1576,7 @@ def pack_settings(s: Settings) -> Any:
 def unpack_settings(p):
     """:class:`Settings` from :func:`pack_settings`'s array (compiled code too)."""
     return Settings(int(p[0]), int(p[1]), int(p[2]), p[3], p[4], p[5], p[6], p[7], p[8],
-                    p[9], int(p[10]), p[11], p[12], p[13], p[14])
+                    p[9], int(p[10]), p[11], p[12], p[13], p[14], p[15])
 
 
 @numba.njit(cache=True)

@@ -82,11 +82,11 @@ def message_bound(a_cmd, a_actual, age, lag, dt, a_min, e_dt=-1.0):
 
 
 @register_jitable
-def _clamp_box(lo, hi, v_min, v_max):
+def _clamp_box(lo, hi, v_min, v_max, tol):
     """``[lo, hi]`` cut to ``[v_min, v_max]`` when they meet (the true speed of a state
     in the safe set is in the bounds, to the kernel's speed tolerance), with whether
     they do."""
-    if hi >= v_min - K.SPEED_TOL_K and lo <= v_max + K.SPEED_TOL_K:
+    if hi >= v_min - tol and lo <= v_max + tol:
         if lo < v_min:
             lo = v_min
         if hi > v_max:
@@ -120,10 +120,10 @@ def virtual_state(s, u, x, a_own, age, a_actual):
     v_hi = x.v + e_own
     if v_lo < 0.0:
         v_lo = 0.0
-    v_lo, v_hi, ok_v = _clamp_box(v_lo, v_hi, v_min, v_max)
+    v_lo, v_hi, ok_v = _clamp_box(v_lo, v_hi, v_min, v_max, s.speed_tol)
     z_lo = v_lo + lag * a_own
     z_hi = v_hi + lag * a_own
-    z_lo, z_hi, ok_z = _clamp_box(z_lo, z_hi, v_min, v_max)
+    z_lo, z_hi, ok_z = _clamp_box(z_lo, z_hi, v_min, v_max, s.speed_tol)
     consistent = ok_v and ok_z
     gap_lo = x.gap
     gap_hi = x.gap
@@ -139,12 +139,12 @@ def virtual_state(s, u, x, a_own, age, a_actual):
         va_hi = x.v_ahead + e_v
         if va_lo < 0.0:
             va_lo = 0.0
-        va_lo, va_hi, ok_a = _clamp_box(va_lo, va_hi, v_min, v_max)
+        va_lo, va_hi, ok_a = _clamp_box(va_lo, va_hi, v_min, v_max, s.speed_tol)
         consistent = consistent and ok_a
         if s.pred_model == K.PRED_COMMUNICATED:
             a_p = message_bound(x.a_ahead, a_actual, age, lag, s.dt, s.a_min, u[5])
             if (not math.isnan(a_p) and a_p >= s.a_min
-                    and va_lo + a_p * s.dt < v_min - K.SPEED_TOL_K):
+                    and va_lo + a_p * s.dt < v_min - s.speed_tol):
                 a_p = NAN  # it may reach v_min inside the period: the worst case bounds it
     worst = K.Sample(z_hi, x.has_ahead, gap_lo, va_lo, a_p, x.ratio, x.has_deadline,
                      x.position + lag * x.v, x.exit_position, x.deadline, x.t)

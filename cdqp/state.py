@@ -167,7 +167,8 @@ class VehicleState:
             raise StateError("v_ahead", None, "v_hat needs a vehicle ahead")
         return self.v - self.v_ahead
 
-    def check(self, params: Params, sampled: bool = True) -> None:
+    def check(self, params: Params, sampled: bool = True,
+              speed_tol: float = SPEED_TOL) -> None:
         """Check the state against ``params`` (speed bounds, communicated action).
 
         Parameters
@@ -177,6 +178,9 @@ class VehicleState:
             Whether the action is held for a period ``dt`` (sampled form). Only then
             must ``a_ahead`` keep the vehicle ahead within its speed bounds over the
             period; in continuous time it is an instantaneous rate.
+        speed_tol : float
+            Speeds within this distance [m/s] of a bound count as on it
+            (``Controller(speed_tol=...)``).
 
         Raises
         ------
@@ -189,7 +193,7 @@ class VehicleState:
         """
         if self.gap is not None and self.gap < 0:
             raise StateError("gap", self.gap, "must be >= 0 [m] (bumper-to-bumper distance)")
-        lo, hi = params.v_min - SPEED_TOL, params.v_max + SPEED_TOL
+        lo, hi = params.v_min - speed_tol, params.v_max + speed_tol
         if not lo <= self.v <= hi:
             raise StateError("v", self.v,
                              f"must be within [v_min, v_max] = [{params.v_min}, "

@@ -52,3 +52,36 @@ def test_a_vehicle_state_with_a_message_is_read_without_it_under_the_worst_case(
     assert ctl.solve(s) == ctl.solve(VehicleState(**STATE))
     with pytest.raises(StateError):
         Controller(strict=True).solve(s)
+
+
+def test_a_configurable_speed_tolerance_for_float32_callers():
+    """gymnasium's float32 round trip leaves speeds ~5e-8 past a bound: within a
+    configured tolerance they count as on the bound; the default is unchanged."""
+    from cdqp import Params
+    from cdqp.errors import ParameterError
+
+    p = Params()
+    over = float(np.float32(p.v_max)) + 4e-6  # 33.000004: a float32 neighbour
+    st = {"v": over, "gap": 80.0, "v_ahead": 30.0}
+    default, loose = Controller(), Controller(speed_tol=1e-5)
+    assert "speed_above_max" in default.solve(st).conditions
+    r = loose.solve(st)
+    assert "speed_above_max" not in r.conditions and r.status == "optimal"
+    assert r.accel <= (p.v_max - over) / p.dt + 1e-12  # still pulled back onto v_max
+    with pytest.raises(StateError):
+        Controller(strict=True).solve(st)
+    assert Controller(strict=True, speed_tol=1e-5).solve(st).status == "optimal"
+    b = loose.solve_batch(np.array([over]), np.array([80.0]), np.array([30.0]))
+    assert b[0].status == "optimal"
+    with pytest.raises(StateError):
+        Controller(strict=True).solve_batch(np.array([over]))
+    Controller(strict=True, speed_tol=1e-5).solve_batch(np.array([over]))
+    for bad in (-1e-9, 1e-2, math.nan, "1e-6"):
+        with pytest.raises(ParameterError) as e:
+            Controller(speed_tol=bad)
+        assert e.value.field == "speed_tol"
+    # the default is today's controller
+    v, gap, va = np.array([25.0, 20.0 - 5e-10]), np.array([9.0, 30.0]), np.array([24.0, 21.0])
+    x, y = Controller().solve_batch(v, gap, va), Controller(speed_tol=1e-9).solve_batch(v, gap, va)
+    for s1, s2 in zip(x.arrays(), y.arrays(), strict=True):
+        assert np.array_equal(s1, s2)

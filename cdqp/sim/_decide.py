@@ -131,7 +131,7 @@ def _pair_ok(s, v, gap, v_ahead, lag, a):
     if lag > 0.0:
         gap = gap - lag * max(v - s.v_min, 0.0)
         v = v + lag * a
-        if not (s.v_min - K.SPEED_TOL_K <= v <= s.v_max + K.SPEED_TOL_K):
+        if not (s.v_min - s.speed_tol <= v <= s.v_max + s.speed_tol):
             return False
     if s.form == K.FORM_SAMPLED:
         g = K.rear_safety_sampled(v, gap, v_ahead, s.v_min, s.a_min, s.delta, s.dt)
