@@ -60,6 +60,8 @@ from .uncertainty import Uncertainty
 
 __all__ = ["BatchResult", "Controller", "Result"]
 
+#: the largest actual acceleration [m/s^2] a state may carry (beyond it: malformed)
+MAX_ACCEL = 1e3
 #: the fields a message from the vehicle ahead fills (unused by the worst-case model)
 _MESSAGE_FIELDS = ("a_ahead", "a_ahead_age", "a_ahead_actual")
 
@@ -524,7 +526,23 @@ class Controller:
                              "actual acceleration [m/s^2])")
         if s.a_ahead is not None and s.a_ahead_age is None:
             self._age_required()
-        return robust_fields(s)
+        f = robust_fields(s)
+        self._check_accels(f[0], f[2])
+        return f
+
+    def _check_accels(self, a: float, a_actual: float) -> None:
+        """An own or a vehicle ahead's actual acceleration [m/s^2] must be physical
+        (``|a| <= MAX_ACCEL``); a strict controller wants it within ``[a_min, a_max]``."""
+        p = self.params
+        for name, x in (("a", a), ("a_ahead_actual", a_actual)):
+            if x != x:  # (NaN: not given)
+                continue
+            if abs(x) > MAX_ACCEL:
+                raise StateError(name, x, f"must be a physical acceleration, |{name}| <= "
+                                 f"{MAX_ACCEL:g} m/s^2")
+            if self.strict and not p.a_min - 1e-9 <= x <= p.a_max + 1e-9:
+                raise StateError(name, x, f"must be within [a_min, a_max] = [{p.a_min}, "
+                                 f"{p.a_max}] m/s^2 (eq. aConst)")
 
     def _age_required(self) -> None:
         """Under a delay bound a message without its age would be taken as this
@@ -694,6 +712,7 @@ class Controller:
                 if f[4] == f[4]:  # (a message)
                     self._age_required()
                 f = (*f[:12], 0.0, f[13])
+            self._check_accels(f[11], f[13])
         (v, has_ahead, gap, v_ahead, a_ahead, has_dl, pos, exit_pos, deadline, t, rel_in,
          a_own, age, a_act) = f
         ratio = 0.0
@@ -919,6 +938,15 @@ class Controller:
                 rule = "must be finite and >= 0 [s]" if name == "a_ahead_age" else \
                     "must be finite [m/s^2] (NaN: not sent)"
                 raise StateError(f"{name}[{j}]", float(arr[j]), rule)
+        for name, arr in (("a", a_own), ("a_ahead_actual", act)):
+            with np.errstate(invalid="ignore"):
+                bad = np.abs(arr) > MAX_ACCEL
+                if self.strict:
+                    bad |= (arr < self.params.a_min - 1e-9) | (arr > self.params.a_max + 1e-9)
+            if bad.any():
+                j = int(np.argmax(bad))
+                self._check_accels(*((float(arr[j]), math.nan) if name == "a"
+                                     else (math.nan, float(arr[j]))))
         return (np.ascontiguousarray(a_own, dtype=float),
                 np.ascontiguousarray(age, dtype=float),
                 np.ascontiguousarray(act, dtype=float))
@@ -1015,6 +1043,8 @@ class Controller:
             arrays = _alloc(n)
         kernel: Any
         args: tuple
+        if not self.robust and any(x is not None for x in robust_in):
+            self._robust_arrays(n, use_a, robust_in)  # validated like the scalar path's
         aged = (robust_in[1] is not None and self._form == K.FORM_SAMPLED
                 and bool(np.any(np.asarray(robust_in[1]) != 0)))
         if self.robust or aged:

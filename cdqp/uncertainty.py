@@ -17,7 +17,12 @@ from typing import Any
 from .errors import ParameterError
 from .params import Params, check_finite
 
-__all__ = ["Uncertainty"]
+__all__ = ["MAX_SHIFT", "Uncertainty"]
+
+#: the longest gap shift [m] the robust rows accept (``gap_error`` and
+#: ``actuator_lag (v_max - v_min)``): beyond it float64 rounding of the shifted gaps
+#: approaches the safe set's tolerance
+MAX_SHIFT = 1e4
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,6 +82,10 @@ class Uncertainty:
         if len(args) > len(names):
             raise ParameterError("Uncertainty", args, f"takes at most {len(names)} "
                                  f"positional values ({', '.join(names)})")
+        for name in names[:len(args)]:
+            if name in kwargs:
+                raise ParameterError(name, kwargs[name], "given twice (by position and "
+                                     "by name)")
         for key in kwargs:
             if key not in names:
                 raise ParameterError(str(key), kwargs[key],
@@ -114,9 +123,22 @@ class Uncertainty:
         ------
         ParameterError
             If ``2 speed_error`` reaches ``v_max - v_min`` (no measured speed could then
-            be placed inside the bounds), or ``actuator_lag`` is so large against ``dt``
-            that ``exp(-dt/tau)`` rounds to 1 (the lag would then be an integrator).
+            be placed inside the bounds), ``gap_error`` or
+            ``actuator_lag (v_max - v_min)`` exceeds :data:`MAX_SHIFT` m (rounding), or
+            ``actuator_lag`` is so large against ``dt`` that ``exp(-dt/tau)`` rounds to 1.
         """
+        if not isinstance(params, Params):
+            raise ParameterError("params", type(params).__name__, "must be a cdqp.Params")
+        # the robust rows shift gaps by these lengths: keep their rounding far below the
+        # safe set's tolerance (1e-9 m)
+        for name, length in (("gap_error", self.gap_error),
+                             ("actuator_lag", self.actuator_lag
+                              * (params.v_max - params.v_min))):
+            if length > MAX_SHIFT:
+                raise ParameterError(name, getattr(self, name),
+                                     f"shifts the gap by {length:.3g} m; at most "
+                                     f"{MAX_SHIFT:g} m (the rounding of larger shifts "
+                                     "reaches the safe set's 1e-9 m tolerance)")
         for name in ("speed_error", "own_speed_error"):
             e = getattr(self, name)
             if 2.0 * e >= params.v_max - params.v_min:
@@ -144,6 +166,9 @@ class Uncertainty:
         """What the compiled code reads at the control period ``dt`` [s]: :meth:`packed`
         and ``e^{-dt/tau}`` (-1 without lag), a tuple of floats (numba passes a tuple in
         registers; an array would be reference-counted at every call)."""
+        dt = check_finite("dt", dt)
+        if dt <= 0:
+            raise ParameterError("dt", dt, "must be > 0 [s]")
         tau = self.actuator_lag
         return (*self.packed(), math.exp(-dt / tau) if tau > 0 else -1.0)
 

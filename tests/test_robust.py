@@ -286,3 +286,38 @@ def test_a_message_without_its_age_is_refused_under_a_delay_bound():
     assert aged == worst  # the old message says nothing: the worst case
     # without a delay bound the message is this period's (Assumption 3)
     assert Controller(uncertainty=Uncertainty(gap_error=0.1)).solve(st).status == "optimal"
+
+
+def test_fuzz_findings_are_named_errors_not_crashes():
+    """Found by fuzzing the robust surfaces: each is now a named error (or runs)."""
+    from cdqp.uncertainty import MAX_SHIFT
+
+    for kw, field in ((dict(gap_error=2 * MAX_SHIFT), "gap_error"),
+                      (dict(actuator_lag=1e6), "actuator_lag")):
+        with pytest.raises(ParameterError) as e:
+            Uncertainty(**kw).check(P)
+        assert e.value.field == field
+    with pytest.raises(ParameterError) as e:
+        Uncertainty(0.1, gap_error=0.2)
+    assert e.value.field == "gap_error"
+    with pytest.raises(ParameterError):
+        Uncertainty(speed_error=0.1).check(None)  # type: ignore[arg-type]
+    for dt in (math.nan, -1.0, 0.0):
+        with pytest.raises(ParameterError):
+            Uncertainty(actuator_lag=0.3).packed_at(dt)
+    lag = Controller(uncertainty=Uncertainty(actuator_lag=0.4))
+    st = {"v": 25.0, "gap": 12.0, "v_ahead": 23.0}
+    with pytest.raises(StateError) as e:
+        lag.solve({**st, "a": 1e200})
+    assert e.value.field == "a"
+    r = lag.solve({**st, "a": 100.0})  # physical but out of the model: an answer
+    assert math.isfinite(r.accel) and math.isfinite(r.safety_value)
+    with pytest.raises(StateError):
+        Controller(uncertainty=Uncertainty(actuator_lag=0.4), strict=True).solve(
+            {**st, "a": 100.0})
+    # the nominal batch validates the robust arrays it is given, as the scalar path
+    with pytest.raises(StateError) as e:
+        Controller().solve_batch(np.full(2, 25.0), np.full(2, 9.0), np.full(2, 25.0),
+                                 np.zeros(2), a_ahead_age=np.zeros(2),
+                                 a_ahead_actual=np.array([np.inf, 0.0]))
+    assert e.value.field == "a_ahead_actual[0]"

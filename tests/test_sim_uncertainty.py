@@ -103,3 +103,9 @@ def test_the_continuous_form_at_a_sampling_period_warns_once(tmp_path):
                            "form=continuous", "--set", "duration=5", "--set",
                            "nominal=idm"], capture_output=True, text=True, check=True)
     assert proc.stderr.count("warning: form='continuous'") == 1  # IDM + its reference
+
+
+def test_a_delay_longer_than_the_run_is_a_lost_message():
+    """(Found by fuzzing: the message ring was sized by the delay, 47 GiB at 1e7 s.)"""
+    s = summarize(_run(["uncertainty.comm_delay=1e300"], duration=5.0))
+    assert s["safety"]["collisions"] == 0

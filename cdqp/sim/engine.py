@@ -148,7 +148,8 @@ def _imperfections(sc: Scenario, seed: int) -> tuple:
 
     unc = sc.uncertainty
     u = unc.bounds.packed_at(sc.params.dt)
-    slots = math.ceil(unc.comm_delay / sc.params.dt) + 2
+    # a delay longer than the run is a lost message: never more slots than periods
+    slots = min(math.ceil(unc.comm_delay / sc.params.dt), sc.n_steps) + 2
     return (bool(unc.active), unc.controller == "robust", u, float(unc.loss),
             ERROR_MODES.index(unc.errors), unc.delays == "longest",
             int(seed) % (1 << 62), int(slots) if unc.active else 1)

@@ -377,9 +377,12 @@ def summary_table(summary: dict[str, Any]) -> str:
                          f"({100 * nom['modified_share']:.1f} % of vehicle-steps)"))
     unc = s.get("uncertainty")
     if unc is not None:  # runs with imperfections
-        bounds = ", ".join(f"{k} {unc[k]:g}" for k in ("gap_error", "speed_error",
-                                                       "comm_delay", "actuator_lag",
-                                                       "loss") if unc[k])
+        shown = [k for k in ("gap_error", "speed_error", "comm_delay", "actuator_lag",
+                             "loss") if unc[k]]
+        own = unc.get("own_speed_error")
+        if own is not None and own != unc["speed_error"]:
+            shown.insert(2, "own_speed_error")
+        bounds = ", ".join(f"{k} {unc[k]:g}" for k in shown) or "none"
         margin = unc["margin_held_mean_m"]
         rows.insert(1, ("imperfections", f"{bounds} ({unc['errors']} errors); "
                                          f"{unc['controller']} controller"))

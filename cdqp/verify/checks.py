@@ -553,6 +553,9 @@ def control_theorem1(ctx: VerifyContext) -> Iterator[CheckResult]:
 
 # ---- robustness (docs/robustness.md) ----------------------------------------------------------
 
+#: the longest control rollout [periods] of the robust control experiments
+MAX_CONTROL_STEPS = 1e5
+
 #: the imperfections of the robust checks, each alone and all together: ``(name, fields)``
 _ROBUST_CASES = (("gap_error", ("gap_error",)), ("speed_error", ("speed_error",)),
                  ("comm_delay", ("comm_delay",)), ("actuator_lag", ("actuator_lag",)),
@@ -656,13 +659,24 @@ def control_robust(ctx: VerifyContext) -> Iterator[CheckResult]:
     the excess), and a dishonest announcement; ``max(1024, n // 20)`` states each."""
     cfg = ctx.config
     n = max(1024, ctx.n // 20)
-    steps = cfg.robust_steps
+
+    def horizon(dt: float, seconds: float) -> int:
+        """Periods of a control rollout: long enough in time for an excess to show
+        (``robust_steps`` periods of a tiny ``dt`` are not)."""
+        return min(max(cfg.robust_steps, math.ceil(seconds / dt)), int(MAX_CONTROL_STEPS))
+
+    def negligible(u: Uncertainty, names: tuple[str, ...], dt: float) -> bool:
+        """A lag far below the period, alone, changes nothing that could fail."""
+        return names == ("actuator_lag",) and u.actuator_lag < 0.01 * dt
+
     for dt in ctx.filter_dts:
         p = ctx.base.replace(dt=dt)
         for k, (name, names) in enumerate(_ROBUST_CASES):
             u = _robust_case(cfg.uncertainty, names)
-            if u.is_zero:
+            if u.is_zero or negligible(u, names, dt):
                 continue
+            # a lag acts over several time constants
+            steps = horizon(dt, max(2.0, 6.0 * u.actuator_lag))
             loss = cfg.loss if "comm_delay" in names else 0.0
             res = RB.robust_rollouts(p, u, loss=loss, errors="extreme", robust=False,
                                      states=n, steps=steps, seed=cfg.seed + 970 + k)
@@ -679,12 +693,12 @@ def control_robust(ctx: VerifyContext) -> Iterator[CheckResult]:
             continue  # the rows read the message's age: no bound to exceed (and with
             # delays the lag's excess shows only in long runs)
         u = _robust_case(cfg.uncertainty, names)
-        if u.is_zero:
+        if u.is_zero or negligible(u, names, p.dt):
             continue
         curve = {}
         last = None
         # long enough for a lag's excess to show (it acts over several time constants)
-        long_steps = max(steps, math.ceil(6.0 / p.dt))
+        long_steps = horizon(p.dt, max(6.0, 24.0 * u.actuator_lag))
         for factor in (1.0, 1.5, 2.0, 3.0, 4.0):
             res = RB.robust_rollouts(p, u, true=_scaled(u, factor), errors="worst",
                                      loss=cfg.loss if "comm_delay" in names else 0.0,
@@ -706,7 +720,7 @@ def control_robust(ctx: VerifyContext) -> Iterator[CheckResult]:
         for bias in (0.05, 0.1, 0.2, 0.5):
             ann = RB.robust_rollouts(ctx.base.replace(dt=dt), Uncertainty(), robust=False,
                                      announce_bias=bias, errors="uniform", states=n,
-                                     steps=steps, seed=cfg.seed + 990)
+                                     steps=horizon(dt, 2.0), seed=cfg.seed + 990)
             curve[f"dt={dt:g}/bias={bias:g}"] = {
                 "violating_states_share": ann.states_violating / n,
                 "worst_depth_m": ann.worst_depth}

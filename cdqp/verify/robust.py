@@ -150,7 +150,7 @@ def _rollouts(s, u_model, gap_err, speed_err, own_err, delay, lag, loss, err_mod
     replay it."""
     dt = s.dt
     n = v0.shape[0]
-    nbuf = math.ceil(delay / dt) + 2
+    nbuf = min(math.ceil(delay / dt), n_steps) + 2  # (a longer delay: a lost message)
     for i in numba.prange(n):
         v = v0[i]
         a = a0[i]

@@ -146,11 +146,15 @@ class VerifyConfig:
         if not isinstance(self.uncertainty, Uncertainty):
             raise ParameterError("uncertainty", type(self.uncertainty).__name__,
                                  "must be a cdqp.Uncertainty")
-        self.uncertainty.check(self.params)
+        try:
+            self.uncertainty.check(self.params)
+        except ParameterError as exc:
+            raise ParameterError(f"uncertainty.{exc.field}", exc.value, exc.rule) from None
         if not (math.isfinite(self.loss) and 0.0 <= self.loss < 1.0):
             raise ParameterError("loss", self.loss, "must be in [0, 1)")
-        if int(self.robust_steps) < 1:
-            raise ParameterError("robust_steps", self.robust_steps, "must be >= 1")
+        if not 1 <= int(self.robust_steps) <= MAX_ROLLOUT_STEPS:
+            raise ParameterError("robust_steps", self.robust_steps,
+                                 f"must be in [1, {MAX_ROLLOUT_STEPS:.0e}] periods (run time)")
 
     @classmethod
     def quick(cls, **changes: Any) -> VerifyConfig:
