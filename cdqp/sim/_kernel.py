@@ -472,18 +472,20 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, c, ev_f, ev_i, rec_f, rec_i, bufn,
             a_a = vf[A, i - 1]  # decided earlier in this pass
         a_nom = math.nan
         aact = 0.0
+        # what the vehicle decides from: the true state and Assumption 3's message, or
+        # under imperfections what it measures and has received (docs/robustness.md)
         v_m = v
         gap_m = gap
         va_m = v_a
+        a_msg = a_a if communicated else math.nan
+        a_act_msg = math.nan
         age = 0.0
         if imperfect:
             aact = vf[AACT, i]
-            # what the vehicle measures and has received (docs/robustness.md)
             v_m = v + _measure_err(c.u[4], c.err_mode, -1.0, _u01(c.seed, vid, k, 1))
             if v_m < 0.0:
                 v_m = 0.0
             a_msg = math.nan
-            a_act_msg = math.nan
             if has_ahead:
                 gap_m = gap + _measure_err(c.u[0], c.err_mode, 1.0, _u01(c.seed, vid, k, 2))
                 va_m = v_a + _measure_err(c.u[1], c.err_mode, 1.0,
@@ -492,29 +494,7 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, c, ev_f, ev_i, rec_f, rec_i, bufn,
                     va_m = 0.0
                 if communicated:
                     a_msg, a_act_msg, age = newest_message(vf, i - 1, t, c.msg_slots)
-            if use_external:
-                pass  # (the Python path refuses imperfections: engine.simulate)
-            elif c.robust:
-                if idm:
-                    a_nom = idm_accel(v_m, has_ahead, gap_m, va_m, c.idm_v0, c.idm_T,
-                                      c.idm_a, c.idm_b, c.idm_s0, c.idm_exponent)
-                a, status, role, act, dropped, cond, rel, gval = decide_vehicle_robust(
-                    c.s, c.u, v_m, has_ahead, gap_m, va_m, a_msg, p, vf[S, i], vf[TF, i],
-                    t, vi[RELAXED, i] != 0, tasks if idm else -1, a_nom, aact, age,
-                    a_act_msg)
-            elif idm:  # the nominal filter, believing the measurements and the message
-                a_nom = idm_accel(v_m, has_ahead, gap_m, va_m, c.idm_v0, c.idm_T,
-                                  c.idm_a, c.idm_b, c.idm_s0, c.idm_exponent)
-                a, status, role, act, dropped, cond, rel, gval = filter_vehicle(
-                    c.s, v_m, has_ahead, gap_m, va_m, a_msg, p, vf[S, i], vf[TF, i], t,
-                    vi[RELAXED, i] != 0, tasks, a_nom)
-            else:
-                a, status, role, act, dropped, cond, rel, gval = decide_vehicle(
-                    c.s, v_m, has_ahead, gap_m, va_m, a_msg, p, vf[S, i], vf[TF, i], t,
-                    vi[RELAXED, i] != 0)
-        if imperfect and not use_external:
-            pass
-        elif use_external:
+        if use_external:  # (the Python path refuses imperfections: engine.simulate)
             a = xf[X_A, i]
             gval = xf[X_G, i]
             status = xi[XI_STATUS, i]
@@ -525,18 +505,23 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, c, ev_f, ev_i, rec_f, rec_i, bufn,
             rel = xi[XI_REL, i] != 0
             if idm:
                 a_nom = xf[X_NOM, i]
-        elif idm:
-            a_comm = a_a if communicated else math.nan
-            a_nom = idm_accel(v, has_ahead, gap, v_a, c.idm_v0, c.idm_T,
-                              c.idm_a, c.idm_b, c.idm_s0, c.idm_exponent)
-            a, status, role, act, dropped, cond, rel, gval = filter_vehicle(
-                c.s, v, has_ahead, gap, v_a, a_comm, p, vf[S, i], vf[TF, i], t,
-                vi[RELAXED, i] != 0, tasks, a_nom)
         else:
-            a_comm = a_a if communicated else math.nan
-            a, status, role, act, dropped, cond, rel, gval = decide_vehicle(
-                c.s, v, has_ahead, gap, v_a, a_comm, p, vf[S, i], vf[TF, i], t,
-                vi[RELAXED, i] != 0)
+            if idm:
+                a_nom = idm_accel(v_m, has_ahead, gap_m, va_m, c.idm_v0, c.idm_T,
+                                  c.idm_a, c.idm_b, c.idm_s0, c.idm_exponent)
+            if imperfect and c.robust:
+                a, status, role, act, dropped, cond, rel, gval = decide_vehicle_robust(
+                    c.s, c.u, v_m, has_ahead, gap_m, va_m, a_msg, p, vf[S, i], vf[TF, i],
+                    t, vi[RELAXED, i] != 0, tasks if idm else -1, a_nom, aact, age,
+                    a_act_msg)
+            elif idm:  # (imperfect: the nominal filter believing what it measures)
+                a, status, role, act, dropped, cond, rel, gval = filter_vehicle(
+                    c.s, v_m, has_ahead, gap_m, va_m, a_msg, p, vf[S, i], vf[TF, i], t,
+                    vi[RELAXED, i] != 0, tasks, a_nom)
+            else:
+                a, status, role, act, dropped, cond, rel, gval = decide_vehicle(
+                    c.s, v_m, has_ahead, gap_m, va_m, a_msg, p, vf[S, i], vf[TF, i], t,
+                    vi[RELAXED, i] != 0)
         if idm:
             if gap_roles:  # the filter has no roles: the platoon definition gives them
                 role = K.LEADER
