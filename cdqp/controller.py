@@ -509,7 +509,7 @@ class Controller:
         used, so they are dropped, not validated (a stack may pass whatever it has)."""
         if self._pred != K.PRED_WORST_CASE:
             return state
-        if type(state) is dict or isinstance(state, Mapping):
+        if isinstance(state, Mapping):
             if any(k in state for k in _MESSAGE_FIELDS):
                 return {k: x for k, x in state.items() if k not in _MESSAGE_FIELDS}
             return state
@@ -1043,14 +1043,13 @@ class Controller:
             arrays = _alloc(n)
         kernel: Any
         args: tuple
-        if not self.robust and any(x is not None for x in robust_in):
-            self._robust_arrays(n, use_a, robust_in)  # validated like the scalar path's
-        aged = (robust_in[1] is not None and self._form == K.FORM_SAMPLED
-                and bool(np.any(np.asarray(robust_in[1]) != 0)))
-        if self.robust or aged:
+        rob: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        if self.robust or any(x is not None for x in robust_in):
+            rob = self._robust_arrays(n, use_a, robust_in)  # validated as the scalar's
+        aged = rob is not None and self._form == K.FORM_SAMPLED and bool(np.any(rob[1]))
+        if rob is not None and (self.robust or aged):
             from . import robust as R
 
-            rob = self._robust_arrays(n, use_a, robust_in)
             kernel = R.solve_batch_robust
             args = (self.settings, self._utuple, inp, *rob, tasks, K.BatchOutputs(*arrays))
         else:

@@ -38,8 +38,8 @@ from ._infra.numba_cache import invalidate_stale_cache
 SOURCES = (__file__, *K.SOURCES)
 invalidate_stale_cache(*SOURCES)
 
-__all__ = ["lag_step", "message_bound", "robust_rows", "solve_batch_robust", "solve_one_robust",
-           "virtual_state"]
+__all__ = ["lag_min_gap", "lag_step", "message_bound", "robust_rows", "solve_batch_robust",
+           "solve_one_robust", "virtual_state"]
 
 NAN = math.nan
 #: bit of ``oom`` that :func:`robust_rows` owns (the floor giving way)
@@ -253,6 +253,57 @@ def lag_step(p, v, a, u, dt, lag):
     p1 = p + v * dt + 0.5 * u * dt * dt + d * lag * (dt - lag * one_minus)
     a1 = u + d * (1.0 - one_minus)
     return p1, v1, a1
+
+
+@register_jitable
+def lag_gap_at(t, gap, vp, ap, up, v, a, u, lag):
+    """True gap [m] at ``t`` into a period in which the vehicle ahead (speed ``vp``,
+    actual acceleration ``ap``) holds the command ``up`` and the follower (``v``, ``a``)
+    holds ``u``, both through the lag (:func:`lag_step`)."""
+    dpp, _v1, _a1 = lag_step(0.0, vp, ap, up, t, lag)
+    dpf, _v2, _a2 = lag_step(0.0, v, a, u, t, lag)
+    return gap + dpp - dpf
+
+
+@register_jitable
+def lag_min_gap(gap, vp, ap, up, v, a, u, dt, lag, n_grid):
+    """Smallest true gap [m] over one period under the lag (arguments as
+    :func:`lag_gap_at`; the motion is not piecewise quadratic): ``n_grid`` instants,
+    then a golden-section search between the neighbours of the smallest of them (the
+    gap is unimodal there), the start included."""
+    m = gap
+    j_min = 0
+    for j in range(1, n_grid + 1):
+        g = lag_gap_at(dt * j / n_grid, gap, vp, ap, up, v, a, u, lag)
+        if g < m:
+            m = g
+            j_min = j
+    if 0 < j_min < n_grid:
+        lo = dt * (j_min - 1) / n_grid
+        hi = dt * (j_min + 1) / n_grid
+        r = 0.6180339887498949
+        x1 = hi - r * (hi - lo)
+        x2 = lo + r * (hi - lo)
+        f1 = lag_gap_at(x1, gap, vp, ap, up, v, a, u, lag)
+        f2 = lag_gap_at(x2, gap, vp, ap, up, v, a, u, lag)
+        for _ in range(40):
+            if f1 < f2:
+                hi = x2
+                x2 = x1
+                f2 = f1
+                x1 = hi - r * (hi - lo)
+                f1 = lag_gap_at(x1, gap, vp, ap, up, v, a, u, lag)
+            else:
+                lo = x1
+                x1 = x2
+                f1 = f2
+                x2 = lo + r * (hi - lo)
+                f2 = lag_gap_at(x2, gap, vp, ap, up, v, a, u, lag)
+        if f1 < m:
+            m = f1
+        if f2 < m:
+            m = f2
+    return m
 
 
 @numba.njit(cache=True, nogil=True)

@@ -401,22 +401,6 @@ def newest_message(vf, j, t, slots):
 
 
 @numba.njit(cache=True)
-def lag_min_gap(gap, p_a, v_a, aa_a, u_a, p, v, aa, u, dt, lag):
-    """Smallest true gap [m] over one period under the actuator lag, checked at
-    ``LAG_SUB`` instants (both vehicles from their snapshot: positions, speeds, actual
-    accelerations ``aa``, commands ``u``)."""
-    m = gap
-    for j in range(1, LAG_SUB + 1):
-        tj = dt * j / LAG_SUB
-        pa1, _va1, _aa1 = R.lag_step(0.0, v_a, aa_a, u_a, tj, lag)
-        pf1, _vf1, _af1 = R.lag_step(0.0, v, aa, u, tj, lag)
-        g = gap + pa1 - pf1
-        if g < m:
-            m = g
-    return m
-
-
-@numba.njit(cache=True)
 def step_pass(k, vf, vi, sf, si, cnt, gl, c, ev_f, ev_i, rec_f, rec_i, bufn,
               xf, xi, use_external):
     """Decide (or take ``xf``/``xi`` decisions), book-keep and move every vehicle.
@@ -603,7 +587,7 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, c, ev_f, ev_i, rec_f, rec_i, bufn,
             if gap < vf[MING_ACC, i]:
                 vf[MING_ACC, i] = gap
             if lag > 0.0:
-                mg = lag_min_gap(gap, prev_p, v_a, prev_aact, a_a, p, v, aact, a, dt, lag)
+                mg = R.lag_min_gap(gap, v_a, prev_aact, a_a, v, aact, a, dt, lag, LAG_SUB)
             else:
                 mg = min_gap_in_step(gap, v, v_a, a, a_a, dt)
             if imperfect:

@@ -98,39 +98,6 @@ def _err(bound, mode, worst_sign, r):
 
 
 @numba.njit(cache=True)
-def _gap_at(t, gap, vp, ap, up, v, a, u, lag):
-    """True gap [m] at ``t`` into the period (both vehicles through the lag)."""
-    dpp, _v1, _a1 = R.lag_step(0.0, vp, ap, up, t, lag)
-    dpf, _v2, _a2 = R.lag_step(0.0, v, a, u, t, lag)
-    return gap + dpp - dpf
-
-
-@numba.njit(cache=True)
-def _refine_min(t_lo, t_hi, gap, vp, ap, up, v, a, u, lag):
-    """Minimum of the true gap on ``[t_lo, t_hi]`` by golden-section search (the gap is
-    unimodal between two samples of a fine grid around its smallest sample)."""
-    g = 0.6180339887498949
-    x1 = t_hi - g * (t_hi - t_lo)
-    x2 = t_lo + g * (t_hi - t_lo)
-    f1 = _gap_at(x1, gap, vp, ap, up, v, a, u, lag)
-    f2 = _gap_at(x2, gap, vp, ap, up, v, a, u, lag)
-    for _ in range(40):
-        if f1 < f2:
-            t_hi = x2
-            x2 = x1
-            f2 = f1
-            x1 = t_hi - g * (t_hi - t_lo)
-            f1 = _gap_at(x1, gap, vp, ap, up, v, a, u, lag)
-        else:
-            t_lo = x1
-            x1 = x2
-            f1 = f2
-            x2 = t_lo + g * (t_hi - t_lo)
-            f2 = _gap_at(x2, gap, vp, ap, up, v, a, u, lag)
-    return f1 if f1 < f2 else f2
-
-
-@numba.njit(cache=True)
 def _record(out, i, values):
     for j in range(len(values)):
         out[i, j] = values[j]
@@ -229,30 +196,15 @@ def _rollouts(s, u_model, gap_err, speed_err, own_err, delay, lag, loss, err_mod
             v0_k = v
             g0_k = gap
             vp0_k = vp
-            j_min = 0
-            g_min = gap
+            g_min = R.lag_min_gap(gap, vp, ap, up, v, a, u_f, dt, lag, SUB)
+            # the follower's slowest speed, on the same grid (the floor's dip)
             for j in range(1, SUB + 1):
-                tj = dt * j / SUB
-                dpp, vpj, apj = R.lag_step(0.0, vp, ap, up, tj, lag)
-                dpf, vfj, afj = R.lag_step(0.0, v, a, u_f, tj, lag)
-                gj = gap + dpp - dpf
-                if gj < g_min:
-                    g_min = gj
-                    j_min = j
+                _p1, vfj, _a1 = R.lag_step(0.0, v, a, u_f, dt * j / SUB, lag)
                 if vfj < slowest:
                     slowest = vfj
-                if j == SUB:
-                    g_end = gj
-                    vp_end = vpj
-                    ap_end = apj
-                    v_end = vfj
-                    a_end = afj
-            # the minimum between the grid's instants, refined around its smallest one
-            if 0 < j_min < SUB:
-                g_ref = _refine_min(dt * (j_min - 1) / SUB, dt * (j_min + 1) / SUB, gap,
-                                    vp, ap, up, v, a, u_f, lag)
-                if g_ref < g_min:
-                    g_min = g_ref
+            dpp, vp_end, ap_end = R.lag_step(0.0, vp, ap, up, dt, lag)
+            dpf, v_end, a_end = R.lag_step(0.0, v, a, u_f, dt, lag)
+            g_end = gap + dpp - dpf
             sl = g_min - s.delta
             if sl < worst_slack:
                 worst_slack = sl
