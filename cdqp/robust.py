@@ -44,6 +44,8 @@ __all__ = ["lag_min_gap", "lag_step", "message_bound", "robust_rows", "solve_bat
 NAN = math.nan
 #: bit of ``oom`` that :func:`robust_rows` owns (the floor giving way)
 _YIELD = 1 << K.SPEED_FLOOR_YIELDS
+#: an announcement outside the model (the lifting of Lemma R4 assumes the model)
+_ANNOUNCED_OUT = 1 << K.ANNOUNCEMENT_OUT_OF_MODEL
 
 
 @register_jitable
@@ -144,8 +146,14 @@ def virtual_state(s, u, x, a_own, age, a_actual):
         if s.pred_model == K.PRED_COMMUNICATED:
             a_p = message_bound(x.a_ahead, a_actual, age, lag, s.dt, s.a_min, u[5])
             if (not math.isnan(a_p) and a_p >= s.a_min
-                    and va_lo + a_p * s.dt < v_min - s.speed_tol):
-                a_p = NAN  # it may reach v_min inside the period: the worst case bounds it
+                    and va_lo + a_p * s.dt < v_min - s.speed_tol
+                    and (lag > 0.0 or va_hi + x.a_ahead * s.dt >= v_min - s.speed_tol)):
+                # the bound may reach v_min inside the period: the worst case bounds it.
+                # Without lag the bound is the announcement itself, and one that leaves
+                # the model for every consistent speed is kept and judged as the nominal
+                # rows judge one (harder than the worst case, floor 0). (Under lag an
+                # honest command may do so: the vehicle ahead keeps z, not v, above.)
+                a_p = NAN
     worst = K.Sample(z_hi, x.has_ahead, gap_lo, va_lo, a_p, x.ratio, x.has_deadline,
                      x.position + lag * x.v, x.exit_position, x.deadline, x.t)
     return worst, z_lo, z_hi, gap_hi, va_hi, consistent
@@ -162,8 +170,10 @@ def robust_rows(s, u, x, a_own, age, a_actual):
     worst, z_lo, z_hi, gap_hi, va_hi, consistent = virtual_state(s, u, x, a_own, age,
                                                                  a_actual)
     rows = K.build_rows(s, worst)
-    if not consistent:
-        return rows  # certainly outside the model: the nominal out-of-model answer
+    if not consistent or rows.oom & _ANNOUNCED_OUT:
+        # certainly outside the model (a speed, or an announcement no consistent speed
+        # makes admissible): the nominal rows' out-of-model answer, no lifting
+        return rows
     b = rows.bounds
     dt = s.dt
     lo_speed = (s.v_min - z_lo) / dt

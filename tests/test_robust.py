@@ -321,3 +321,22 @@ def test_fuzz_findings_are_named_errors_not_crashes():
                                  np.zeros(2), a_ahead_age=np.zeros(2),
                                  a_ahead_actual=np.array([np.inf, 0.0]))
     assert e.value.field == "a_ahead_actual[0]"
+
+
+@pytest.mark.parametrize("tasks", [-1, 0])
+def test_the_robust_rows_with_every_bound_zero_are_the_nominal_rows(tasks):
+    """The robust path itself (virtual state, worst corner, lifting), forced with every
+    bound 0, answers as the nominal rows, bit for bit, for own speeds and speeds ahead
+    in their bounds (outside them the robust path clamps, the nominal one recovers) —
+    including announcements outside the model. (Found by review: the robust path used to
+    replace such an announcement by the worst case and lift, calling an unsafe state
+    optimal.)"""
+    ctl = Controller()
+    rng = np.random.default_rng(5)
+    for _ in range(5000):
+        st = {"v": float(rng.uniform(20, 33)), "gap": float(rng.uniform(2.5, 60)),
+              "v_ahead": float(rng.uniform(20, 33))}
+        if rng.random() < 0.7:
+            st["a_ahead"] = float(rng.uniform(-3.5, 2.5))
+        nominal = ctl.solve(st) if tasks < 0 else ctl.filter(st, 1.0)
+        assert ctl._decide_robust(dict(st), tasks, None if tasks < 0 else 1.0) == nominal
