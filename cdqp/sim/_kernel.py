@@ -143,6 +143,9 @@ class SimConfig(NamedTuple):
     delay_longest: bool
     seed: int
     msg_slots: int
+    #: how a newcomer's entry speed is chosen (index into
+    #: ``cdqp.sim.scenario.ENTRY_RULES``: 0 ``feasible``, 1 ``draw``)
+    entry_rule: int = 1
 
 
 # nominal drivers (index into cdqp.sim.scenario.NOMINALS)

@@ -30,7 +30,7 @@ __all__ = ["BUILTIN_SCENARIOS", "apply_overrides", "load_scenario", "parse_overr
            "scenario_to_toml"]
 
 #: names accepted instead of a file path
-BUILTIN_SCENARIOS = ("paper",)
+BUILTIN_SCENARIOS = ("paper", "paper2")
 
 
 def _read_toml(text: str, origin: str) -> dict[str, Any]:

@@ -32,7 +32,7 @@ import numpy as np
 from .. import kernel as K
 from ..params import FORMS, LEADER_POLICIES, PREDECESSOR_MODELS
 from . import _kernel as SK
-from .scenario import NOMINALS, Candidates, Scenario, draw_candidates
+from .scenario import ENTRY_RULES, NOMINALS, Candidates, Scenario, draw_candidates
 
 if TYPE_CHECKING:
     from ..controller import Controller
@@ -139,7 +139,7 @@ def _config(sc: Scenario, record_every: int, seed: int = 0) -> SK.SimConfig:
         float(sc.platoon_speed_tol), float(idm.v0), float(idm.T), float(idm.a),
         float(idm.b), float(idm.s0), float(idm.exponent), int(record_every),
         int(sc.n_steps), NOMINALS.index(sc.nominal), _task_bits(sc.filter_tasks),
-        *_imperfections(sc, seed))
+        *_imperfections(sc, seed), ENTRY_RULES.index(sc.entry_rule))
 
 
 def _imperfections(sc: Scenario, seed: int) -> tuple:

@@ -41,7 +41,9 @@ __all__ = [
     "NOMINALS",
     "Candidates",
     "EntryDecision",
+    "ENTRY_RULES",
     "IDMParams",
+    "LaneChangeParams",
     "Scenario",
     "draw_candidates",
     "entry_feasible",
@@ -54,6 +56,13 @@ _NAME_RE = re.compile(r"[A-Za-z0-9_+][A-Za-z0-9._+-]{0,127}")
 NOMINALS = ("paper", "idm")
 #: task rows the filter may keep besides the hard rows (or the string ``"paper"``)
 FILTER_TASKS = ("flow", "deadline")
+#: how a newcomer's entry speed is chosen (docs/simulator.md, "The entry rule"):
+#: ``"feasible"`` the drawn speed moved to the nearest speed that passes the discard
+#: test (the paper picks each newcomer's *feasible* initial state); ``"draw"`` the drawn
+#: speed as is, discarded if it fails (cdqp's rule before issue 13)
+ENTRY_RULES = ("feasible", "draw")
+#: most lanes a scenario may have (lane codes are packed in 3 bits of an event)
+MAX_LANES = 8
 
 
 def _as_float(key: str, value: Any) -> float:
@@ -172,6 +181,78 @@ class IDMParams:
 
 
 @dataclass(frozen=True)
+class LaneChangeParams:
+    r"""When and how a vehicle changes lanes on a road with ``lanes > 1``
+    (docs/lanes.md).
+
+    A lane change is a manoeuvre of ``duration`` seconds during which the vehicle is
+    present in both lanes: it keeps the hard rows with respect to the vehicle ahead in
+    each, and the vehicles behind it in each keep theirs with respect to it. It starts
+    only when the lane-change condition (docs/lanes.md, Theorem L) holds in the target
+    lane.
+
+    Parameters
+    ----------
+    duration : float
+        ``T_lc`` [s]: how long the vehicle counts as present in both lanes; a whole
+        number of control periods, ``>= 0`` (0: a switch at one sampling instant).
+        Default 3 s.
+    politeness : float
+        ``p >= 0``: weight of the new follower's loss (MOBIL's politeness factor).
+        Default 0.5.
+    threshold : float
+        ``>= 0``: the gain (fraction of the free-road drag saved, minus ``p`` times the
+        new follower's loss) a change for a platoon must bring. Default 0.1.
+    keep_right : bool
+        Whether a vehicle in a left lane returns right when that costs it nothing
+        (deadline still feasible, drag not higher by more than ``threshold``).
+        Default true.
+    cooldown : float
+        [s], ``>= 0``: no new manoeuvre within this time after the last one ended.
+        Default 5 s.
+    exit_lookahead : float
+        [m], ``> 0``: within this distance of its exit a vehicle in a left lane heads
+        right (reason ``exit``) and makes no change to the left. Default 400 m.
+    check_every : float
+        [s], ``> 0``: how often a vehicle weighs an incentive change (deadline,
+        platoon, keep-right), staggered by vehicle id; a vehicle heading for its exit
+        tries every period. A whole number of control periods. Default 0.5 s.
+
+    Raises
+    ------
+    ConfigError
+        Naming the key (``lane_change.duration``, ...), the value and the rule.
+    """
+
+    duration: float = 3.0
+    politeness: float = 0.5
+    threshold: float = 0.1
+    keep_right: bool = True
+    cooldown: float = 5.0
+    exit_lookahead: float = 400.0
+    check_every: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.keep_right, bool):
+            raise ConfigError("lane_change.keep_right", self.keep_right,
+                              "must be true or false")
+        rules = {"duration": (">= 0 [s]", True), "politeness": (">= 0", True),
+                 "threshold": (">= 0", True), "cooldown": (">= 0 [s]", True),
+                 "exit_lookahead": ("> 0 [m]", False), "check_every": ("> 0 [s]", False)}
+        for name, (rule, zero_ok) in rules.items():
+            x = _as_float(f"lane_change.{name}", getattr(self, name))
+            if x < 0.0 or (x == 0.0 and not zero_ok):
+                raise ConfigError(f"lane_change.{name}", x, f"must be {rule}")
+            if x > 1e6:
+                raise ConfigError(f"lane_change.{name}", x, "must be at most 1e6")
+            object.__setattr__(self, name, x)
+
+    def as_dict(self) -> dict[str, float | bool]:
+        """The fields by name."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass(frozen=True)
 class Scenario:
     """One open-highway scenario (paper §IV), validated at construction.
 
@@ -233,6 +314,19 @@ class Scenario:
         The imperfections simulated (the ``[uncertainty]`` table: sensor errors,
         message delay and loss, actuator lag) and which controller faces them
         (docs/robustness.md); all off by default. Sampled form only.
+    lanes : int
+        Number of lanes, 1 to :data:`MAX_LANES` (default 1: the paper's road). Lane 0
+        is the rightmost: on-ramps merge into it and off-ramps leave from it; at the
+        road's start (``include_start``) a newcomer takes the rightmost lane it may
+        enter. Vehicles change lanes by :class:`LaneChangeParams` (docs/lanes.md). With
+        ``lanes > 1`` the run uses the compiled closed form and no imperfections.
+    lane_change : LaneChangeParams
+        The lane-change manoeuvre and incentives (``lanes > 1``).
+    entry_rule : {"feasible", "draw"}
+        How a newcomer's entry speed is chosen (:data:`ENTRY_RULES`): ``"feasible"``
+        (default) the drawn speed moved to the nearest speed at which it may enter, as
+        the paper picks a feasible initial state; ``"draw"`` the drawn speed, discarded
+        if it fails the test (the rule before, kept for comparison).
 
     Raises
     ------
@@ -262,6 +356,9 @@ class Scenario:
     idm: IDMParams = field(default_factory=IDMParams)
     filter_tasks: str | tuple[str, ...] = ()
     uncertainty: SimUncertainty = field(default_factory=SimUncertainty)
+    lanes: int = 1
+    lane_change: LaneChangeParams = field(default_factory=LaneChangeParams)
+    entry_rule: str = "feasible"
 
     def __post_init__(self) -> None:
         def put(name: str, value: Any) -> None:
@@ -396,6 +493,28 @@ class Scenario:
                 self.uncertainty.bounds.check(p)
             except ParameterError as exc:
                 raise ConfigError(f"uncertainty.{exc.field}", exc.value, exc.rule) from None
+        put("entry_rule", _as_choice("entry_rule", self.entry_rule, ENTRY_RULES))
+        nl = _as_int("lanes", self.lanes)
+        if not 1 <= nl <= MAX_LANES:
+            raise ConfigError("lanes", nl, f"must be a whole number in [1, {MAX_LANES}]")
+        put("lanes", nl)
+        if not isinstance(self.lane_change, LaneChangeParams):
+            raise ConfigError("lane_change", self.lane_change,
+                              "must be a cdqp.sim.LaneChangeParams")
+        for key in ("duration", "check_every"):
+            x = getattr(self.lane_change, key)
+            periods = x / p.dt
+            if abs(periods - round(periods)) > 1e-6 * max(1.0, periods):
+                raise ConfigError(f"lane_change.{key}", x, f"must be a whole number of "
+                                  f"control periods params.dt={p.dt} s")
+        if nl > 1:
+            if self.uncertainty.active:
+                raise ConfigError("lanes", nl, "more than one lane is simulated without "
+                                  "imperfections ([uncertainty] off): the lane-change "
+                                  "condition is derived for exact states (docs/lanes.md)")
+            if self.backend != "closed_form":
+                raise ConfigError("lanes", nl, "more than one lane runs with the compiled "
+                                  "closed form only (backend = 'closed_form')")
 
     # ---- derived ----------------------------------------------------------------
     @property
@@ -692,7 +811,8 @@ def max_road_length(params: Params) -> float:
 _FLOAT_KEYS = ("road_length", "duration", "initial_gap_extra", "platoon_gap",
                "platoon_speed_tol")
 _LIST_KEYS = ("on_ramps", "off_ramps", "interarrival", "initial_speed")
-_STR_KEYS = ("name", "form", "predecessor", "leader_policy", "backend", "nominal")
+_STR_KEYS = ("name", "form", "predecessor", "leader_policy", "backend", "nominal",
+             "entry_rule")
 
 
 def scenario_from_dict(data: Mapping[str, Any], base: Scenario | None = None) -> Scenario:
@@ -725,8 +845,10 @@ def scenario_from_dict(data: Mapping[str, Any], base: Scenario | None = None) ->
             value = _as_float(key, value)
         if key in _LIST_KEYS:
             value = _as_floats(key, value)
-        if key == "initial_vehicles":
+        if key in ("initial_vehicles", "lanes"):
             value = _as_int(key, value)
+        if key == "lane_change":
+            value = _lane_change_from(value, base.lane_change)
         if key == "params":
             value = _params_from(value, base.params)
         if key == "idm":
@@ -823,6 +945,18 @@ def _idm_from(value: Any, base: Scenario) -> IDMParams:
     return dataclasses.replace(base.idm, **changes)
 
 
+def _lane_change_from(value: Any, base: LaneChangeParams) -> LaneChangeParams:
+    """A ``[lane_change]`` table on top of ``base``."""
+    if not isinstance(value, Mapping):
+        raise ConfigError("lane_change", value, "must be a table")
+    names = [f.name for f in fields(LaneChangeParams)]
+    for k, v in value.items():
+        if k not in names:
+            raise ConfigError(f"lane_change.{k}", v,
+                              f"unknown lane-change parameter; known: {names}")
+    return dataclasses.replace(base, **dict(value))
+
+
 def _drag_fields(model: DragModel) -> dict[str, float]:
     return {f.name: getattr(model, f.name) for f in fields(model)}  # type: ignore[arg-type]
 
@@ -848,6 +982,11 @@ def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
         if f.name == "uncertainty":
             if value == SimUncertainty():
                 continue  # (the ideal world's config is the one it was before)
+            value = value.as_dict()
+        if f.name in ("lanes", "lane_change") and scenario.lanes == 1 \
+                and scenario.lane_change == LaneChangeParams():
+            continue  # (the one-lane config is the one it was before)
+        if f.name == "lane_change":
             value = value.as_dict()
         if f.name == "params":
             value = value.as_dict()
