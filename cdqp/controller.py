@@ -1477,12 +1477,19 @@ class Controller:
                             nominal)  # validates all, no backend solve
         gap = np.asarray(gap, float)
         v_ahead = np.asarray(v_ahead, float)
-        results: list[Result] = []
+        bad = first.invalid
+        results: list[Result | None] = []
         for i in range(n):
+            if bad is not None and bad[i]:
+                # malformed: its own ``invalid`` answer from the validation (as in the
+                # closed form); the vehicles behind it decide against the worst case
+                results.append(None)
+                continue
             state: dict[str, Any] = {"v": float(v[i])}
             if not math.isnan(gap[i]):
                 state.update(gap=float(gap[i]), v_ahead=float(v_ahead[i]))
-                if self._pred == K.PRED_COMMUNICATED and ahead[i] >= 0:
+                if self._pred == K.PRED_COMMUNICATED and ahead[i] >= 0 \
+                        and results[int(ahead[i])] is not None:
                     state["a_ahead"] = results[int(ahead[i])].accel
             if deadline is not None and not math.isnan(float(np.asarray(deadline)[i])):
                 state.update(position=float(position[i]),
@@ -1582,14 +1589,21 @@ def _mark_invalid(res: BatchResult, invalid: np.ndarray, raw: dict[str, np.ndarr
     return replace(res, messages=messages, invalid=invalid)
 
 
-def _pack(results: list[Result], like: BatchResult) -> BatchResult:
-    """Scalar results as a :class:`BatchResult` (arrays of ``like``'s shapes and dtypes)."""
+def _pack(results: list[Result | None], like: BatchResult) -> BatchResult:
+    """Scalar results as a :class:`BatchResult` (arrays of ``like``'s shapes and dtypes;
+    a ``None`` entry keeps ``like``'s row, e.g. a malformed vehicle's ``invalid``)."""
     def mask(names: tuple[str, ...], table: tuple[str, ...]) -> int:
         return sum(1 << table.index(x) for x in names)
 
     arrays = [np.empty_like(x) for x in like.arrays()]
     messages = {}
     for i, r in enumerate(results):
+        if r is None:
+            for arr, src in zip(arrays, like.arrays(), strict=True):
+                arr[i] = src[i]
+            if i in like.messages:
+                messages[i] = like.messages[i]
+            continue
         values = (r.accel, K.STATUS_NAMES.index(r.status), K.ROLE_NAMES.index(r.role),
                   mask(r.active, K.ROW_NAMES), mask(r.dropped, K.ROW_NAMES),
                   mask(r.conditions, K.COND_NAMES), mask(r.violated, K.ROW_NAMES),

@@ -356,3 +356,31 @@ def test_malformed_robust_arrays_are_each_vehicles_own_invalid():
     assert res.accel[0] == ok.accel[0] and np.isfinite(res.accel).all()
     with pytest.raises(StateError, match=r"a\[1\]"):
         Controller(uncertainty=u, strict=True).filter_batch(*args, **kw)
+
+
+@pytest.mark.parametrize("backend", ["osqp", "clarabel"])
+def test_a_qp_chain_marks_a_malformed_vehicle_invalid_like_the_closed_form(backend):
+    """The QP backends decide a chain one vehicle at a time; a malformed vehicle is its
+    own ``invalid`` there too (it used to fail the whole chain), and the vehicle behind
+    it decides against the worst case, as in the closed form."""
+    from cdqp import Params
+
+    n = 8
+    v = np.full(n, 25.0)
+    gap = np.full(n, 30.0)
+    gap[0] = math.nan
+    va = np.full(n, 25.0)
+    va[0] = math.nan
+    ahead = np.arange(n) - 1
+    v[3] = math.nan
+    ref = Controller(Params()).solve_chain(v, gap, va, ahead)
+    res = Controller(Params(), backend=backend).solve_chain(v, gap, va, ahead)
+    assert list(res.invalid_field) == list(ref.invalid_field) == [
+        "", "", "", "v", "", "", "", ""]
+    np.testing.assert_array_equal(res.status, ref.status)
+    assert res[3].status == "invalid" and "v=nan" in res[3].message
+    np.testing.assert_allclose(res.accel, ref.accel, atol=1e-6)
+    # the vehicle behind the malformed one got no announcement: the worst case
+    worst = Controller(Params(), predecessor="worst_case").solve(
+        VehicleState(v=25.0, gap=30.0, v_ahead=25.0))
+    assert res.accel[4] == pytest.approx(worst.accel, abs=1e-6)
