@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -204,8 +206,15 @@ def test_entered_vehicles_get_the_contract_deadline(paper_run):
     v = paper_run.vehicles
     c = paper_run.candidates
     on = ~np.isnan(v["entry_time"])
-    expect = c.deadline(v["entry_time"], paper_run.scenario.params.v_min)
+    # of the speed it entered with: the feasible entry rule (default) moves a drawn speed
+    # that fails the discard test (docs/simulator.md, "The entry rule")
+    assert np.array_equal(on, ~np.isnan(v["entry_speed"]))
+    entered_with = dataclasses.replace(
+        c, initial_speed=np.where(on, v["entry_speed"], c.initial_speed))
+    expect = entered_with.deadline(v["entry_time"], paper_run.scenario.params.v_min)
     np.testing.assert_allclose(v["deadline"][on], expect[on], rtol=1e-12)
+    moved = on & (v["entry_speed"] != c.initial_speed)
+    assert 0 < moved.sum() < on.sum()
 
 
 def test_entry_feasible():

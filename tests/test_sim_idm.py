@@ -31,7 +31,9 @@ RECKLESS = ["idm.T=0", "idm.s0=0", "idm.a=3", "idm.b=50"]
 PAPER_KEYS = ["name", "road_length", "on_ramps", "off_ramps", "include_start", "duration",
               "interarrival", "initial_speed", "initial_vehicles", "initial_gap_extra",
               "params", "drag", "form", "predecessor", "leader_policy", "backend",
-              "platoon_gap", "platoon_speed_tol"]
+              "platoon_gap", "platoon_speed_tol",
+              # (always written: it changes the traffic, docs/simulator.md "The entry rule")
+              "entry_rule"]
 
 
 def _no_timing(summary):

@@ -160,3 +160,116 @@ def entry_code(s, length, p0, v0, has_ahead, p_ahead, v_ahead, has_behind, p_beh
         if not _pair_ok(s, v_behind, p0 - length - p_behind, v0, lag, a_behind):
             return 3
     return 0
+
+
+@numba.njit(cache=True)
+def _ahead_ok(s, length, p0, v0, p_ahead, v_ahead, lag):
+    """:func:`entry_code`'s test of the newcomer at speed ``v0`` behind the vehicle
+    ahead (the same call)."""
+    return _pair_ok(s, v0, p_ahead - length - p0, v_ahead, lag, 0.0)
+
+
+@numba.njit(cache=True)
+def _behind_ok(s, length, p0, v0, p_behind, v_behind, lag, a_behind):
+    """:func:`entry_code`'s test of the vehicle behind a newcomer at speed ``v0`` (the
+    same call)."""
+    return _pair_ok(s, v_behind, p0 - length - p_behind, v0, lag, a_behind)
+
+
+#: most bisection steps per end in :func:`feasible_entry_speed` (each halves the
+#: bracket; it stops earlier once the midpoint rounds to an end, i.e. at the float
+#: spacing of the speed)
+ENTRY_BISECT_STEPS = 80
+
+
+@numba.njit(cache=True)
+def _bisect_end(s, length, p0, ok, bad, upper, p_other, v_other, lag, a_behind):
+    """The end of the admissible speeds between ``ok`` (passes) and ``bad`` (fails),
+    by bisection keeping the iterate on the passing side: the upper end of the
+    newcomer's pair with the vehicle ahead (``upper``), else the lower end of the pair
+    of the vehicle behind. Returns a speed that passes."""
+    for _ in range(ENTRY_BISECT_STEPS):
+        mid = 0.5 * (ok + bad)
+        if mid == ok or mid == bad:
+            break
+        if upper:
+            passes = _ahead_ok(s, length, p0, mid, p_other, v_other, lag)
+        else:
+            passes = _behind_ok(s, length, p0, mid, p_other, v_other, lag, a_behind)
+        if passes:
+            ok = mid
+        else:
+            bad = mid
+    return ok
+
+
+#: [m/s] how far inside the admissible speeds a moved entry speed is placed
+ENTRY_SPEED_MARGIN = 1e-3
+
+
+@numba.njit(cache=True)
+def feasible_entry_speed(s, length, p0, v_draw, has_ahead, p_ahead, v_ahead, has_behind,
+                         p_behind, v_behind, lag=0.0, a_behind=0.0):
+    r"""The speed [m/s] nearest to ``v_draw`` in ``[v_min, v_max]`` at which
+    :func:`entry_code` (same arguments) admits the newcomer; NaN if there is none.
+
+    The admissible speeds form an interval ``[lo, hi]`` (docs/simulator.md, "The entry
+    rule"). The newcomer's pair with the vehicle ahead passes for ``v0 <= hi``: its
+    safety function is non-decreasing in its own speed (``dg/dv = (v - v_min)/|a_min|
+    >= 0`` for ``v_hat > 0``, plus the non-decreasing sampled margin), an actuator lag's
+    virtual gap ``gap - lag (v0 - v_min)`` shrinks as ``v0`` grows, and the hard rows
+    add nothing inside the safe set (Theorem S: the backup is feasible) or, where the
+    controller's safe set is stricter (``a_min_ahead < a_min``), only tighten with
+    ``v0`` (the sampled safety row's ``K`` falls). The pair of the vehicle behind passes
+    for ``v0 >= lo``: its safety function is non-increasing in the speed of the vehicle
+    ahead (``dg/dv_ahead = -(v_ahead - v_min)/|a_min| <= 0``; with ``a_min_ahead`` its
+    equivalent speed is increasing), and the worst-case vehicle ahead's displacement
+    and end speed over a period grow with it (``K`` rises).
+
+    The drawn speed (clamped to the bounds) is returned when it passes. Otherwise each
+    end is found by bisection between a passing and a failing speed, keeping the
+    iterate on the passing side, to the float spacing; the answer is the drawn speed
+    clamped to ``[lo + m, hi - m]`` with ``m =`` :data:`ENTRY_SPEED_MARGIN` (the nearer
+    end moved 1 mm/s inside, so that the newcomer does not enter exactly on the
+    boundary of the safe set; the midpoint of an interval narrower than ``2 m``),
+    checked with :func:`entry_code` before it is returned (the ends themselves are tried if that check failed, which the
+    monotonicity rules out). The returned speed always lies in ``[v_min, v_max]``.
+    """
+    if v_draw != v_draw:
+        return math.nan
+    v_lo = s.v_min
+    v_hi = s.v_max
+    v = min(max(v_draw, v_lo), v_hi)
+    args = (has_ahead, p_ahead, v_ahead, has_behind, p_behind, v_behind, lag, a_behind)
+    if entry_code(s, length, p0, v, *args) == 0:
+        return v
+    hi = v_hi
+    if has_ahead and not _ahead_ok(s, length, p0, v_hi, p_ahead, v_ahead, lag):
+        if not _ahead_ok(s, length, p0, v_lo, p_ahead, v_ahead, lag):
+            return math.nan
+        hi = _bisect_end(s, length, p0, v_lo, v_hi, True, p_ahead, v_ahead, lag, 0.0)
+    lo = v_lo
+    if has_behind and not _behind_ok(s, length, p0, v_lo, p_behind, v_behind, lag,
+                                     a_behind):
+        if not _behind_ok(s, length, p0, v_hi, p_behind, v_behind, lag, a_behind):
+            return math.nan
+        lo = _bisect_end(s, length, p0, v_hi, v_lo, False, p_behind, v_behind, lag,
+                         a_behind)
+    if lo > hi:
+        return math.nan
+    w = min(max(v, lo), hi)
+    # a moved speed enters ENTRY_SPEED_MARGIN inside the interval, not on its edge (the
+    # edge is the boundary of the safe set, where rounding of the next state update
+    # could leave it; the safety row keeps safety_eps of slack the same way)
+    if hi - lo > 2.0 * ENTRY_SPEED_MARGIN:
+        w = min(max(w, lo + ENTRY_SPEED_MARGIN), hi - ENTRY_SPEED_MARGIN)
+    else:
+        w = 0.5 * (lo + hi)
+    if entry_code(s, length, p0, w, *args) == 0:
+        return w
+    # (not reached when the pair tests are monotone, as derived; a safeguard)
+    if entry_code(s, length, p0, hi, *args) == 0:
+        return hi
+    if entry_code(s, length, p0, lo, *args) == 0:
+        return lo
+    return math.nan

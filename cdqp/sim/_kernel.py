@@ -12,7 +12,9 @@ One control period ``[t_k, t_k + dt)`` with ``t_k = k dt``:
 1. **exits** — vehicles that reached their exit during the previous period are removed
    (their exit instant was found analytically under the zero-order hold);
 2. **admissions** — candidates with ``arrival_time <= t_k`` enter in arrival order if
-   :func:`~cdqp.sim.scenario.entry_code` admits them, else they are discarded; the
+   :func:`~cdqp.sim._decide.entry_code` admits them — with the feasible entry rule at
+   their drawn speed or else at the nearest admissible one
+   (:func:`~cdqp.sim._decide.feasible_entry_speed`) — else they are discarded; the
    vehicle arrays are re-sequenced (binary search + shift);
 3. **one pass, front to back** — vehicle ``i`` decides from the snapshot at ``t_k`` and,
    with the communicated predecessor model, the action ``a_{i-1}`` just decided
@@ -42,6 +44,7 @@ from ._decide import (
     decide_vehicle,
     decide_vehicle_robust,
     entry_code,
+    feasible_entry_speed,
     filter_vehicle,
     idm_accel,
 )
@@ -62,33 +65,35 @@ NMSG = 4
 # vehicle ints
 ID, ROLE, PID, RELAXED, LATE, EMERG, EXITING = range(7)
 NVI = 7
-# candidate stats, floats
-ENTRY_T, EXIT_T, DEADLINE_T, ENERGY, ENERGY_BASE, PLATOON_T, MIN_GAP, TIME_ON, DIST = \
-    range(9)
-NSF = 9
+# candidate stats, floats (ENTRY_V: the speed it entered with, the drawn one or, with
+# the feasible entry rule, the nearest admissible one; reported with that rule only)
+ENTRY_T, EXIT_T, DEADLINE_T, ENERGY, ENERGY_BASE, PLATOON_T, MIN_GAP, TIME_ON, DIST, \
+    ENTRY_V = range(10)
+NSF = 10
 SF_NAMES = ("entry_time", "exit_time", "deadline", "energy", "energy_baseline",
-            "platoon_time", "min_gap", "time_on_road", "distance")
+            "platoon_time", "min_gap", "time_on_road", "distance", "entry_speed")
 # candidate stats, ints (NOM_MOD: vehicle-steps whose IDM nominal the filter changed)
 STATE, MISSED, REASON, NOM_MOD = range(4)
 NSI = 4
 PENDING, ON_ROAD, EXITED, DISCARDED = range(4)
 STATE_NAMES = ("pending", "on_road", "exited", "discarded")
-# counters
+# counters (C_ENTRY_ADJ: entries whose drawn speed the feasible entry rule moved)
 (C_N, C_STEPS, C_VSTEPS, C_ENTERED, C_DISCARDED, C_EXITED, C_SPLITS, C_MERGES, C_RELAX,
  C_RESTORE, C_LATE, C_EMERG_EP, C_EMERG_STEPS, C_COLL_SAMPLE, C_COLL_BETWEEN, C_INPL_STEPS,
  C_LEADER_STEPS, C_NEXT_PID, C_NEXT_CAND, C_MISSED, C_EXITING, C_NOM_MOD, C_NOM_DOWN,
- C_NOM_UP) = range(24)
+ C_NOM_UP, C_ENTRY_ADJ) = range(25)
 COUNTER_NAMES = ("n_on_road", "steps", "vehicle_steps", "entered", "discarded", "exited",
                  "splits", "merges", "deadline_relaxations", "deadline_restorations",
                  "late_leader_episodes", "emergency_episodes", "emergency_steps",
                  "collisions_at_samples", "collisions_between_samples",
                  "platoon_vehicle_steps", "leader_vehicle_steps", "platoons_started",
                  "candidates_processed", "deadline_misses", "exiting",
-                 "nominal_modified", "nominal_lowered", "nominal_raised")
+                 "nominal_modified", "nominal_lowered", "nominal_raised",
+                 "entry_speed_adjusted")
 # histograms of the bit masks (expanded to per-row counts in Python: O(1) per vehicle)
 N_MASKS = 1 << K.N_ROWS
 N_COND_MASKS = 1 << len(K.COND_NAMES)
-O_ACTM = 24
+O_ACTM = len(COUNTER_NAMES)
 O_DROPM = O_ACTM + N_MASKS
 O_CONDM = O_DROPM + N_MASKS
 O_STATUS = O_CONDM + N_COND_MASKS
@@ -283,7 +288,14 @@ def remove_exited(t_now, vf, vi, sf, si, cnt, ev_f, ev_i, bufn):
 
 @numba.njit(cache=True)
 def admit(k, vf, vi, sf, si, cnt, c, cand, ev_f, ev_i, bufn):
-    """Exits of the last period, then admissions/discards of the candidates due at ``t_k``."""
+    """Exits of the last period, then admissions/discards of the candidates due at ``t_k``.
+
+    Entry rule ``c.entry_rule``: 1 (``draw``) a candidate enters at its drawn speed or
+    is discarded; 0 (``feasible``) one whose drawn speed fails enters at
+    :func:`~cdqp.sim._decide.feasible_entry_speed` (counted in ``C_ENTRY_ADJ``) and is
+    discarded only when no speed passes, with the reason of its drawn speed. The
+    deadline is computed from the speed it enters with.
+    """
     t = k * c.s.dt
     remove_exited(t, vf, vi, sf, si, cnt, ev_f, ev_i, bufn)
     m = cand.shape[1]
@@ -315,6 +327,14 @@ def admit(k, vf, vi, sf, si, cnt, c, cand, ev_f, ev_i, bufn):
         lag = c.u[3] if c.imperfect else 0.0
         ab = vf[AACT, j] if c.imperfect and has_b else 0.0
         code = entry_code(c.s, L, p0, v0, has_a, pa, va, has_b, pb, vb, lag, ab)
+        if code != 0 and c.entry_rule == 0:
+            v1 = feasible_entry_speed(c.s, L, p0, v0, has_a, pa, va, has_b, pb, vb, lag,
+                                      ab)
+            if v1 == v1:  # not NaN: it enters at v1
+                if v1 != v0:
+                    cnt[C_ENTRY_ADJ] += 1
+                v0 = v1
+                code = 0
         if code != 0:
             si[STATE, vid] = DISCARDED
             si[REASON, vid] = code
@@ -356,6 +376,7 @@ def admit(k, vf, vi, sf, si, cnt, c, cand, ev_f, ev_i, bufn):
         si[STATE, vid] = ON_ROAD
         sf[ENTRY_T, vid] = t
         sf[DEADLINE_T, vid] = tf
+        sf[ENTRY_V, vid] = v0
         cnt[C_ENTERED] += 1
         push_event(ev_f, ev_i, bufn, t, p0, vid, EV_ENTRY, vi[ID, j - 1] if has_a else -1)
 

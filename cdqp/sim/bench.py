@@ -6,7 +6,10 @@ steps, excluding compilation/cache loading, drawing the traffic and writing outp
 medians over repeats with their spread, and vehicle-steps per second. The paper run
 and the scale run are also timed with the IDM nominal driver filtered by cdqp
 (``nominal="idm"``; scenario names ``paper+idm``, ``scale100km+idm``), without the
-paper controller's comparison run.
+paper controller's comparison run, and on two lanes (``lanes = 2``, lane changes on;
+names ``paper+2lanes``, ``scale100km+2lanes``) at the same fleet sizes, whose cost per
+vehicle-step is reported relative to the one-lane case (issue 13's target: at most
+1.5x).
 """
 
 from __future__ import annotations
@@ -54,6 +57,7 @@ def _time_runs(scenario: Scenario, repeats: int, record_every: int) -> dict[str,
         on_road = max(on_road, int(r.counters["entered"] - r.counters["exited"]))
     s = np.asarray(sims)
     return {"scenario": scenario.name, "nominal": scenario.nominal,
+            "lanes": scenario.lanes,
             "predecessor": scenario.predecessor,
             "record_every": record_every, "repeats": repeats,
             "vehicle_steps": steps, "vehicles_on_road_max": on_road,
@@ -98,7 +102,18 @@ def run_simulator_benchmark(quick: bool = False, out_dir: str | Path | None = No
         _time_runs(scale_scenario(duration=dur, predecessor="worst_case"), scale_reps, 0),
         _time_runs(scale, scale_reps, 10),
         _time_runs(scale_idm, scale_reps, 0),
+        _time_runs(paper.replace(name="paper+2lanes", lanes=2), repeats, 1),
+        _time_runs(paper.replace(name="paper+2lanes", lanes=2), repeats, 0),
+        _time_runs(scale.replace(name=f"{scale.name}+2lanes", lanes=2), scale_reps, 0),
     ]
+    for case in cases:  # the two-lane cost per vehicle-step against the one-lane case
+        if case["lanes"] > 1:
+            base = next(c for c in cases if c["lanes"] == 1
+                        and c["scenario"] == case["scenario"].rsplit("+2lanes", 1)[0]
+                        and c["record_every"] == case["record_every"]
+                        and c["predecessor"] == case["predecessor"])
+            case["cost_per_vehicle_step_vs_one_lane"] = (
+                base["vehicle_steps_per_s_median"] / case["vehicle_steps_per_s_median"])
     out = {"cases": cases, "machine": {"python": platform.python_version(),
                                        "platform": platform.platform(),
                                        "processor": platform.processor()}}
@@ -123,4 +138,11 @@ def format_table(result: dict[str, Any]) -> str:
             f"{c['sim_time_min_s']:>8.4f}-{c['sim_time_max_s']:<10.4f} "
             f"{c['vehicle_steps_per_s_median']:>13.3e} "
             f"{c['vehicle_steps_per_cpu_s_median']:>11.3e}")
+    ratios = [c for c in result["cases"] if "cost_per_vehicle_step_vs_one_lane" in c]
+    if ratios:
+        lines += ["", "two lanes (lane changes on) vs one lane, cost per vehicle-step "
+                  "(median sim time / vehicle-steps, same run):"]
+        for c in ratios:
+            lines.append(f"  {c['scenario']:<20} rec {c['record_every']:>2}: "
+                         f"{c['cost_per_vehicle_step_vs_one_lane']:.2f}x")
     return "\n".join(lines)

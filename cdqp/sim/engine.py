@@ -32,6 +32,7 @@ import numpy as np
 from .. import kernel as K
 from ..params import FORMS, LEADER_POLICIES, PREDECESSOR_MODELS
 from . import _kernel as SK
+from . import _lanes as LK
 from .scenario import ENTRY_RULES, NOMINALS, Candidates, Scenario, draw_candidates
 
 if TYPE_CHECKING:
@@ -139,10 +140,11 @@ def _config(sc: Scenario, record_every: int, seed: int = 0) -> SK.SimConfig:
         float(sc.platoon_speed_tol), float(idm.v0), float(idm.T), float(idm.a),
         float(idm.b), float(idm.s0), float(idm.exponent), int(record_every),
         int(sc.n_steps), NOMINALS.index(sc.nominal), _task_bits(sc.filter_tasks),
-        *_imperfections(sc, seed), ENTRY_RULES.index(sc.entry_rule))
+        *_imperfections(sc, seed), entry_rule=ENTRY_RULES.index(sc.entry_rule))
 
 
-def _imperfections(sc: Scenario, seed: int) -> tuple:
+def _imperfections(sc: Scenario, seed: int) -> tuple[bool, bool, tuple, float, int,
+                                                     bool, int, int]:
     """The :class:`~cdqp.sim._kernel.SimConfig` fields of ``sc.uncertainty``."""
     from .imperfections import ERROR_MODES
 
@@ -170,11 +172,12 @@ def _task_bits(tasks: str | tuple[str, ...]) -> int:
 class _Buffers:
     """Growable event and trajectory buffers, flushed into Python lists."""
 
-    def __init__(self, n_ev: int, n_rec: int) -> None:
+    def __init__(self, n_ev: int, n_rec: int, n_ri: int = SK.NRI) -> None:
+        self.n_ri = n_ri  # int record rows (more on a road with lanes)
         self.ev_f = np.zeros((2, n_ev))
         self.ev_i = np.zeros((3, n_ev), np.int64)
         self.rec_f = np.zeros((SK.NRF, n_rec))
-        self.rec_i = np.zeros((SK.NRI, n_rec), np.int32)
+        self.rec_i = np.zeros((n_ri, n_rec), np.int32)
         self.bufn = np.zeros(2, np.int64)
         self.ev_parts: list[tuple[np.ndarray, np.ndarray]] = []
         self.rec_parts: list[tuple[np.ndarray, np.ndarray]] = []
@@ -193,7 +196,7 @@ class _Buffers:
         if need == SK.NEED_RECORDS and nr == 0:
             m = 2 * self.rec_f.shape[1]
             self.rec_f = np.zeros((SK.NRF, m))
-            self.rec_i = np.zeros((SK.NRI, m), np.int32)
+            self.rec_i = np.zeros((self.n_ri, m), np.int32)
 
     def events(self) -> tuple[np.ndarray, np.ndarray]:
         self.flush()
@@ -205,7 +208,7 @@ class _Buffers:
     def records(self) -> tuple[np.ndarray, np.ndarray]:
         self.flush()
         if not self.rec_parts:
-            return np.zeros((SK.NRF, 0)), np.zeros((SK.NRI, 0), np.int32)
+            return np.zeros((SK.NRF, 0)), np.zeros((self.n_ri, 0), np.int32)
         return (np.concatenate([a for a, _ in self.rec_parts], axis=1),
                 np.concatenate([b for _, b in self.rec_parts], axis=1))
 
@@ -276,6 +279,10 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
         candidates = draw_candidates(scenario, seed)
     use_python = (scenario.backend != "closed_form" if python_decisions is None
                   else bool(python_decisions))
+    lanes = scenario.lanes > 1
+    if lanes and use_python:
+        raise ConfigError("python_decisions", python_decisions, "a road with lanes > 1 "
+                          "runs with the compiled closed form only")
     p = scenario.params
     n_steps = scenario.n_steps
     cand = candidates.as_matrix()
@@ -291,7 +298,7 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
         int(np.random.default_rng(seed).integers(1 << 62))
         if scenario.uncertainty.active else 0)
     c = _config(scenario, record_every, seed_int)
-    vf = np.zeros((_rows_vf(c), cap))
+    vf = np.zeros((LK.NVF_LANES if lanes else _rows_vf(c), cap))
     vi = np.zeros((SK.NVI, cap), np.int64)
     sf = np.zeros((SK.NSF, m))
     sf[SK.EXIT_T] = np.nan
@@ -308,7 +315,15 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
         n_rec = int(min(max(rows, 1024), 1 << 16))  # grows by flushing when full
     else:
         n_rec = 1
-    buf = _Buffers(SK.EVENTS_PER_VEHICLE_STEP * (cap + n_init) + 2 * m + 1024, n_rec)
+    if lanes:
+        lc, exits = _lane_config(scenario)
+        lcn = np.zeros(LK.N_LC, np.int64)
+        ls = np.zeros((LK.NLS, m), np.int64)
+        ls[LK.LS_EXIT_LANE] = -1
+        buf = _Buffers(LK.EVENTS_PER_VEHICLE_STEP * (cap + n_init) + 2 * m + 1024, n_rec,
+                       LK.NRI_LANES)
+    else:
+        buf = _Buffers(SK.EVENTS_PER_VEHICLE_STEP * (cap + n_init) + 2 * m + 1024, n_rec)
     xf, xi = SK.empty_external()
     ctl = None
     if use_python:
@@ -319,9 +334,14 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
                          leader_policy=scenario.leader_policy, backend=scenario.backend)
     # compile / load from cache outside the timed region
     notice = progress if compile_notice is None else compile_notice
-    with _compile_notice(notice and not _kernel_cached(SK.run_chunk)):
-        SK.run_chunk(0, 0, vf, vi, sf, si, cnt, gl, c, cand, buf.ev_f, buf.ev_i,
-                     buf.rec_f, buf.rec_i, buf.bufn, xf, xi)
+    if lanes:
+        with _compile_notice(notice and not _kernel_cached(LK.run_chunk_lanes)):
+            LK.run_chunk_lanes(0, 0, vf, vi, sf, si, cnt, gl, c, lc, cand, buf.ev_f,
+                               buf.ev_i, buf.rec_f, buf.rec_i, buf.bufn, lcn, ls, exits)
+    else:
+        with _compile_notice(notice and not _kernel_cached(SK.run_chunk)):
+            SK.run_chunk(0, 0, vf, vi, sf, si, cnt, gl, c, cand, buf.ev_f, buf.ev_i,
+                         buf.rec_f, buf.rec_i, buf.bufn, xf, xi)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -339,6 +359,10 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
             assert ctl is not None  # built above exactly when use_python
             k_next, reason = _python_chunk(ctl, k, k1, vf, vi, sf, si, cnt, gl, c,
                                            cand, buf, scenario)
+        elif lanes:
+            k_next, reason = LK.run_chunk_lanes(k, k1, vf, vi, sf, si, cnt, gl, c, lc,
+                                                cand, buf.ev_f, buf.ev_i, buf.rec_f,
+                                                buf.rec_i, buf.bufn, lcn, ls, exits)
         else:
             k_next, reason = SK.run_chunk(k, k1, vf, vi, sf, si, cnt, gl, c, cand,
                                           buf.ev_f, buf.ev_i, buf.rec_f, buf.rec_i,
@@ -363,6 +387,8 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
     final_t = n_steps * p.dt
     result = _assemble(scenario, seed, candidates, buf, sf, si, cnt, gl, record_every,
                        final_t, wall0, sim_time, vf, vi, sim_cpu)
+    if lanes:
+        result = _with_lanes(result, buf, lcn, ls)
     if compare is None:  # (the paper's controller needs v_min > 0: its deadline draw)
         compare = scenario.nominal != "paper" and scenario.params.v_min > 0
     if compare:
@@ -373,6 +399,49 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
         info = {**result.info, "reference_wall_time": time.perf_counter() - w0}
         result = dataclasses.replace(result, reference=ref, info=info)
     return result
+
+
+def _lane_config(sc: Scenario) -> tuple[LK.LaneConfig, np.ndarray]:
+    """The compiled multi-lane step's configuration and the exits (off-ramps, then the
+    road end) a vehicle that missed one heads for next."""
+    lcp = sc.lane_change
+    dt = sc.params.dt
+    lc = LK.LaneConfig(int(sc.lanes), float(lcp.duration), float(lcp.politeness),
+                       float(lcp.threshold), bool(lcp.keep_right), float(lcp.cooldown),
+                       float(lcp.exit_lookahead), max(1, round(lcp.check_every / dt)),
+                       bool(sc.include_start), float(sc.road_length))
+    return lc, np.asarray([*sc.off_ramps, sc.road_length], float)
+
+
+def _with_lanes(result: SimResult, buf: _Buffers, lcn: np.ndarray,
+                ls: np.ndarray) -> SimResult:
+    """``result`` with the lane columns of the records, the per-candidate lane data and
+    the lane counters (``info["lanes"]``)."""
+    records = result.records
+    if records is not None:
+        _rf, ri = buf.records()
+        records = {**records, "lane": ri[LK.RI_LANE].astype(np.int64),
+                   "lane_from": ri[LK.RI_LCFROM].astype(np.int64)}
+    vehicles = {**result.vehicles, "lane_changes": ls[LK.LS_CHANGES].copy(),
+                "missed_exits": ls[LK.LS_MISSED].copy(),
+                "exit_lane": ls[LK.LS_EXIT_LANE].copy()}
+    nl = result.scenario.lanes
+    R = LK.N_REASONS
+    lanes = {
+        "lane_changes": {LK.REASON_NAMES[r]: int(lcn[LK.LC_STARTED + r])
+                         for r in range(1, R)},
+        "lane_changes_refused": {LK.REASON_NAMES[r]: int(lcn[LK.LC_REFUSED + r])
+                                 for r in range(1, R)},
+        "overtakes": int(lcn[LK.LC_OVERTAKES]),
+        "missed_exits": int(lcn[LK.LC_MISSED_EXITS]),
+        "clamped_by_old_lane": int(lcn[LK.LC_CLAMPED]),
+        "lane_vehicle_steps": [int(x) for x in lcn[LK.LC_LANE_VSTEPS:][:nl]],
+        "lane_platoon_vehicle_steps": [int(x) for x in lcn[LK.LC_LANE_INPL:][:nl]],
+        "lane_exits": [int(x) for x in lcn[LK.LC_LANE_EXITS:][:nl]],
+        "lane_changes_into": [int(x) for x in lcn[LK.LC_LANE_INTO:][:nl]],
+    }
+    return dataclasses.replace(result, records=records, vehicles=vehicles,
+                               info={**result.info, "lanes": lanes})
 
 
 def _kernel_cached(dispatcher: Any) -> bool:
@@ -497,7 +566,11 @@ def _assemble(scenario: Scenario, seed: int | np.random.Generator, candidates: C
             records.update({"gap_measured": rf[SK.R_GM], "speed_measured": rf[SK.R_VM],
                             "speed_ahead_measured": rf[SK.R_VAM],
                             "a_ahead_age": rf[SK.R_AGE]})
-    vehicles = {name: sf[j].copy() for j, name in enumerate(SK.SF_NAMES)}
+    vehicles = {name: sf[j].copy() for j, name in enumerate(SK.SF_NAMES)
+                if j != SK.ENTRY_V}
+    if scenario.entry_rule != "draw":  # (the draw rule's keep their columns)
+        admitted = (si[SK.STATE] == SK.ON_ROAD) | (si[SK.STATE] == SK.EXITED)
+        vehicles["entry_speed"] = np.where(admitted, sf[SK.ENTRY_V], np.nan)
     vehicles["state"] = si[SK.STATE].copy()
     vehicles["deadline_missed"] = si[SK.MISSED] != 0
     vehicles["discard_reason"] = si[SK.REASON].copy()

@@ -117,6 +117,10 @@ def summarize(result: SimResult) -> dict[str, Any]:
         "entered": int(np.count_nonzero(entered)),
         "discarded": int(np.count_nonzero(state == SK.DISCARDED)),
         "discarded_by_reason": reasons,
+        # entries the feasible entry rule gave a speed other than the drawn one (the
+        # draw rule's summary has no such key; docs/simulator.md, "The entry rule")
+        **({"entry_speed_adjusted": c["entry_speed_adjusted"]}
+           if sc.entry_rule != "draw" else {}),
         "not_arrived": int(np.count_nonzero(state == SK.PENDING)),
         "exited": int(np.count_nonzero(exited)),
         "on_road_at_end": int(c["n_on_road"]),
@@ -197,6 +201,10 @@ def summarize(result: SimResult) -> dict[str, Any]:
         _add_nominal(summary, result)
     if sc.uncertainty.active:
         _add_uncertainty(summary, result)
+    if sc.lanes > 1:
+        from .lane_output import add_lane_summary
+
+        add_lane_summary(summary, result)
     return summary
 
 
@@ -343,7 +351,9 @@ def summary_table(summary: dict[str, Any]) -> str:
     rows = [
         ("scenario / seed", f"{s['scenario']} / {s['seed']}"),
         ("candidates", s["candidates"]),
-        ("entered / discarded", f"{s['entered']} / {s['discarded']}"),
+        ("entered / discarded", f"{s['entered']} / {s['discarded']}"
+         + (f" ({s['entry_speed_adjusted']} entered at a moved speed)"
+            if "entry_speed_adjusted" in s else "")),
         ("inflow", f"{s['inflow_veh_per_h']:.0f} veh/h"),
         ("exited / on road at end", f"{s['exited']} / {s['on_road_at_end']}"),
         ("min gap (samples, between)",
@@ -389,5 +399,19 @@ def summary_table(summary: dict[str, Any]) -> str:
         at = next(j for j, (k, _) in enumerate(rows) if k == "collisions") + 1
         rows.insert(at, ("margin held back (mean)",
                          f"{margin:.3f} m" if margin is not None else "n/a"))
+    lanes = s.get("lanes")
+    if lanes is not None:  # a road with lanes (docs/lanes.md)
+        by = ", ".join(f"{k} {v}" for k, v in lanes["lane_changes_by_reason"].items())
+        share = " / ".join(f"{100 * q['platoon_share']:.1f} %" for q in lanes["per_lane"])
+        at = next(j for j, (k, _) in enumerate(rows) if k == "platoon size (mean, max)")
+        rows[at + 1:at + 1] = [
+            ("lanes", f"{lanes['lanes']} (lane change: {lanes['lane_change_duration_s']:g} "
+                      "s in both lanes)"),
+            ("lane changes", f"{lanes['lane_changes']} ({by}); "
+                             f"{sum(lanes['refused_by_condition_L'].values())} refused by "
+                             "condition L"),
+            ("overtakes / missed exits", f"{lanes['overtakes']} / {lanes['missed_exits']}"),
+            ("platoon share per lane (0 = right)", share),
+        ]
     w = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)

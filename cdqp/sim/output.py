@@ -77,11 +77,17 @@ def trajectories_table(result: HasRecords):
         # record_measured = true; the other columns are the true state)
         **{k: r[k] for k in ("gap_measured", "speed_measured", "speed_ahead_measured",
                              "a_ahead_age") if k in r},
+        # a road with lanes (cdqp.sim.lane_output)
+        **{k: r[k] for k in ("lane", "lane_from") if k in r},
     })
 
 
 def _event_detail(kind: int, detail: int, value: float) -> str:
-    name = SK.EVENT_NAMES[kind]
+    from . import _lanes as LK
+
+    name = LK.EVENT_NAMES[kind]
+    if name == "lane_change":
+        return LK.REASON_NAMES[detail // 64]
     if name in ("entry", "merge", "collision"):
         return f"ahead={detail}" if detail >= 0 else "ahead=none"
     if name == "discard":
@@ -96,17 +102,29 @@ def events_table(result: SimResult):
 
     ``value`` is the position [m] for entries, exits, discards, splits, merges and
     relaxations, the minimum gap [m] for collisions and the lateness [s] for deadline
-    misses.
+    misses. On a road with lanes also ``lane_change`` (position; detail: the reason)
+    and ``missed_exit`` (the off-ramp passed) events and the columns ``lane_from`` /
+    ``lane_to`` (-1 for other events; :mod:`cdqp.sim.lane_output`).
     """
     import pyarrow as pa
 
     ev = result.events
     details = [_event_detail(int(k), int(d), float(v))
                for k, d, v in zip(ev["kind"], ev["detail"], ev["value"], strict=True)]
+    lanes = result.scenario.lanes > 1
+    extra = {}
+    if lanes:
+        from . import _lanes as LK
+        from .lane_output import decode_lane_events
+
+        _reason, lane_from, lane_to = decode_lane_events(ev["kind"], ev["detail"])
+        extra = {"lane_from": lane_from.astype(np.int64),
+                 "lane_to": lane_to.astype(np.int64)}
+    names = LK.EVENT_NAMES if lanes else SK.EVENT_NAMES
     return pa.table({
         "time": ev["time"], "vehicle_id": ev["vehicle_id"].astype(np.int64),
-        "kind": _dict_column(ev["kind"], SK.EVENT_NAMES), "value": ev["value"],
-        "detail": pa.array(details, type=pa.string()),
+        "kind": _dict_column(ev["kind"], names), "value": ev["value"],
+        "detail": pa.array(details, type=pa.string()), **extra,
     })
 
 
@@ -120,14 +138,21 @@ def vehicles_table(result: SimResult):
         "vehicle_id": np.arange(len(c), dtype=np.int64),
         "arrival_time": c.arrival_time, "entry_position": c.entry_position,
         "exit_position": c.exit_position, "initial_speed": c.initial_speed,
+        # the speed it entered with [m/s] (feasible entry rule only; with the draw rule
+        # it is initial_speed); NaN when it did not enter
+        **({"entry_speed": v["entry_speed"]} if "entry_speed" in v else {}),
         "deadline_u": c.deadline_u,
         "state": _dict_column(v["state"], SK.STATE_NAMES),
         "discard_reason": pa.array([ENTRY_REASONS[int(x)] for x in v["discard_reason"]],
                                    type=pa.string()),
     }
     for name in SK.SF_NAMES:
-        cols[name] = v[name]
+        if name in v and name not in cols:
+            cols[name] = v[name]
     cols["deadline_missed"] = v["deadline_missed"]
+    for name in ("lane_changes", "missed_exits", "exit_lane"):  # a road with lanes
+        if name in v:
+            cols[name] = v[name].astype(np.int64)
     if "nominal_modified_steps" in v:  # IDM runs only
         cols["nominal_modified_steps"] = v["nominal_modified_steps"].astype(np.int64)
     return pa.table(cols)

@@ -267,4 +267,10 @@ def draw_all(result: RecordedRun, out: Path) -> list[Path]:
     p = out / "distributions.png"
     distributions(result, p)
     paths.append(p)
+    if sc.lanes > 1:
+        from .lane_output import position_time_lanes
+
+        p = out / "position_time_lanes.png"
+        position_time_lanes(result, p)
+        paths.append(p)
     return paths

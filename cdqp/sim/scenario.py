@@ -9,7 +9,9 @@ Three public pieces, shared with every engine that must inject the *same* traffi
   seed and independent of the simulation: arrival time [s], entry position [m], exit
   position [m], initial speed [m/s] and a uniform ``u`` in ``[0, 1)`` from which the
   deadline is computed when (and if) the vehicle enters (:meth:`Candidates.deadline`).
-* :func:`entry_feasible` — the paper's discard rule (§IV), applied at run time.
+* :func:`entry_feasible` — the paper's discard rule (§IV), applied at run time, and
+  :func:`entry_speed` — the feasible entry rule's speed (the drawn one moved to the
+  nearest admissible speed; ``Scenario.entry_rule``).
 
 :class:`IDMParams` configures the optional nominal driver (``nominal="idm"``): the
 Intelligent Driver Model, whose acceleration the cdqp safety filter then projects onto
@@ -33,20 +35,21 @@ from .. import kernel as K
 from ..drag import DragModel, ZabatDrag, check_assumption1
 from ..errors import ConfigError, ParameterError
 from ..params import FORMS, LEADER_POLICIES, PREDECESSOR_MODELS, Params
-from ._decide import ENTRY_REASONS, entry_code
+from ._decide import ENTRY_REASONS, entry_code, feasible_entry_speed
 from .imperfections import SimUncertainty, uncertainty_from
 
 __all__ = [
+    "ENTRY_RULES",
     "FILTER_TASKS",
     "NOMINALS",
     "Candidates",
     "EntryDecision",
-    "ENTRY_RULES",
     "IDMParams",
     "LaneChangeParams",
     "Scenario",
     "draw_candidates",
     "entry_feasible",
+    "entry_speed",
 ]
 
 
@@ -212,7 +215,7 @@ class LaneChangeParams:
         Default 5 s.
     exit_lookahead : float
         [m], ``> 0``: within this distance of its exit a vehicle in a left lane heads
-        right (reason ``exit``) and makes no change to the left. Default 400 m.
+        right (reason ``exit``) and makes no change to the left. Default 800 m.
     check_every : float
         [s], ``> 0``: how often a vehicle weighs an incentive change (deadline,
         platoon, keep-right), staggered by vehicle id; a vehicle heading for its exit
@@ -229,7 +232,7 @@ class LaneChangeParams:
     threshold: float = 0.1
     keep_right: bool = True
     cooldown: float = 5.0
-    exit_lookahead: float = 400.0
+    exit_lookahead: float = 800.0
     check_every: float = 0.5
 
     def __post_init__(self) -> None:
@@ -501,7 +504,7 @@ class Scenario:
         if not isinstance(self.lane_change, LaneChangeParams):
             raise ConfigError("lane_change", self.lane_change,
                               "must be a cdqp.sim.LaneChangeParams")
-        for key in ("duration", "check_every"):
+        for key in ("duration", "check_every") if nl > 1 else ():
             x = getattr(self.lane_change, key)
             periods = x / p.dt
             if abs(periods - round(periods)) > 1e-6 * max(1.0, periods):
@@ -774,6 +777,37 @@ def entry_feasible(scenario: Scenario | Params, position: float, speed: float,
                       ahead is not None, *(ahead or (0.0, 0.0)), behind is not None,
                       *(behind or (0.0, 0.0)))
     return EntryDecision(code == 0, ENTRY_REASONS[code])
+
+
+def entry_speed(scenario: Scenario | Params, position: float, speed: float,
+                ahead: tuple[float, float] | None = None,
+                behind: tuple[float, float] | None = None, *,
+                form: str | None = None) -> float | None:
+    """The feasible entry rule: the speed [m/s] nearest to ``speed`` in
+    ``[v_min, v_max]`` at which :func:`entry_feasible` admits the newcomer (``speed``
+    itself when it passes), or None when no speed does (docs/simulator.md, "The entry
+    rule").
+
+    The admissible speeds form an interval: the newcomer's pair with the vehicle ahead
+    passes up to some speed, the pair of the vehicle behind from some speed on; its
+    ends are found by bisection on the passing side, and the answer is checked with the
+    discard test before it is returned. Arguments as :func:`entry_feasible`.
+
+    Returns
+    -------
+    float or None
+    """
+    if isinstance(scenario, Scenario):
+        p = scenario.params
+        form = form or scenario.form
+    else:
+        p = scenario
+        form = form or "sampled"
+    settings = K.make_settings(p, ZabatDrag(), FORMS.index(form))  # (no drag row used)
+    v = feasible_entry_speed(settings, float(p.vehicle_length), float(position),
+                             float(speed), ahead is not None, *(ahead or (0.0, 0.0)),
+                             behind is not None, *(behind or (0.0, 0.0)))
+    return None if math.isnan(v) else float(v)
 
 
 # ---- dict / TOML round trip ------------------------------------------------------------

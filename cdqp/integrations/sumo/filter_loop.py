@@ -126,8 +126,8 @@ class _FilterLoop(_Loop):
 
     def _add_vehicle(self, vid: int, x1: float, v1: float) -> None:
         super()._add_vehicle(vid, x1, v1)
-        if self.cf.desired_speed == "entry":
-            self.T.vehicle.setMaxSpeed(str(vid), float(self.cand.initial_speed[vid]))
+        if self.cf.desired_speed == "entry":  # (the speed it entered with)
+            self.T.vehicle.setMaxSpeed(str(vid), float(self.entry_v[vid]))
 
     def _leader_decel(self, sid: str) -> float:
         d = self.apparent_decel.get(sid)

@@ -14,7 +14,10 @@ the ``filter`` and ``sumo`` modes change steps 3 and 4, :mod:`.filter_loop`):
 2. **Admissions.** The candidates of :func:`cdqp.sim.draw_candidates` (the same draws
    as ``cdqp simulate`` for a seed) due at ``t_k`` are tested with
    :func:`cdqp.sim.entry_feasible` against the vehicles nearest to the entry point *in
-   SUMO's state*; a refused candidate is discarded (counted, with the reason).
+   SUMO's state*, with the scenario's entry rule (``Scenario.entry_rule``): with
+   ``feasible`` a refused drawn speed is moved to the nearest admissible one
+   (:func:`cdqp.sim.scenario.entry_speed`), with ``draw`` it is kept; a candidate
+   without an admissible speed is discarded (counted, with its drawn speed's reason).
 3. **Decisions, front to back.** Every vehicle's speed, leader and gap are read from
    SUMO (subscriptions). The gap is SUMO's ``getLeader`` distance (lane geometry); the
    communicated ``a_ahead`` is the decision of the vehicle ahead in the same period. All
@@ -73,6 +76,17 @@ LaneState = tuple[list[int], dict[int, int], np.ndarray, np.ndarray, np.ndarray,
 Rows = tuple[np.ndarray, np.ndarray]
 
 
+def _deadline(t0: float, p0: float, s_exit: float, v0: float, u: float,
+              v_min: float) -> float:
+    """:meth:`cdqp.sim.Candidates.deadline` of one candidate entering at ``t0`` with
+    speed ``v0`` (the same operations, so the same float)."""
+    if v_min <= 0.0:
+        return math.inf
+    dist = s_exit - p0
+    fast = dist / v0
+    return t0 + fast + u * (dist / v_min - fast)
+
+
 def _crossing_time(dist: float, v: float, a: float) -> float:
     disc = max(v * v + 2.0 * a * dist, 0.0)
     return 2.0 * dist / (v + math.sqrt(disc)) if v + math.sqrt(disc) > 0 else 0.0
@@ -91,6 +105,11 @@ class _Loop:
         self.p = scenario.params
         self.cand = cand
         self.entry_feasible = entry_feasible
+        from ...sim.scenario import entry_speed
+
+        #: the feasible entry rule's speed (:func:`cdqp.sim.scenario.entry_speed`)
+        self.entry_speed = entry_speed
+        self.feasible_rule = getattr(scenario, "entry_rule", "draw") == "feasible"
         self.T = T
         self.tc = tc
         self.net = net
@@ -124,6 +143,10 @@ class _Loop:
         self.next_pid = 0
         self.counters = {"entered": 0, "discarded": 0, "exited": 0, "splits": 0,
                          "merges": 0, "leader_mismatches": 0, "gaps_from_positions": 0}
+        #: the speed each candidate entered with [m/s] (NaN: it did not)
+        self.entry_v = np.full(m, np.nan)
+        if self.feasible_rule:
+            self.counters["entry_speed_adjusted"] = 0
         self.just_removed: set[int] = set()
         self.collisions: dict[tuple[str, str], dict[str, Any]] = {}
         self.min_gap = math.inf
@@ -477,7 +500,16 @@ class _Loop:
                     behind = (pq, vq)
                 del q
             decision = self.entry_feasible(self.sc, p0, v0, ahead=ahead, behind=behind)
-            if not decision:
+            admitted = bool(decision)
+            moved = False
+            if not admitted and self.feasible_rule:
+                v1 = self.entry_speed(self.sc, p0, v0, ahead=ahead, behind=behind)
+                if v1 is not None:  # it enters at v1 (cdqp.sim._kernel.admit)
+                    moved = v1 != v0
+                    self.counters["entry_speed_adjusted"] += int(moved)
+                    v0 = v1
+                    admitted = True
+            if not admitted:
                 self.state[vid] = 3
                 self.reason[vid] = decision.reason
                 self.counters["discarded"] += 1
@@ -485,7 +517,12 @@ class _Loop:
             new[vid] = (p0, v0)
             self.state[vid] = 1
             self.entry_t[vid] = t
-            self.deadline[vid] = float(cand.deadline(t, self.p.v_min)[vid])
+            self.entry_v[vid] = v0
+            if moved:  # the deadline of the speed it enters with, as cdqp.sim computes it
+                self.deadline[vid] = _deadline(t, p0, float(cand.exit_position[vid]), v0,
+                                               float(cand.deadline_u[vid]), self.p.v_min)
+            else:
+                self.deadline[vid] = float(cand.deadline(t, self.p.v_min)[vid])
             self.relaxed[vid] = False
             self.counters["entered"] += 1
         return new
@@ -527,7 +564,10 @@ class _Loop:
         return {name: out[name] for name in order}
 
     def vehicles(self) -> dict[str, np.ndarray]:
-        return {"state": self.state.copy(), "entry_time": self.entry_t.copy(),
-                "exit_time": self.exit_t.copy(), "deadline": self.deadline.copy(),
-                "discard_reason": self.reason.copy()}
+        out = {"state": self.state.copy(), "entry_time": self.entry_t.copy(),
+               "exit_time": self.exit_t.copy(), "deadline": self.deadline.copy(),
+               "discard_reason": self.reason.copy()}
+        if self.feasible_rule:  # (as cdqp.sim: the column of the feasible rule)
+            out["entry_speed"] = self.entry_v.copy()
+        return out
 
