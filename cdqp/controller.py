@@ -1488,9 +1488,9 @@ class Controller:
             state: dict[str, Any] = {"v": float(v[i])}
             if not math.isnan(gap[i]):
                 state.update(gap=float(gap[i]), v_ahead=float(v_ahead[i]))
-                if self._pred == K.PRED_COMMUNICATED and ahead[i] >= 0 \
-                        and results[int(ahead[i])] is not None:
-                    state["a_ahead"] = results[int(ahead[i])].accel
+                front = results[int(ahead[i])] if ahead[i] >= 0 else None
+                if self._pred == K.PRED_COMMUNICATED and front is not None:
+                    state["a_ahead"] = front.accel
             if deadline is not None and not math.isnan(float(np.asarray(deadline)[i])):
                 state.update(position=float(position[i]),
                              exit_position=float(np.asarray(exit_position)[i]),

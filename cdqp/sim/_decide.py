@@ -232,8 +232,9 @@ def feasible_entry_speed(s, length, p0, v_draw, has_ahead, p_ahead, v_ahead, has
     clamped to ``[lo + m, hi - m]`` with ``m =`` :data:`ENTRY_SPEED_MARGIN` (the nearer
     end moved 1 mm/s inside, so that the newcomer does not enter exactly on the
     boundary of the safe set; the midpoint of an interval narrower than ``2 m``),
-    checked with :func:`entry_code` before it is returned (the ends themselves are tried if that check failed, which the
-    monotonicity rules out). The returned speed always lies in ``[v_min, v_max]``.
+    checked with :func:`entry_code` before it is returned (the ends themselves are
+    tried if that check failed, which the monotonicity rules out). The returned speed
+    always lies in ``[v_min, v_max]``.
     """
     if v_draw != v_draw:
         return math.nan
