@@ -19,6 +19,8 @@ Every name is importable from here; each job has its own module:
                           step (exits, admissions, decisions, actuation, SUMO's step)
 :mod:`.filter_loop`       the loop of the ``filter`` and ``sumo`` modes (SUMO's proposal,
                           then cdqp's filter)
+:mod:`.lanes_loop`        the ``control`` loop on a road with ``lanes > 1``: cdqp's
+                          simulator decides lane changes and accelerations, SUMO executes
 :mod:`.compare`           metrics and the comparisons: :func:`compare_runs` (SUMO vs cdqp's
                           simulator), :func:`compare_filter_runs` (filtered vs unfiltered)
 :mod:`.output`            the files: :func:`write_sumo_run`, the markdown reports
@@ -42,8 +44,16 @@ import sys as sys
 from ...controller import Controller as Controller
 from ...errors import ConfigError as ConfigError
 from .compare import PROPOSAL_TOL as PROPOSAL_TOL
-from .compare import compare_filter_runs, compare_runs, filter_metrics, trajectory_metrics
+from .compare import (
+    compare_filter_runs,
+    compare_lanes,
+    compare_runs,
+    filter_metrics,
+    trajectory_metrics,
+)
 from .find_sumo import SUMO_INSTALL_HINT, SumoError, import_sumo
+from .lanes_loop import LANE_CHANGE_MODE_CDQP as LANE_CHANGE_MODE_CDQP
+from .lanes_loop import check_lanes
 from .loop import LEADER_LOOKAHEAD as LEADER_LOOKAHEAD
 from .loop import RECORD_FLOATS as RECORD_FLOATS
 from .loop import RECORD_INTS as RECORD_INTS
@@ -68,7 +78,9 @@ __all__ = [
     "SumoRun",
     "build_network",
     "check_filter_tasks",
+    "check_lanes",
     "compare_filter_runs",
+    "compare_lanes",
     "compare_runs",
     "cosimulate",
     "filter_comparison_markdown",

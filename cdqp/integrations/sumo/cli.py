@@ -23,6 +23,11 @@ says who decides the accelerations:
 (``entry`` or ``v_max``) and ``tasks`` (the filter's task rows: ``none``, ``paper``,
 or a list of ``flow``, ``deadline``).
 
+On a road with ``lanes > 1`` (``cdqp sumo paper2``, ``--set lanes=2``) cdqp also
+decides every lane change and SUMO executes it (``control`` mode only; the other modes
+are refused); the files add the simulator's lane columns, ``events.parquet`` and the
+lanes block of the summary and of the comparison.
+
 Exit status: 0 when SUMO reported no collision in the run of ``--mode``, 1 otherwise,
 2 on an error.
 """
@@ -159,9 +164,11 @@ def _run_control(args: argparse.Namespace, scenario: Scenario) -> int:
     from ...sim import simulate, write_run
     from ...sim.scenario import check_standstill
     from . import compare_runs, cosimulate, write_sumo_run
+    from .lanes_loop import check_lanes
 
     # (refused before anything is written)
     check_standstill(scenario.params, True, "mode 'control' (the paper's controller)")
+    check_lanes(scenario, "control")
     out = (_out(args.out) if args.out is not None
            else Path("runs") / f"sumo-{scenario.name}-seed{args.seed}")
     backend = _backend(args)
@@ -197,7 +204,21 @@ def _run_control(args: argparse.Namespace, scenario: Scenario) -> int:
         print(f"  trajectories ({tr['vehicles_in_both']} vehicles in both): RMS position "
               f"difference median {tr['rms_position_median']:.2e} m, max "
               f"{tr['rms_position_max']:.2e} m")
+        if "lanes" in comparison:
+            ls, lm = comparison["lanes"]["sumo"], comparison["lanes"]["cdqp_sim"]
+            ag = comparison["lanes"]["agreement"]
+            print(f"  lane changes SUMO {ls['lane_changes']} / sim {lm['lane_changes']} "
+                  f"({ag['lane_changes_in_both']} identical); missed exits "
+                  f"{ls['missed_exits']} / {lm['missed_exits']}; same lane in "
+                  f"{ag['same_lane_share']:.2%} of common samples")
+    if sumo_run.lanes is not None:
+        sw = sumo_run.lanes["sumo"]
+        print(f"  {scenario.lanes} lanes: {sw['lane_changes_commanded']} lane changes "
+              f"commanded, {sw['lane_changes_executed']} executed by SUMO at the next step"
+              f" (+{sw['lane_changes_unobserved']} at the road's end); SUMO lane != "
+              f"cdqp lane in {sw['sumo_lane_mismatches']} samples")
     print(f"outputs: {out}/ (trajectories.parquet, vehicles.parquet, sumo_summary.json"
+          + (", events.parquet" if sumo_run.lanes is not None else "")
           + (", comparison.md, comparison.json, cdqp_sim/" if comparison else "")
           + (", figures/" if not args.no_figures else "") + ", sumo/)")
     return 1 if _collided(sumo_run) else 0
@@ -206,8 +227,16 @@ def _run_control(args: argparse.Namespace, scenario: Scenario) -> int:
 def _collided(sumo_run: SumoRun) -> bool:
     # any of SUMO's signals counts: colliding pairs, collision-output elements, or a
     # gap below delta in what SUMO reported
+    # (with lanes the controller sees main-line coordinates, from which SUMO's leader
+    # distances differ by the junction geometry, ~1e-6 m: docs/integrations.md)
+    tol = GEOMETRY_TOL if sumo_run.scenario.lanes > 1 else 1e-9
     return (sumo_run.n_collisions > 0 or sumo_run.collision_elements > 0
-            or sumo_run.min_sumo_gap < sumo_run.scenario.params.delta - 1e-9)
+            or sumo_run.min_sumo_gap < sumo_run.scenario.params.delta - tol)
+
+
+#: [m] SUMO's leader distance across a junction vs the main-line coordinate difference
+#: (netconvert writes geometry and lane lengths with 6 decimals; lanes > 1 only)
+GEOMETRY_TOL = 1e-5
 
 
 def _run_filter(args: argparse.Namespace, scenario: Scenario, items: dict[str, Any]) -> int:
@@ -223,7 +252,9 @@ def _run_filter(args: argparse.Namespace, scenario: Scenario, items: dict[str, A
         filter_metrics,
         write_sumo_run,
     )
+    from .lanes_loop import check_lanes
 
+    check_lanes(scenario, args.mode)  # (lanes > 1: control mode only; nothing written)
     items = dict(items)
     tasks = check_filter_tasks(items.pop("tasks", "none"))
     if args.car_following:

@@ -21,8 +21,8 @@ if TYPE_CHECKING:
     from ...sim.engine import SimResult
     from ...sim.scenario import Scenario
 
-__all__ = ["PROPOSAL_TOL", "compare_filter_runs", "compare_runs", "filter_metrics",
-           "trajectory_metrics"]
+__all__ = ["PROPOSAL_TOL", "compare_filter_runs", "compare_lanes", "compare_runs",
+           "filter_metrics", "trajectory_metrics"]
 
 #: |SUMO's realised speed - the proposal| above which a proposal counts as a mismatch
 #: [m/s] (the proposal repeats SUMO's arithmetic in another order: ~1e-14 m/s)
@@ -88,7 +88,8 @@ def compare_runs(sumo: SumoRun, sim: SimResult) -> dict[str, Any]:
         differs), ``metrics`` (:func:`trajectory_metrics` per engine), ``trajectories``
         (for vehicles present in both: RMS and max position difference per vehicle over
         their common sample times, and the same for speed and gap), ``first_divergence``
-        (earliest sample where positions differ by more than 1 mm) and ``collisions``.
+        (earliest sample where positions differ by more than 1 mm) and ``collisions``;
+        on a road with lanes also ``lanes`` (:func:`compare_lanes`).
     """
     sc = sumo.scenario
     rs, rc = sumo.records, sim.records
@@ -145,7 +146,7 @@ def compare_runs(sumo: SumoRun, sim: SimResult) -> dict[str, Any]:
     }
     ms = trajectory_metrics(rs, sc)
     mc = trajectory_metrics(rc, sc)
-    return {
+    out = {
         "scenario": sc.name, "seed": sumo.seed, "duration": horizon,
         "sumo_version": sumo.sumo_version, "backend": sumo.backend,
         "collisions": {"sumo_pairs": sumo.n_collisions,
@@ -168,6 +169,91 @@ def compare_runs(sumo: SumoRun, sim: SimResult) -> dict[str, Any]:
         "counters": dict(sumo.counters),
         "wall_time": {"sumo": sumo.wall_time,
                       "cdqp_sim": float(getattr(sim, "wall_time", math.nan))},
+    }
+    if sc.lanes > 1:
+        out["lanes"] = compare_lanes(sumo, sim, i_s, i_c)
+    return out
+
+
+def compare_lanes(sumo: SumoRun, sim: SimResult, i_s: np.ndarray | None = None,
+                  i_c: np.ndarray | None = None) -> dict[str, Any]:
+    """The lanes of a SUMO run against cdqp's simulator on the same seed.
+
+    Parameters
+    ----------
+    sumo : SumoRun
+        A ``control`` run on a road with ``lanes > 1``.
+    sim : cdqp.sim.SimResult
+        The simulator on the same scenario and seed, recorded every period.
+    i_s, i_c : ndarray of int, optional
+        Indices of the common (period, vehicle) samples in each run's records (computed
+        if omitted).
+
+    Returns
+    -------
+    dict (JSON-able)
+        ``sumo`` and ``cdqp_sim``: each run's ``lanes`` summary block
+        (:func:`cdqp.sim.lane_output.add_lane_summary`: lane changes by reason, refused
+        by Condition L, overtakes, missed exits, per lane: vehicle time, platoon share,
+        exits, changes into); the SUMO block adds ``sumo`` (changes commanded and
+        executed by SUMO, delays, lane mismatches). ``agreement``: over the common
+        samples, how many have the same ``lane`` and ``lane_from``, the first that does
+        not; the lane-change events (period, vehicle, from, to, reason) in both runs and
+        in one only, and the first that differs.
+    """
+    from ...sim import _lanes as LK
+    from ...sim.lane_output import add_lane_summary
+    from .lanes_loop import lane_summary
+
+    sc = sumo.scenario
+    dt = sc.params.dt
+    rs, rc = sumo.records, sim.records
+    assert rc is not None  # (compare_runs checked it)
+    if i_s is None or i_c is None:
+        m = int(max(rs["vehicle_id"].max(initial=0), rc["vehicle_id"].max(initial=0))) + 1
+        key_s = np.rint(rs["t"] / dt).astype(np.int64) * m + rs["vehicle_id"]
+        key_c = np.rint(np.asarray(rc["t"]) / dt).astype(np.int64) * m + \
+            np.asarray(rc["vehicle_id"])
+        _common, i_s, i_c = np.intersect1d(key_s, key_c, return_indices=True)
+    ls_, lc_ = rs["lane"][i_s], np.asarray(rc["lane"])[i_c]
+    fs_, fc_ = rs["lane_from"][i_s], np.asarray(rc["lane_from"])[i_c]
+    same = (ls_ == lc_) & (fs_ == fc_)
+    first = None
+    if (~same).any():
+        t_s = rs["t"][i_s]
+        j = int(np.flatnonzero(~same)[np.argmin(t_s[~same])])
+        first = {"t": float(t_s[j]), "vehicle_id": int(rs["vehicle_id"][i_s][j]),
+                 "lane_sumo": int(ls_[j]), "lane_cdqp_sim": int(lc_[j]),
+                 "lane_from_sumo": int(fs_[j]), "lane_from_cdqp_sim": int(fc_[j])}
+
+    def changes(ev: dict[str, np.ndarray] | None) -> set[tuple[int, int, int]]:
+        if ev is None:
+            return set()
+        sel = np.asarray(ev["kind"]) == LK.EV_LANE_CHANGE
+        return {(round(float(t) / dt), int(v), int(d)) for t, v, d in zip(
+            np.asarray(ev["time"])[sel], np.asarray(ev["vehicle_id"])[sel],
+            np.asarray(ev["detail"])[sel], strict=True)}
+
+    ch_s, ch_c = changes(sumo.events), changes(sim.events)
+    differ = sorted(ch_s ^ ch_c)
+    first_change = None
+    if differ:
+        k, vid, d = differ[0]
+        first_change = {"t": k * dt, "vehicle_id": vid, "lane_from": (d // 8) % 8,
+                        "lane_to": d % 8, "reason": LK.REASON_NAMES[d // 64],
+                        "in": "sumo" if (k, vid, d) in ch_s else "cdqp_sim"}
+    block: dict[str, Any] = {}
+    add_lane_summary(block, sim)
+    return {
+        "sumo": lane_summary(sumo), "cdqp_sim": block.get("lanes"),
+        "agreement": {
+            "common_samples": int(same.size), "same_lane": int(same.sum()),
+            "same_lane_share": float(same.mean()) if same.size else 1.0,
+            "first_lane_difference": first,
+            "lane_changes_in_both": len(ch_s & ch_c),
+            "lane_changes_only_in_sumo": len(ch_s - ch_c),
+            "lane_changes_only_in_cdqp_sim": len(ch_c - ch_s),
+            "first_lane_change_difference": first_change},
     }
 
 

@@ -1,15 +1,18 @@
 r"""The road in SUMO: the scenario's highway as a SUMO network.
 
 :func:`build_network` writes the scenario's road as SUMO plain XML (nodes, edges,
-connections) and runs ``netconvert`` on it: one main-line lane from 0 to
-``road_length`` split at every ramp node, a 100 m, 45° on-ramp merging at each
-``on_ramps`` position and an off-ramp diverging at each ``off_ramps`` position. The
-main line lies on ``y = 0`` with offset normalisation disabled, so a vehicle's ``x``
-coordinate is its main-line coordinate. ``netconvert`` cuts every edge back by the size
-of the junction at a ramp node; a second pass shifts each on-ramp node upstream by that
-cut, so that the main-line edge downstream of a merge starts *exactly* at the ramp
-position and a vehicle inserted there at lane position 0 has its front bumper exactly
-at the entry position.
+connections) and runs ``netconvert`` on it: a main line of ``lanes`` parallel lanes
+(one for the paper's road) from 0 to ``road_length`` split at every ramp node, a 100 m,
+45° on-ramp merging into lane 0 (the rightmost) at each ``on_ramps`` position and an
+off-ramp diverging from lane 0 at each ``off_ramps`` position; lane ``q`` of one
+main-line edge continues into lane ``q`` of the next. The main line lies on ``y = 0``
+with offset normalisation disabled, so a vehicle's ``x`` coordinate is its main-line
+coordinate. ``netconvert`` cuts every edge back by the size of the junction at a ramp
+node; a second pass shifts each on-ramp node upstream by that cut, so that the
+main-line edge downstream of a merge starts *exactly* at the ramp position and a
+vehicle inserted there at lane position 0 has its front bumper exactly at the entry
+position. With one lane the files are those of the one-lane road before
+lanes existed, byte for byte.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ __all__ = ["Highway", "SumoNetwork", "build_network"]
 
 @dataclass(frozen=True)
 class Highway:
-    """Geometry of the one-lane road with ramps.
+    """Geometry of the road with ramps.
 
     Parameters
     ----------
@@ -44,6 +47,8 @@ class Highway:
         Length of each (straight, 45°) ramp [m].
     speed_limit : float
         Lane speed [m/s] (cosmetic: speed mode 32 ignores it).
+    lanes : int
+        Main-line lanes (lane 0 the rightmost; the ramps join and leave it).
     """
 
     road_length: float = 1750.0
@@ -51,13 +56,22 @@ class Highway:
     off_ramps: tuple[float, ...] = (500.0, 1000.0, 1500.0)
     ramp_length: float = 100.0
     speed_limit: float = 33.33
+    lanes: int = 1
+
+    def __repr__(self) -> str:
+        # the one-lane road's repr (and so its cache key) as before lanes existed
+        lanes = f", lanes={self.lanes!r}" if self.lanes != 1 else ""
+        return (f"Highway(road_length={self.road_length!r}, on_ramps={self.on_ramps!r}, "
+                f"off_ramps={self.off_ramps!r}, ramp_length={self.ramp_length!r}, "
+                f"speed_limit={self.speed_limit!r}{lanes})")
 
     @classmethod
     def from_scenario(cls, scenario: Scenario) -> Highway:
         """The road of a :class:`cdqp.sim.Scenario`."""
         return cls(float(scenario.road_length), tuple(scenario.on_ramps),
                    tuple(scenario.off_ramps),
-                   speed_limit=max(33.33, float(scenario.params.v_max)))
+                   speed_limit=max(33.33, float(scenario.params.v_max)),
+                   lanes=int(getattr(scenario, "lanes", 1)))
 
     @property
     def nodes(self) -> tuple[float, ...]:
@@ -124,7 +138,7 @@ def _plain_xml(hw: Highway, shift: dict[float, float]) -> dict[str, str]:
     edg = ["<edges>"]
     for i in range(len(xs) - 1):
         edg.append(f'  <edge id="main_{i}" from="{_node_id(i)}" to="{_node_id(i + 1)}" '
-                   f'numLanes="1" speed="{hw.speed_limit:.3f}" priority="10" '
+                   f'numLanes="{hw.lanes}" speed="{hw.speed_limit:.3f}" priority="10" '
                    'spreadType="center"/>')
     idx = {x: i for i, x in enumerate(xs)}
     for k, x in enumerate(hw.on_ramps):
@@ -137,8 +151,9 @@ def _plain_xml(hw: Highway, shift: dict[float, float]) -> dict[str, str]:
     con = ["<connections>"]
     for i in range(1, len(xs) - 1):
         x = xs[i]
-        con.append(f'  <connection from="main_{i - 1}" to="main_{i}" fromLane="0" '
-                   'toLane="0"/>')
+        for q in range(hw.lanes):  # lane q continues into lane q
+            con.append(f'  <connection from="main_{i - 1}" to="main_{i}" fromLane="{q}" '
+                       f'toLane="{q}"/>')
         if x in hw.on_ramps:
             con.append(f'  <connection from="on_{hw.on_ramps.index(x)}" to="main_{i}" '
                        'fromLane="0" toLane="0"/>')

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -30,8 +30,9 @@ __all__ = ["RunView", "comparison_markdown", "filter_comparison_markdown",
 @dataclass(frozen=True)
 class RunView:
     """The parts of a run that :mod:`cdqp.sim`'s table and figure functions read
-    (``scenario``, ``records``, ``vehicles``, ``candidates``), so that a SUMO run gets
-    the same ``trajectories.parquet`` columns and the same figures as ``cdqp simulate``.
+    (``scenario``, ``records``, ``vehicles``, ``candidates``; on a road with lanes the
+    ``events``, whose lane changes the lanes figure marks), so that a SUMO run gets the
+    same ``trajectories.parquet`` columns and the same figures as ``cdqp simulate``.
     """
 
     scenario: Scenario
@@ -39,6 +40,7 @@ class RunView:
     vehicles: dict[str, np.ndarray]
     candidates: Candidates
     seed: int
+    events: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 
@@ -54,7 +56,12 @@ def write_sumo_run(run: SumoRun, out_dir: str | Path,
     ``comparison.json`` and ``comparison.md``. A ``filter`` or ``sumo`` mode run adds
     the columns ``a_nominal`` [m/s^2] and ``modified`` to the trajectories and
     ``mode``, ``car_following``, ``filter_tasks`` and ``filter``
-    (:func:`filter_metrics`) to the summary.
+    (:func:`filter_metrics`) to the summary. A run on a road with lanes has the
+    simulator's lane columns (``lane``, ``lane_from`` in the trajectories;
+    ``lane_changes``, ``missed_exits``, ``exit_lane`` in the vehicles), its ``lanes``
+    block in the summary (plus ``sumo``: what SUMO did with the commanded changes),
+    ``events.parquet`` (the simulator's events table: entries, exits, discards, splits,
+    merges, ..., ``lane_change``, ``missed_exit``) and the lanes figure.
 
     Returns
     -------
@@ -69,7 +76,8 @@ def write_sumo_run(run: SumoRun, out_dir: str | Path,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     view = RunView(run.scenario, run.records, run.vehicles,
-                   draw_candidates(run.scenario, run.seed), run.seed)
+                   draw_candidates(run.scenario, run.seed), run.seed,
+                   run.events if run.events is not None else {})
     paths: dict[str, Path] = {}
     paths["trajectories"] = out / "trajectories.parquet"
     table = trajectories_table(view)
@@ -95,6 +103,15 @@ def write_sumo_run(run: SumoRun, out_dir: str | Path,
         summary["car_following"] = run.car_following.as_dict()
         summary["filter_tasks"] = run.filter_tasks or "none"
         summary["filter"] = filter_metrics(run)
+    if run.lanes is not None:
+        from ...sim.output import events_table
+        from .lanes_loop import lane_summary
+
+        summary["lanes"] = lane_summary(run)
+        paths["events"] = out / "events.parquet"
+        # (events_table reads .events and .scenario only, which a RunView has)
+        pq.write_table(events_table(view),  # type: ignore[arg-type]
+                       paths["events"], compression="zstd")
     if figures and run.records["t"].size:
         from ...sim.plots import draw_all
 
@@ -175,6 +192,8 @@ def comparison_markdown(c: dict[str, Any]) -> str:
     if cnt["entered_only_in_sumo"] or cnt["entered_only_in_cdqp_sim"]:
         lines.append(f"- entered only in SUMO: {cnt['entered_only_in_sumo']}; only in the "
                      f"cdqp simulator: {cnt['entered_only_in_cdqp_sim']}")
+    if c.get("lanes"):
+        lines += _lanes_markdown(c["lanes"])
     lines += [
         "",
         "## Why they differ",
@@ -190,6 +209,16 @@ def comparison_markdown(c: dict[str, Any]) -> str:
         "written with 6 decimals) differ from the straight-line distance by up to about "
         "1e-6 m (see max |gap difference| before the first divergence). The controller "
         "sees SUMO's gap, so a row that binds at `gap ≈ delta` can come out differently.",
+    ]
+    if c.get("lanes"):  # (with lanes the controller sees positions, not SUMO's gaps)
+        lines[-1] = (
+            "- **Positions come from SUMO's odometers.** With lanes the controller sees "
+            "main-line coordinates (odometer + the offset at insertion), as cdqp's "
+            "simulator does, not SUMO's leader distances; SUMO's lane geometry only "
+            "enters its collision check, whose leader distances differ from the "
+            "coordinates by the junction geometry (about 1e-6 m, see the lanes "
+            "section).")
+    lines += [
         "- **Rounding of SUMO's state.** SUMO stores lane positions per edge and the "
         "odometer in doubles and restarts lane positions at each edge; these rounding "
         "differences are ~1e-12 m per step.",
@@ -202,7 +231,83 @@ def comparison_markdown(c: dict[str, Any]) -> str:
         "passes its exit and time the exit analytically; SUMO additionally ends a route "
         "at the main-line end itself, at the same instant.",
     ]
+    if c.get("lanes"):
+        lines += [
+            "- **Lanes.** Both engines decide the lane changes with the same compiled "
+            "functions (`cdqp.sim._lanes`: admissions, Condition L, then the "
+            "accelerations) on the same positions; cdqp counts a changing vehicle "
+            "present in both lanes for `T_lc`, SUMO switches it at once, in the step "
+            "after the command, which that interval contains. A lane change is a "
+            "threshold decision: once one comes a period earlier in one engine (a "
+            "rounding difference grown by the controller's own feedback, see the first "
+            "divergence), the traffic behind it differs legitimately.",
+        ]
     return "\n".join(lines) + "\n"
+
+
+def _lanes_markdown(c: dict[str, Any]) -> list[str]:
+    """The lanes section of :func:`comparison_markdown` (:func:`compare_lanes`)."""
+    s, m, ag = c["sumo"], c["cdqp_sim"], c["agreement"]
+    sw = s.get("sumo", {})
+
+    def by_reason(d: dict[str, Any], key: str) -> str:
+        return ", ".join(f"{k} {v}" for k, v in d[key].items())
+
+    lines = [
+        "",
+        "## Lanes",
+        "",
+        f"{s['lanes']} lanes (lane 0 the rightmost), lane change `T_lc` = "
+        f"{s['lane_change_duration_s']:g} s; cdqp decides every change, SUMO's own "
+        "lane-change model is off (lane-change mode 0).",
+        "",
+        "| | SUMO | cdqp sim |",
+        "|---|---|---|",
+        f"| lane changes | {s['lane_changes']} ({by_reason(s, 'lane_changes_by_reason')}) "
+        f"| {m['lane_changes']} ({by_reason(m, 'lane_changes_by_reason')}) |",
+        f"| refused by Condition L | {by_reason(s, 'refused_by_condition_L')} | "
+        f"{by_reason(m, 'refused_by_condition_L')} |",
+        f"| vehicles that changed | {s['vehicles_that_changed']} | "
+        f"{m['vehicles_that_changed']} |",
+        f"| overtakes | {s['overtakes']} | {m['overtakes']} |",
+        f"| missed exits | {s['missed_exits']} | {m['missed_exits']} |",
+        f"| vehicle-steps clamped by the old lane | "
+        f"{s['clamped_by_old_lane_vehicle_steps']} | "
+        f"{m['clamped_by_old_lane_vehicle_steps']} |",
+    ]
+    for qs, qm in zip(s["per_lane"], m["per_lane"], strict=True):
+        lines.append(
+            f"| lane {qs['lane']}: vehicle time [s] / platoon share / exits / changes "
+            f"into | {qs['vehicle_time_s']:.1f} / {qs['platoon_share']:.4f} / "
+            f"{qs['exits']} / {qs['lane_changes_into']} | {qm['vehicle_time_s']:.1f} / "
+            f"{qm['platoon_share']:.4f} / {qm['exits']} / {qm['lane_changes_into']} |")
+    lines += [
+        "",
+        f"- SUMO executed the commanded changes: {sw.get('lane_changes_commanded', 0)} "
+        f"commanded, {sw.get('lane_changes_executed', 0)} seen in the new lane (at most "
+        f"{sw.get('lane_switch_max_delay_steps', 0)} step after the command), "
+        f"{sw.get('lane_changes_unobserved', 0)} not seen (the vehicle left at the road's "
+        f"end in that step), {sw.get('lane_switches_late', 0)} late; samples with SUMO's "
+        f"lane different from cdqp's: {sw.get('sumo_lane_mismatches', 0)}",
+        f"- smallest gap from positions over both lanes of every manoeuvre: "
+        f"{sw.get('min_gap_both_lanes', math.nan):.6f} m; SUMO's leader distance vs the "
+        f"main-line coordinates: at most {sw.get('gap_geometry_max_difference', 0.0):.1e} m "
+        "apart (junction geometry)",
+        f"- same lane in both engines: {ag['same_lane']} of {ag['common_samples']} common "
+        f"samples ({ag['same_lane_share']:.2%})",
+    ]
+    fl = ag["first_lane_difference"]
+    lines.append("- first sample in a different lane: " + (
+        f"t={fl['t']:.1f} s, vehicle {fl['vehicle_id']} (SUMO lane {fl['lane_sumo']}, "
+        f"cdqp sim lane {fl['lane_cdqp_sim']})" if fl else "none"))
+    fc = ag["first_lane_change_difference"]
+    lines.append(
+        f"- lane changes in both: {ag['lane_changes_in_both']}, only in SUMO: "
+        f"{ag['lane_changes_only_in_sumo']}, only in the cdqp simulator: "
+        f"{ag['lane_changes_only_in_cdqp_sim']}; first difference: " + (
+            f"t={fc['t']:.1f} s, vehicle {fc['vehicle_id']}, {fc['lane_from']} -> "
+            f"{fc['lane_to']} ({fc['reason']}), only in {fc['in']}" if fc else "none"))
+    return lines
 
 
 

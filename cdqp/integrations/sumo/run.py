@@ -8,7 +8,9 @@ The run's ``records`` have the trajectory schema of :class:`cdqp.sim.SimResult`
 (``t, vehicle_id, position, speed, accel, accel_applied, gap, safety_value, role,
 platoon_id, status, active, dropped, conditions, in_platoon``; ``accel_applied`` is what
 SUMO actually did, ``(v_{k+1} - v_k)/dt``), plus ``a_nominal`` and ``modified`` in the
-filter and sumo modes.
+filter and sumo modes. On a road with ``lanes > 1`` (``control`` mode only) cdqp also
+decides the lane changes (:mod:`.lanes_loop`) and the records add ``lane`` and
+``lane_from``.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from .find_sumo import (
     _sumo_version,
     import_sumo,
 )
+from .lanes_loop import _LanesLoop, check_lanes
 from .loop import _Loop
 from .network import Highway, SumoNetwork, build_network
 from .vehicle_types import CarFollowing, _types_xml
@@ -107,6 +110,15 @@ class SumoRun:
         SUMO's car-following model in the ``filter`` and ``sumo`` modes.
     filter_tasks : str or tuple of str
         The task rows the filter kept (``filter`` and ``sumo`` modes).
+    events : dict of str -> ndarray or None
+        On a road with lanes: the run's events in the simulator's columns (``time,
+        vehicle_id, kind, value, detail``; kinds :data:`cdqp.sim._lanes.EVENT_NAMES`:
+        entries, exits, discards, splits, merges, ..., ``lane_change``,
+        ``missed_exit``). None on one lane.
+    lanes : dict or None
+        On a road with lanes: the simulator's ``SimResult.info["lanes"]`` counters
+        (changes by reason, refused, overtakes, missed exits, per lane) and ``sumo``
+        (changes commanded / executed by SUMO, switch delays, lane mismatches).
     """
 
     scenario: Scenario
@@ -125,6 +137,8 @@ class SumoRun:
     mode: str = "control"
     car_following: CarFollowing | None = None
     filter_tasks: str | tuple[str, ...] = ()
+    events: dict[str, np.ndarray] | None = None
+    lanes: dict[str, Any] | None = None
 
     @property
     def n_collisions(self) -> int:
@@ -179,12 +193,14 @@ def cosimulate(scenario: Scenario, seed: int = 0, *, out_dir: str | Path,
         On an unknown mode, a car-following model given in ``control`` mode, a
         ``sigma > 0`` in ``filter`` mode, unknown filter tasks, or imperfections SUMO
         cannot carry (``[uncertainty]``: sensor errors, message delay and loss in
-        ``control`` mode; no actuator lag).
+        ``control`` mode; no actuator lag), or ``lanes > 1`` outside ``control`` mode
+        or with a lane-change duration below one period.
     """
     from ...sim import draw_candidates, entry_feasible
 
     if mode not in MODES:
         raise ConfigError("mode", mode, f"must be one of {list(MODES)}")
+    check_lanes(scenario, mode)
     unc = scenario.uncertainty
     if unc.active and mode != "control":
         raise ConfigError("uncertainty", unc.as_dict(), "imperfections are simulated in "
@@ -255,8 +271,11 @@ def cosimulate(scenario: Scenario, seed: int = 0, *, out_dir: str | Path,
                         f"{' '.join(cmd)}. Reinstall with: {SUMO_INSTALL_HINT}") from exc
     try:
         cand = draw_candidates(scenario, seed)
-        if mode == "control":
-            loop: _Loop = _Loop(scenario, cand, entry_feasible, T, tc, net)
+        loop: Any
+        if mode == "control" and scenario.lanes > 1:
+            loop = _LanesLoop(scenario, cand, T, tc, net, int(seed))
+        elif mode == "control":
+            loop = _Loop(scenario, cand, entry_feasible, T, tc, net)
             loop.noise_seed = int(seed)
         else:
             assert car_following is not None  # set above for every mode but control
@@ -289,7 +308,9 @@ def cosimulate(scenario: Scenario, seed: int = 0, *, out_dir: str | Path,
         wall_time=time.perf_counter() - wall0,
         files={"collisions": str(coll_file), "network": str(net.net_file),
                "types": str(types)},
-        mode=mode, car_following=car_following, filter_tasks=filter_tasks)
+        mode=mode, car_following=car_following, filter_tasks=filter_tasks,
+        events=loop.events() if isinstance(loop, _LanesLoop) else None,
+        lanes=loop.lanes() if isinstance(loop, _LanesLoop) else None)
 
 
 def _count_collision_elements(path: Path) -> int:
