@@ -18,6 +18,7 @@ nav:
   - RSS comparison: rss.md
   - Non-ZOH plants: plants.md
   - Simulator: simulator.md
+  - Lane changes: lanes.md
   - Verification: verification.md
   - QP backends: solvers.md
   - Variants: variants.md

@@ -121,8 +121,11 @@ def filter_vehicle(s, v, has_ahead, gap, v_ahead, a_comm, p, s_exit, t_f, t, rel
 def _pair_ok(s, v, gap, v_ahead, lag, a):
     """Whether a follower at ``(v, gap, v_ahead)`` is safe and has a hard-feasible action.
 
-    Safe: the form's safety function is ``<= 0``. Feasible: the interval of the hard
-    rows of Problem 1 is non-empty when the vehicle ahead does its worst (``a_min``).
+    Safe: the form's safety function is ``<= 0``, with the vehicle ahead braking at
+    ``a_min_ahead`` (docs/derivation.md §7; the test ignored ``a_min_ahead`` until the
+    lane-change verification found pairs it admitted that were safe only under
+    ``a_min``). Feasible: the interval of the hard rows of Problem 1 is non-empty when
+    the vehicle ahead does its worst (``a_min_ahead``).
     With an actuator lag ``lag`` [s] and actual acceleration ``a``, of the virtual state
     ``z = v + lag a``, ``gap - lag (v - v_min)`` (docs/robustness.md, Lemma R1).
     """
@@ -134,9 +137,11 @@ def _pair_ok(s, v, gap, v_ahead, lag, a):
         if not (s.v_min - s.speed_tol <= v <= s.v_max + s.speed_tol):
             return False
     if s.form == K.FORM_SAMPLED:
-        g = K.rear_safety_sampled(v, gap, v_ahead, s.v_min, s.a_min, s.delta, s.dt)
+        g = K.rear_safety_sampled(v, gap, v_ahead, s.v_min, s.a_min, s.delta, s.dt,
+                                  s.a_min_ahead)
     else:
-        g = K.rear_safety_paper(v, gap, v_ahead, s.v_min, s.a_min, s.delta)
+        g = K.rear_safety_paper(v, gap, v_ahead, s.v_min, s.a_min, s.delta,
+                                s.a_min_ahead)
     if g > K.SAFE_TOL:
         return False
     bounds = K.build_rows(K.worst_case_of(s), K.sample(v, True, gap, v_ahead)).bounds

@@ -711,8 +711,10 @@ def _min_safe_gap(scenario: Scenario, v: float, v_ahead: float) -> float:
 def _safety(scenario: Scenario, v: float, gap: float, v_ahead: float) -> float:
     p = scenario.params
     if scenario.form == "sampled":
-        return K.rear_safety_sampled(v, gap, v_ahead, p.v_min, p.a_min, p.delta, p.dt)
-    return K.rear_safety_paper(v, gap, v_ahead, p.v_min, p.a_min, p.delta)
+        return K.rear_safety_sampled(v, gap, v_ahead, p.v_min, p.a_min, p.delta, p.dt,
+                                     p.a_min_ahead_value)
+    return K.rear_safety_paper(v, gap, v_ahead, p.v_min, p.a_min, p.delta,
+                               p.a_min_ahead_value)
 
 
 # ---- the entry (discard) test -----------------------------------------------------------

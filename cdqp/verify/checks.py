@@ -296,6 +296,13 @@ def _rss(ctx: VerifyContext) -> Iterator[CheckResult]:
     yield from check_rss(ctx)
 
 
+def _lanes(ctx: VerifyContext) -> Iterator[CheckResult]:
+    """:func:`cdqp.verify.lanes.check_lanes` (imported when it runs)."""
+    from .lanes import check_lanes
+
+    yield from check_lanes(ctx)
+
+
 def _response_time(ctx: VerifyContext) -> Iterator[CheckResult]:
     """:func:`cdqp.verify.response.check_response_time` (imported when it runs)."""
     from .response import check_response_time
@@ -875,6 +882,10 @@ CHECKS: tuple[Check, ...] = (
     Check("rss", _rss,
           "Theorem RSS (docs/rss.md): RSS's safe distance next to cdqp's continuous and "
           "sampled sets, and cdqp's backup from RSS's boundary"),
+    Check("lanes", _lanes,
+          "Theorem L (docs/lanes.md): lane changes gated by Condition L — Lemma L1 "
+          "(composition), Condition L against a brute force, closed-loop multi-lane "
+          "rollouts; the controls (new follower ignored, no clamp) must fail"),
     Check("control/a_min_ahead", control_other_plants,
           "Control experiment: a controller that ignores the harder braking of the "
           "vehicle ahead must be caught"),
