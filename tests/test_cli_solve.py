@@ -70,3 +70,20 @@ def test_one_set_grammar_and_fixed_choices(capsys):
     text = capsys.readouterr().out
     assert "{sampled,continuous}" in text and "{communicated,worst_case}" in text
     assert "closed_form" in text and "installed here" in text
+
+
+def test_solve_set_uses_the_simulators_grammar_and_params_errors(capsys):
+    """The same parser as cdqp simulate (TOML values, dotted keys) and the same
+    params table errors: an unknown field is named with its table; a value that is not
+    a number is refused naming params.<field>."""
+    base = ["solve", "--v", "25", "--gap", "30", "--v-ahead", "24", "--json"]
+    assert main([*base, "--set", "params.a_min_ahead=-6"]) == 0
+    harder = json.loads(capsys.readouterr().out)
+    assert main(base) == 0
+    plain = json.loads(capsys.readouterr().out)
+    # a harder-braking vehicle ahead: less slack in the safe set
+    assert harder["safety_value"] > plain["safety_value"]
+    assert main([*base, "--set", "params.foo=1"]) == 2
+    assert "params.foo" in capsys.readouterr().err
+    assert main([*base, "--set", "dt=abc"]) == 2
+    assert "params.dt" in capsys.readouterr().err

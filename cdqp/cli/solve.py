@@ -62,26 +62,21 @@ def run(args: argparse.Namespace) -> int:
     from ..controller import Controller
     from ..errors import ConfigError
     from ..params import Params
+    from ..sim.config import parse_override
+    from ..sim.scenario import _params_from
 
-    changes = {}
+    # the grammar of every command's --set (cdqp.sim.config.parse_override: dotted keys,
+    # TOML values); cdqp solve takes the params table, with or without "params."
+    changes: dict[str, object] = {}
     for item in args.overrides:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise ConfigError("--set", item, "must look like KEY=VALUE (params.dt=0.05)")
-        key = key.strip()
-        if "." in key:
-            table, _, key = key.partition(".")
-            if table != "params":
-                raise ConfigError("--set", item, "cdqp solve takes params.* overrides "
-                                  "only (the other tables configure a scenario)")
-        try:
-            changes[key.strip()] = float(value)
-        except ValueError:
-            raise ConfigError(key, value, "must be a number") from None
-    try:
-        params = Params().replace(**changes)
-    except TypeError as exc:
-        raise ConfigError("--set", sorted(changes), str(exc)) from None
+        path, value = parse_override(item)
+        if path[0] == "params" and len(path) == 2:
+            path = path[1:]
+        if len(path) != 1:
+            raise ConfigError("--set", item, "cdqp solve takes params.* overrides "
+                              "only (the other tables configure a scenario)")
+        changes[path[0]] = value
+    params = _params_from(changes, Params())
     ctl = Controller(params, form=args.form, predecessor=args.predecessor,
                      backend=args.backend, strict=args.strict)
     tasks: str | tuple[str, ...] = tuple(x.strip() for x in args.tasks.split(",")
