@@ -124,6 +124,17 @@ def _present(vf, j, lane):
 
 
 @numba.njit(cache=True)
+def _behind_in(vf, i, n, lane):
+    """The nearest slot behind ``i`` present in ``lane`` (-1: none)."""
+    j = i + 1
+    while j < n:
+        if vf[LANE, j] == lane or vf[LC_FROM, j] == lane:
+            return j
+        j += 1
+    return -1
+
+
+@numba.njit(cache=True)
 def _insert_index(vf, n, p0):
     """First slot whose position is ``< p0`` (positions are descending)."""
     lo = 0
@@ -351,15 +362,20 @@ def lane_decisions(k, vf, vi, cnt, c, lc, ev_f, ev_i, bufn, lcn, ls):
     L = c.length
     communicated = c.s.pred_model == K.PRED_COMMUNICATED
     road_end = lc.road_length
-    # behind[l, i]: the nearest slot behind i present in lane l (-1)
-    behind = np.full((nl, n), -1, np.int64)
-    nxt = np.full(nl, -1, np.int64)
-    for i in range(n - 1, -1, -1):
-        for q in range(nl):
-            behind[q, i] = nxt[q]
-        nxt[int(vf[LANE, i])] = i
-        if vf[LC_FROM, i] >= 0.0:
-            nxt[int(vf[LC_FROM, i])] = i
+    # incentives are weighed every check_every periods (all vehicles at once); a vehicle
+    # heading for its exit tries every period
+    check = k % lc.check_every == 0
+    # behind[l, i]: the nearest slot behind i present in lane l (-1), on check periods;
+    # on the others the few exit attempts scan for it
+    behind = np.full((nl, n if check else 0), -1, np.int64)
+    if check:
+        nxt = np.full(nl, -1, np.int64)
+        for i in range(n - 1, -1, -1):
+            for q in range(nl):
+                behind[q, i] = nxt[q]
+            nxt[int(vf[LANE, i])] = i
+            if vf[LC_FROM, i] >= 0.0:
+                nxt[int(vf[LC_FROM, i])] = i
     last = np.full(nl, -1, np.int64)  # the nearest slot ahead present in each lane
     for i in range(n):
         if vf[SEEK, i] > 0.0 and (vf[LANE, i] == 0.0 or vf[SK.S, i] >= road_end - 1e-9
@@ -380,7 +396,7 @@ def lane_decisions(k, vf, vi, cnt, c, lc, ev_f, ev_i, bufn, lcn, ls):
                 if cur > 0:
                     target = cur - 1
                     reason = R_EXIT
-            elif (k + vid) % lc.check_every == 0:
+            elif check:
                 # the deadline is in trouble in this lane: relaxed and blocked by the
                 # vehicle ahead, or that vehicle is slower than the average speed the
                 # deadline needs and would be caught before the exit
@@ -425,7 +441,7 @@ def lane_decisions(k, vf, vi, cnt, c, lc, ev_f, ev_i, bufn, lcn, ls):
             if target >= 0:
                 # Condition L in the target lane (docs/lanes.md)
                 j_a = last[target]
-                j_b = behind[target, i]
+                j_b = behind[target, i] if check else _behind_in(vf, i, n, target)
                 code = entry_code(c.s, L, p, v, j_a >= 0,
                                   vf[SK.P, j_a] if j_a >= 0 else 0.0,
                                   vf[SK.V, j_a] if j_a >= 0 else 0.0, j_b >= 0,
