@@ -84,3 +84,15 @@ def test_acc_filter(tmp_path, nominal):
     assert any("safety" in rows for rows in safe["modified_by"])
     assert (folder / "acc_filter.png").stat().st_size > 10_000
     assert "unfiltered" in out and f"{raw['min_gap']:.3f}" in out
+
+
+def test_lanes_compare(tmp_path):
+    """One lane vs two (docs/lanes.md §7), two seeds: the table and the figure."""
+    out = _run("lanes_compare.py", "--seeds", "2", "--figure", "lanes.png", "--csv",
+               "lanes.csv", cwd=tmp_path)
+    rows = [r for r in out.splitlines() if r.startswith("| ") and "lane" in r
+            and not r.startswith("| case")]
+    assert len(rows) == 4
+    assert all(r.rstrip(" |").endswith("| 0") for r in rows)  # no collisions
+    assert (tmp_path / "lanes.png").stat().st_size > 10_000
+    assert len((tmp_path / "lanes.csv").read_text().splitlines()) == 1 + 4 * 2
