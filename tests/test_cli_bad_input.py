@@ -166,3 +166,23 @@ def test_cli_table_of_bad_input(tmp_path, capsys, monkeypatch, args, field):
     err = _fails(args, capsys, field)
     assert len([line for line in err.splitlines() if line.strip()]) == 1, err
     assert list(tmp_path.iterdir()) == []  # (the default out dir runs/ is not made)
+
+
+@pytest.mark.parametrize("command", [
+    ["simulate", "{f}", "--out", "{d}/run"],
+    ["sweep", "{f}", "--out", "{d}/sweep"],
+    ["verify", "--quick", "--config", "{f}", "--out", "{d}/verify"],
+    ["sumo", "{f}", "--out", "{d}/sumo"],
+])
+def test_one_toml_loader_for_every_command(command, tmp_path, capsys):
+    """A file that is not TOML is refused the same way by every command that reads one
+    (cdqp._infra.toml): exit 2, one line naming the file and 'is not valid TOML', nothing
+    written."""
+    bad = tmp_path / "bad.toml"
+    bad.write_text("duration = [1, \n", "utf-8")
+    args = [a.format(f=bad, d=tmp_path) for a in command]
+    code = main(args)
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert "Traceback" not in err and str(bad) in err and "is not valid TOML" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.toml"]

@@ -34,10 +34,9 @@ BUILTIN_SCENARIOS = ("paper", "paper2")
 
 
 def _read_toml(text: str, origin: str) -> dict[str, Any]:
-    try:
-        return tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(origin, "<file>", f"is not valid TOML: {exc}") from None
+    from .._infra.toml import parse_toml
+
+    return parse_toml(text, origin, "scenario")
 
 
 def builtin_text(name: str) -> str:
@@ -119,12 +118,9 @@ def load_scenario(source: str | Path | Mapping[str, Any] = "paper",
         if not path.is_file():
             raise ConfigError("scenario", str(source), "is neither a built-in "
                               f"({list(BUILTIN_SCENARIOS)}) nor an existing TOML file")
-        try:
-            text = path.read_text("utf-8")
-        except UnicodeDecodeError as exc:
-            raise ConfigError("scenario", str(source), f"is not UTF-8 text (TOML): byte "
-                              f"{exc.start}") from None
-        data = _read_toml(text, str(path))
+        from .._infra.toml import read_toml
+
+        data = read_toml(path, "scenario")
     data = apply_overrides(data, overrides)
     return scenario_from_dict(data)
 

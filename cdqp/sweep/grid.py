@@ -29,18 +29,12 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
-import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
 from ..errors import ConfigError
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 __all__ = ["Grid", "RunSpec", "load_grid", "resolve_run"]
 
@@ -241,13 +235,9 @@ def load_grid(source: str | Path | Mapping[str, Any]) -> Grid:
         if not path.is_file():
             raise ConfigError("grid", str(source), "no such file")
         origin, root = str(path), path.parent
-        try:
-            data = tomllib.loads(path.read_text("utf-8"))
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError("grid", str(path), f"is not valid TOML: {exc}") from None
-        except UnicodeDecodeError as exc:
-            raise ConfigError("grid", str(path), f"is not UTF-8 text (TOML): byte "
-                              f"{exc.start}") from None
+        from .._infra.toml import read_toml
+
+        data = read_toml(path, "grid")
     for key in data:
         if key not in _SECTIONS:
             raise ConfigError(key, data[key], f"unknown grid section; known: {list(_SECTIONS)}")

@@ -22,7 +22,6 @@ import json
 import math
 import os
 import platform
-import sys
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -187,21 +186,17 @@ def load_config(path: str | os.PathLike) -> dict[str, Any]:
         If the file cannot be read or parsed, or a key or value is not allowed.
     """
     p = Path(path)
-    try:
-        text = p.read_bytes()
-    except OSError as exc:
-        raise ConfigError("config", str(p), f"cannot be read: {exc.strerror}") from None
-    try:
-        if p.suffix.lower() == ".json":
-            data = json.loads(text)
-        else:
-            if sys.version_info >= (3, 11):
-                import tomllib
-            else:  # pragma: no cover - Python 3.10
-                import tomli as tomllib
-            data = tomllib.loads(text.decode())
-    except (ValueError, UnicodeDecodeError) as exc:
-        raise ConfigError("config", str(p), f"is not valid TOML/JSON: {exc}") from None
+    if p.suffix.lower() == ".json":
+        try:
+            data = json.loads(p.read_bytes())
+        except OSError as exc:
+            raise ConfigError("config", str(p), f"cannot be read: {exc.strerror}") from None
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise ConfigError("config", str(p), f"is not valid JSON: {exc}") from None
+    else:
+        from .._infra.toml import read_toml
+
+        data = read_toml(p, "config")
     if not isinstance(data, dict):
         raise ConfigError("config", str(p), "must be a table of tables")
     unknown = sorted(set(data) - {"params", "verify", "uncertainty"})

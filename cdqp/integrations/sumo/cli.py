@@ -101,11 +101,11 @@ def split_sumo_config(source: str, overrides: list[str]
     scenario_source: str | dict[str, Any] = source
     path = Path(source)
     if source not in BUILTIN_SCENARIOS and path.is_file():
-        import tomllib
+        from ..._infra.toml import read_toml
 
         try:
-            data = tomllib.loads(path.read_text("utf-8"))
-        except (UnicodeDecodeError, tomllib.TOMLDecodeError):
+            data = read_toml(path, "scenario")
+        except ConfigError:
             data = {}  # load_scenario reports it, naming the file
         if "sumo" in data:
             table = data.pop("sumo")
