@@ -529,7 +529,8 @@ def decide_lanes(k, vf, vi, n, c, out_f, out_i):
     """Every vehicle's decision at ``t_k``, front to back, without moving anyone (for an
     engine that moves the vehicles itself, e.g. SUMO): writes ``vf[A]`` and
     ``out_f[0/1/2, i]`` = action [m/s^2], safety value [m], IDM nominal [m/s^2] and
-    ``out_i[0..5, i]`` = status, role, active, dropped, conditions, relaxed."""
+    ``out_i[0..6, i]`` = status, role, active, dropped, conditions, relaxed, and whether
+    the old lane's hard rows clamped the action."""
     t = k * c.s.dt
     L = c.length
     has_l = np.zeros(MAX_LANES, np.bool_)
@@ -543,7 +544,7 @@ def decide_lanes(k, vf, vi, n, c, out_f, out_i):
         other = int(vf[LC_FROM, i])
         has_ahead = has_l[lane]
         has2 = other >= 0 and has_l[other]
-        a, status, role, act, dropped, cond, rel, gval, a_nom, _cl = decide_one(
+        a, status, role, act, dropped, cond, rel, gval, a_nom, clamped = decide_one(
             c, t, v, p, vf[SK.S, i], vf[SK.TF, i], vi[SK.RELAXED, i] != 0, has_ahead,
             lp[lane] - L - p if has_ahead else math.inf, lv[lane] if has_ahead else 0.0,
             la[lane] if has_ahead else 0.0, has2,
@@ -559,6 +560,7 @@ def decide_lanes(k, vf, vi, n, c, out_f, out_i):
         out_i[3, i] = dropped
         out_i[4, i] = cond
         out_i[5, i] = 1 if rel else 0
+        out_i[6, i] = 1 if clamped else 0
         for q in range(2):
             ln = lane if q == 0 else other
             if ln < 0:

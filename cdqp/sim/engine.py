@@ -425,21 +425,9 @@ def _with_lanes(result: SimResult, buf: _Buffers, lcn: np.ndarray,
     vehicles = {**result.vehicles, "lane_changes": ls[LK.LS_CHANGES].copy(),
                 "missed_exits": ls[LK.LS_MISSED].copy(),
                 "exit_lane": ls[LK.LS_EXIT_LANE].copy()}
-    nl = result.scenario.lanes
-    R = LK.N_REASONS
-    lanes = {
-        "lane_changes": {LK.REASON_NAMES[r]: int(lcn[LK.LC_STARTED + r])
-                         for r in range(1, R)},
-        "lane_changes_refused": {LK.REASON_NAMES[r]: int(lcn[LK.LC_REFUSED + r])
-                                 for r in range(1, R)},
-        "overtakes": int(lcn[LK.LC_OVERTAKES]),
-        "missed_exits": int(lcn[LK.LC_MISSED_EXITS]),
-        "clamped_by_old_lane": int(lcn[LK.LC_CLAMPED]),
-        "lane_vehicle_steps": [int(x) for x in lcn[LK.LC_LANE_VSTEPS:][:nl]],
-        "lane_platoon_vehicle_steps": [int(x) for x in lcn[LK.LC_LANE_INPL:][:nl]],
-        "lane_exits": [int(x) for x in lcn[LK.LC_LANE_EXITS:][:nl]],
-        "lane_changes_into": [int(x) for x in lcn[LK.LC_LANE_INTO:][:nl]],
-    }
+    from .lane_output import lane_info
+
+    lanes = lane_info(lcn, result.scenario.lanes)
     return dataclasses.replace(result, records=records, vehicles=vehicles,
                                info={**result.info, "lanes": lanes})
 

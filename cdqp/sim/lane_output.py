@@ -25,7 +25,26 @@ import numpy as np
 
 from . import _lanes as LK
 
-__all__ = ["add_lane_summary", "decode_lane_events", "position_time_lanes"]
+__all__ = ["add_lane_summary", "decode_lane_events", "lane_info", "position_time_lanes"]
+
+
+def lane_info(lcn: np.ndarray, lanes: int) -> dict[str, Any]:
+    """The lane counters ``lcn`` (:data:`cdqp.sim._lanes.N_LC`) as
+    ``SimResult.info["lanes"]`` (the simulator's and the SUMO bridge's)."""
+    R = LK.N_REASONS
+    return {
+        "lane_changes": {LK.REASON_NAMES[r]: int(lcn[LK.LC_STARTED + r])
+                         for r in range(1, R)},
+        "lane_changes_refused": {LK.REASON_NAMES[r]: int(lcn[LK.LC_REFUSED + r])
+                                 for r in range(1, R)},
+        "overtakes": int(lcn[LK.LC_OVERTAKES]),
+        "missed_exits": int(lcn[LK.LC_MISSED_EXITS]),
+        "clamped_by_old_lane": int(lcn[LK.LC_CLAMPED]),
+        "lane_vehicle_steps": [int(x) for x in lcn[LK.LC_LANE_VSTEPS:][:lanes]],
+        "lane_platoon_vehicle_steps": [int(x) for x in lcn[LK.LC_LANE_INPL:][:lanes]],
+        "lane_exits": [int(x) for x in lcn[LK.LC_LANE_EXITS:][:lanes]],
+        "lane_changes_into": [int(x) for x in lcn[LK.LC_LANE_INTO:][:lanes]],
+    }
 
 
 def decode_lane_events(kind: np.ndarray, detail: np.ndarray) -> tuple[np.ndarray, ...]:

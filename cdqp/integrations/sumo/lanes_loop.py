@@ -100,24 +100,11 @@ def check_lanes(scenario: Scenario, mode: str) -> None:
 
 
 def lane_info(lcn: np.ndarray, lanes: int) -> dict[str, Any]:
-    """The lane counters ``lcn`` (:data:`cdqp.sim._lanes.N_LC`) as the simulator's
-    ``SimResult.info["lanes"]`` block."""
-    from ...sim import _lanes as LK
+    """The lane counters as the simulator's ``SimResult.info["lanes"]`` block
+    (:func:`cdqp.sim.lane_output.lane_info`)."""
+    from ...sim.lane_output import lane_info as _info
 
-    R = LK.N_REASONS
-    return {
-        "lane_changes": {LK.REASON_NAMES[r]: int(lcn[LK.LC_STARTED + r])
-                         for r in range(1, R)},
-        "lane_changes_refused": {LK.REASON_NAMES[r]: int(lcn[LK.LC_REFUSED + r])
-                                 for r in range(1, R)},
-        "overtakes": int(lcn[LK.LC_OVERTAKES]),
-        "missed_exits": int(lcn[LK.LC_MISSED_EXITS]),
-        "clamped_by_old_lane": int(lcn[LK.LC_CLAMPED]),
-        "lane_vehicle_steps": [int(x) for x in lcn[LK.LC_LANE_VSTEPS:][:lanes]],
-        "lane_platoon_vehicle_steps": [int(x) for x in lcn[LK.LC_LANE_INPL:][:lanes]],
-        "lane_exits": [int(x) for x in lcn[LK.LC_LANE_EXITS:][:lanes]],
-        "lane_changes_into": [int(x) for x in lcn[LK.LC_LANE_INTO:][:lanes]],
-    }
+    return _info(lcn, lanes)
 
 
 def _crossing_time(dist: float, v: float, a: float) -> float:
@@ -169,7 +156,7 @@ class _LanesLoop:
         self.ev_i = np.zeros((3, n_ev), np.int64)
         self.bufn = np.zeros(2, np.int64)
         self.out_f = np.zeros((3, cap))
-        self.out_i = np.zeros((6, cap), np.int64)
+        self.out_i = np.zeros((7, cap), np.int64)
         self.ev: list[tuple[float, float, int, int, int]] = []
         #: the speed each candidate entered with [m/s] (NaN: it did not)
         self.entry_v = np.full(m, np.nan)
@@ -430,16 +417,8 @@ class _LanesLoop:
             v_a = lv[lane] if has_ahead else math.nan
             a = float(out_f[0, i])
             status, role, act, dropped, cond, rel = (int(x) for x in out_i[:6, i])
-            if other >= 0 and has_l[other]:
-                # decide_lanes does not say whether the old lane clamped the action: the
-                # same decision once more, for the flag (a few vehicles per period)
-                res = LK.decide_one(
-                    self.c, t, v, p, float(vf[SK.S, i]), float(vf[SK.TF, i]),
-                    vi[SK.RELAXED, i] != 0, has_ahead, gap if has_ahead else math.inf,
-                    v_a if has_ahead else 0.0, la[lane] if has_ahead else 0.0, True,
-                    lp[other] - L - p, lv[other], la[other], vf[LK.SEEK, i] > 0.0)
-                if res[9]:
-                    lcn[LK.LC_CLAMPED] += 1
+            if out_i[6, i]:  # the old lane's hard rows clamped the action
+                lcn[LK.LC_CLAMPED] += 1
             prev_role = int(vi[SK.ROLE, i])
             if role == K.LEADER:
                 cnt[SK.C_LEADER_STEPS] += 1
