@@ -7,9 +7,10 @@ Runs ``cdqp simulate paper`` with ``lanes = 1`` and ``lanes = 2``, at the paper'
 inflow (delay between candidates U(0.5, 1.5) s) and at twice it (U(0.25, 0.75) s, the
 built-in ``paper2`` on two lanes), for seeds 0..N-1, and prints a markdown table of the
 means (with min-max over the seeds): vehicles entered, inflow and throughput [veh/h],
-deadline misses (and those later than 0.5 s), drag-energy saving, platoon share, lane
-changes, overtakes, missed exits, collisions. Every run uses the same candidates per
-seed in both lane counts (the traffic is drawn up front from the seed).
+deadline misses (and those later than 0.5 s, and their total lateness), drag-energy
+saving, platoon share, lane changes, overtakes, missed exits, collisions. Every run uses
+the same candidates per seed in both lane counts (the traffic is drawn up front from the
+seed).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from cdqp.sim import load_scenario, simulate, summarize
+from cdqp.sim._lanes import EVENT_NAMES
 
 #: (label, overrides) of the four cases
 CASES = (
@@ -52,9 +54,10 @@ def run_case(overrides: list[str], seed: int) -> dict[str, float]:
     """One run's numbers (record off: the summaries are complete without it)."""
     res = simulate(load_scenario("paper", overrides), seed, record_every=0)
     s = summarize(res)
-    v = res.vehicles
-    exited = v["state"] == 2
-    late = np.maximum(v["exit_time"] - v["deadline"], 0.0)[exited]
+    # how late each deadline miss was [s]: the deadline_miss events' values (judged at
+    # the exit, or where a vehicle passed the off-ramp it missed)
+    ev = res.events
+    late = ev["value"][ev["kind"] == EVENT_NAMES.index("deadline_miss")]
     lanes = s.get("lanes", {})
     return {
         "entered": s["entered"], "inflow": s["inflow_veh_per_h"],

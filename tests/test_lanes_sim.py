@@ -187,3 +187,45 @@ def test_one_lane_outputs_have_no_lane_columns():
     assert "lane" not in res.records
     assert "lanes" not in res.info
     assert "lane_changes" not in res.vehicles
+
+
+def test_many_off_ramps_passed_in_one_period_are_one_missed_exit():
+    """Off-ramps closer together than a period's travel: a vehicle in the passing lane
+    misses at most one per period (it used to push one event per ramp and overflow the
+    event buffer); it heads for the first exit beyond its new position."""
+    ramps = "[" + ",".join(repr(round(1000.0 + 0.01 * i, 6)) for i in range(1500)) + "]"
+    sc = load_scenario("paper2", [f"off_ramps={ramps}", "params.dt=0.5",
+                                  "lane_change.exit_lookahead=5", "duration=100"])
+    res = simulate(sc, 1, record_every=0)
+    ev = res.events
+    missed = ev["kind"] == LK.EV_MISSED_EXIT
+    assert missed.sum() == res.info["lanes"]["missed_exits"] > 0
+    pairs = list(zip(ev["vehicle_id"][missed], np.floor(ev["time"][missed] / 0.5 + 1e-9),
+                     strict=True))
+    assert len(pairs) == len(set(pairs))  # one per vehicle and period at most
+    assert res.counters["collisions_between_samples"] == 0
+
+
+def test_a_missed_exit_judges_the_deadline_at_the_ramp():
+    """A vehicle that misses its off-ramp is late or not when it passes it; it has no
+    deadline afterwards, and the exit it finally takes is in exit_position_actual."""
+    found = 0
+    for seed in range(6):
+        res = simulate(load_scenario("paper2"), seed, record_every=0)
+        ev, v = res.events, res.vehicles
+        first: dict[int, int] = {}
+        for e in np.flatnonzero(ev["kind"] == LK.EV_MISSED_EXIT):
+            first.setdefault(int(ev["vehicle_id"][e]), int(e))
+        for vid, e in first.items():
+            t_pass = ev["time"][e]
+            assert ev["value"][e] == res.candidates.exit_position[vid]  # its own ramp
+            found += 1
+            late = t_pass > v["deadline"][vid] + 1e-9
+            assert bool(v["deadline_missed"][vid]) == late
+            misses = np.flatnonzero((ev["kind"] == 11) & (ev["vehicle_id"] == vid))
+            assert misses.size == int(late)
+            if late:
+                assert ev["time"][misses[0]] == t_pass
+            if v["state"][vid] == 2:
+                assert v["exit_position_actual"][vid] > res.candidates.exit_position[vid]
+    assert found >= 3

@@ -73,7 +73,7 @@ NRI_LANES = SK.NRI + 2
 EV_LANE_CHANGE = len(SK.EVENT_NAMES)
 EV_MISSED_EXIT = EV_LANE_CHANGE + 1
 EVENT_NAMES = (*SK.EVENT_NAMES, "lane_change", "missed_exit")
-EVENTS_PER_VEHICLE_STEP = SK.EVENTS_PER_VEHICLE_STEP + 3
+EVENTS_PER_VEHICLE_STEP = SK.EVENTS_PER_VEHICLE_STEP + 4
 #: why a vehicle changes lanes (index 0 unused)
 R_NONE, R_EXIT, R_DEADLINE, R_PLATOON, R_KEEP_RIGHT = range(5)
 REASON_NAMES = ("", "exit", "deadline", "platoon", "keep_right")
@@ -91,9 +91,10 @@ LC_LANE_INPL = LC_LANE_VSTEPS + MAX_LANES
 LC_LANE_EXITS = LC_LANE_INPL + MAX_LANES
 LC_LANE_INTO = LC_LANE_EXITS + MAX_LANES
 N_LC = LC_LANE_INTO + MAX_LANES
-# per-candidate ints: lane changes, missed exits, lane at exit (-1: not exited)
-LS_CHANGES, LS_MISSED, LS_EXIT_LANE = range(3)
-NLS = 3
+# per-candidate ints: lane changes, missed exits, lane at exit (-1: not exited), the
+# exit it left at as an index into the exits array (-1: not exited)
+LS_CHANGES, LS_MISSED, LS_EXIT_LANE, LS_EXIT_AT = range(4)
+NLS = 4
 
 
 class LaneConfig(NamedTuple):
@@ -111,7 +112,7 @@ class LaneConfig(NamedTuple):
     cooldown: float
     #: [m] within this distance of its exit a vehicle heads right
     exit_lookahead: float
-    #: weigh incentive changes every this many periods (staggered by vehicle id)
+    #: weigh incentive changes every this many periods (every vehicle in the same one)
     check_every: int
     #: whether newcomers at the road's start may take any lane
     start_any_lane: bool
@@ -175,10 +176,10 @@ def _entry_in_lane(c, j, n, vf, lane, p0, v0, adjust):
 
 
 @numba.njit(cache=True)
-def admit_lanes(k, vf, vi, sf, si, cnt, c, lc, cand, ev_f, ev_i, bufn, lcn):
+def admit_lanes(k, vf, vi, sf, si, cnt, c, lc, cand, ev_f, ev_i, bufn, lcn, ls):
     """Exits of the last period, manoeuvre ends, then the admissions of ``t_k``."""
     t = k * c.s.dt
-    SK.remove_exited(t, vf, vi, sf, si, cnt, ev_f, ev_i, bufn)
+    remove_exited_lanes(t, vf, vi, sf, si, cnt, ev_f, ev_i, bufn, ls)
     n = cnt[SK.C_N]
     for i in range(n):
         if vf[LC_FROM, i] >= 0.0 and t >= vf[LC_END, i] - 1e-9:
@@ -711,6 +712,9 @@ def step_pass_lanes(k, vf, vi, sf, si, cnt, gl, c, lc, ev_f, ev_i, rec_f, rec_i,
                 SK.push_event(ev_f, ev_i, bufn, t, mg, vid, SK.EV_COLLISION, id_q)
         if has_ahead:
             in_pl = role == K.FOLLOWER and gap <= pgap and abs(v - v_a) <= pvtol
+        if other >= 0:  # present in the old lane too: a platoon there ends here
+            SK._flush_platoon(cnt, chain[other])
+            chain[other] = 1
         if in_pl:
             chain[lane] += 1
             cnt[SK.C_INPL_STEPS] += 1
@@ -770,25 +774,8 @@ def step_pass_lanes(k, vf, vi, sf, si, cnt, gl, c, lc, ev_f, ev_i, rec_f, rec_i,
             gl[SK.G_V_OVER] = v_new - v_max
         if v_min - v_new > gl[SK.G_V_UNDER]:
             gl[SK.G_V_UNDER] = v_min - v_new
-        while p_new >= vf[SK.S, i]:
-            if lane == 0 or vf[SK.S, i] >= lc.road_length - 1e-9:
-                vi[SK.EXITING, i] = 1
-                cnt[SK.C_EXITING] += 1
-                sf[SK.EXIT_T, vid] = t + SK.crossing_time(vf[SK.S, i] - p, v, a)
-                ls[LS_EXIT_LANE, vid] = lane
-                lcn[LC_LANE_EXITS + lane] += 1
-                break
-            # not in the rightmost lane at its off-ramp: a missed exit, never a
-            # violation; it heads for the next exit (an off-ramp beyond, or the road end)
-            lcn[LC_MISSED_EXITS] += 1
-            ls[LS_MISSED, vid] += 1
-            SK.push_event(ev_f, ev_i, bufn, t, vf[SK.S, i], vid, EV_MISSED_EXIT, lane)
-            nxt = lc.road_length
-            for q in range(exits.shape[0]):
-                if exits[q] > vf[SK.S, i] + 1e-9:
-                    nxt = exits[q]
-                    break
-            vf[SK.S, i] = nxt
+        reach_exit(i, vid, p_new, t, p, v, a, vf, vi, sf, si, cnt, lcn, ls, exits,
+                   lc.road_length, ev_f, ev_i, bufn)
         # this vehicle is now the last one present in its lane(s)
         for q in range(2):
             ln = lane if q == 0 else other
@@ -827,6 +814,73 @@ def resort(vf, vi, cnt, lcn):
 
 
 @numba.njit(cache=True)
+def reach_exit(i, vid, p_new, t0, p0, v0, a0, vf, vi, sf, si, cnt, lcn, ls, exits,
+               road_end, ev_f, ev_i, bufn):
+    """A vehicle that reached its exit ``vf[S, i]`` during the period from ``t0`` (at
+    ``p0``, ``v0``, ``a0``) to ``p_new``: it leaves (flagged ``EXITING``) if it is in
+    lane 0 or the exit is the road end, where every lane ends. Otherwise it *missed* its
+    off-ramp — an event, never a violation: its deadline is judged at the instant it
+    passed the ramp (a miss if later), it has no deadline afterwards, and it heads for
+    the first exit beyond ``p_new`` (an off-ramp, or the road end, which it may have
+    reached already). At most one missed exit per vehicle and period. Returns whether it
+    leaves."""
+    s_exit = vf[SK.S, i]
+    if p_new < s_exit:
+        return False
+    lane = int(vf[LANE, i])
+    if lane != 0 and s_exit < road_end - 1e-9:
+        t_pass = t0 + SK.crossing_time(s_exit - p0, v0, a0)
+        lcn[LC_MISSED_EXITS] += 1
+        ls[LS_MISSED, vid] += 1
+        SK.push_event(ev_f, ev_i, bufn, t_pass, s_exit, vid, EV_MISSED_EXIT, lane)
+        if ls[LS_MISSED, vid] == 1 and t_pass > sf[SK.DEADLINE_T, vid] + 1e-9:
+            # (judged where it passed its own off-ramp, the first one it missed)
+            si[SK.MISSED, vid] = 1
+            cnt[SK.C_MISSED] += 1
+            SK.push_event(ev_f, ev_i, bufn, t_pass, t_pass - sf[SK.DEADLINE_T, vid], vid,
+                          SK.EV_DEADLINE_MISS, 0)
+        vf[SK.TF, i] = math.inf
+        s_exit = road_end
+        for q in range(exits.shape[0]):
+            if exits[q] > p_new + 1e-9:
+                s_exit = exits[q]
+                break
+        vf[SK.S, i] = s_exit
+        if p_new < s_exit:
+            return False
+    vi[SK.EXITING, i] = 1
+    cnt[SK.C_EXITING] += 1
+    sf[SK.EXIT_T, vid] = t0 + SK.crossing_time(s_exit - p0, v0, a0)
+    ls[LS_EXIT_LANE, vid] = lane
+    lcn[LC_LANE_EXITS + lane] += 1
+    for q in range(exits.shape[0]):
+        if abs(exits[q] - s_exit) <= 1e-9:
+            ls[LS_EXIT_AT, vid] = q
+    return True
+
+
+@numba.njit(cache=True)
+def remove_exited_lanes(t, vf, vi, sf, si, cnt, ev_f, ev_i, bufn, ls):
+    """:func:`cdqp.sim._kernel.remove_exited`, except that the deadline of a vehicle
+    that missed an exit was judged where it passed the ramp (:func:`reach_exit`), not
+    again at the exit it finally takes."""
+    n = cnt[SK.C_N]
+    stash = np.empty(n)
+    ids = np.full(n, -1, np.int64)
+    m = 0
+    for i in range(n):
+        vid = vi[SK.ID, i]
+        if vi[SK.EXITING, i] and ls[LS_MISSED, vid] > 0:
+            ids[m] = vid
+            stash[m] = sf[SK.DEADLINE_T, vid]
+            sf[SK.DEADLINE_T, vid] = math.inf
+            m += 1
+    SK.remove_exited(t, vf, vi, sf, si, cnt, ev_f, ev_i, bufn)
+    for q in range(m):
+        sf[SK.DEADLINE_T, ids[q]] = stash[q]
+
+
+@numba.njit(cache=True)
 def capacity_check_lanes(k, vf, cnt, c, cand, ev_f, rec_f, bufn):
     """``OK`` or the buffer that must grow before step ``k`` can run."""
     t = k * c.s.dt
@@ -851,7 +905,7 @@ def run_chunk_lanes(k0, k1, vf, vi, sf, si, cnt, gl, c, lc, cand, ev_f, ev_i, re
         reason = capacity_check_lanes(k, vf, cnt, c, cand, ev_f, rec_f, bufn)
         if reason != SK.OK:
             return k, reason
-        admit_lanes(k, vf, vi, sf, si, cnt, c, lc, cand, ev_f, ev_i, bufn, lcn)
+        admit_lanes(k, vf, vi, sf, si, cnt, c, lc, cand, ev_f, ev_i, bufn, lcn, ls)
         lane_decisions(k, vf, vi, cnt, c, lc, ev_f, ev_i, bufn, lcn, ls)
         step_pass_lanes(k, vf, vi, sf, si, cnt, gl, c, lc, ev_f, ev_i, rec_f, rec_i,
                         bufn, lcn, ls, exits)

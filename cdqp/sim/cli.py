@@ -91,7 +91,9 @@ def run(args: argparse.Namespace) -> int:
         print()
     for line in captured_report(printed):
         print(line)
-    print(f"outputs: {out}/ (trajectories.parquet, events.parquet, vehicles.parquet, "
-          "summary.json, config.toml" + (", figures/" if summary.get("figures") else "")
-          + ")")
+    files = ["trajectories.parquet"] if (out / "trajectories.parquet").exists() else []
+    files += ["events.parquet", "vehicles.parquet", "summary.json", "config.toml"]
+    if summary.get("figures"):
+        files.append("figures/")
+    print(f"outputs: {out}/ ({', '.join(files)})")
     return 1 if summary["safety"]["collisions"] else 0

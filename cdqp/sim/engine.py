@@ -320,6 +320,7 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
         lcn = np.zeros(LK.N_LC, np.int64)
         ls = np.zeros((LK.NLS, m), np.int64)
         ls[LK.LS_EXIT_LANE] = -1
+        ls[LK.LS_EXIT_AT] = -1
         buf = _Buffers(LK.EVENTS_PER_VEHICLE_STEP * (cap + n_init) + 2 * m + 1024, n_rec,
                        LK.NRI_LANES)
     else:
@@ -382,7 +383,11 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
     if bar is not None:
         bar.close()
     # exits during the last period
-    SK.remove_exited(n_steps * p.dt, vf, vi, sf, si, cnt, buf.ev_f, buf.ev_i, buf.bufn)
+    if lanes:
+        LK.remove_exited_lanes(n_steps * p.dt, vf, vi, sf, si, cnt, buf.ev_f, buf.ev_i,
+                               buf.bufn, ls)
+    else:
+        SK.remove_exited(n_steps * p.dt, vf, vi, sf, si, cnt, buf.ev_f, buf.ev_i, buf.bufn)
     SK.flush_on_road(vf, vi, sf, cnt)
     final_t = n_steps * p.dt
     result = _assemble(scenario, seed, candidates, buf, sf, si, cnt, gl, record_every,
@@ -406,7 +411,8 @@ def _lane_config(sc: Scenario) -> tuple[LK.LaneConfig, np.ndarray]:
     road end) a vehicle that missed one heads for next."""
     lcp = sc.lane_change
     dt = sc.params.dt
-    lc = LK.LaneConfig(int(sc.lanes), float(lcp.duration), float(lcp.politeness),
+    # T_lc as whole periods (Scenario checked it is one, to 1e-6 of a period)
+    lc = LK.LaneConfig(int(sc.lanes), round(lcp.duration / dt) * dt, float(lcp.politeness),
                        float(lcp.threshold), bool(lcp.keep_right), float(lcp.cooldown),
                        float(lcp.exit_lookahead), max(1, round(lcp.check_every / dt)),
                        bool(sc.include_start), float(sc.road_length))
@@ -422,9 +428,16 @@ def _with_lanes(result: SimResult, buf: _Buffers, lcn: np.ndarray,
         _rf, ri = buf.records()
         records = {**records, "lane": ri[LK.RI_LANE].astype(np.int64),
                    "lane_from": ri[LK.RI_LCFROM].astype(np.int64)}
+    sc = result.scenario
+    exits = np.asarray([*sc.off_ramps, sc.road_length], float)
+    at = ls[LK.LS_EXIT_AT]
     vehicles = {**result.vehicles, "lane_changes": ls[LK.LS_CHANGES].copy(),
                 "missed_exits": ls[LK.LS_MISSED].copy(),
-                "exit_lane": ls[LK.LS_EXIT_LANE].copy()}
+                "exit_lane": ls[LK.LS_EXIT_LANE].copy(),
+                # where it left: its exit, or after a missed one a later exit (NaN: on
+                # the road at the end, or never entered)
+                "exit_position_actual": np.where(at >= 0, exits[np.maximum(at, 0)],
+                                                 np.nan)}
     from .lane_output import lane_info
 
     lanes = lane_info(lcn, result.scenario.lanes)

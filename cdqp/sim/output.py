@@ -153,6 +153,8 @@ def vehicles_table(result: SimResult):
     for name in ("lane_changes", "missed_exits", "exit_lane"):  # a road with lanes
         if name in v:
             cols[name] = v[name].astype(np.int64)
+    if "exit_position_actual" in v:
+        cols["exit_position_actual"] = v["exit_position_actual"]
     if "nominal_modified_steps" in v:  # IDM runs only
         cols["nominal_modified_steps"] = v["nominal_modified_steps"].astype(np.int64)
     return pa.table(cols)

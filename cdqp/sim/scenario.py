@@ -218,7 +218,7 @@ class LaneChangeParams:
         right (reason ``exit``) and makes no change to the left. Default 800 m.
     check_every : float
         [s], ``> 0``: how often a vehicle weighs an incentive change (deadline,
-        platoon, keep-right), staggered by vehicle id; a vehicle heading for its exit
+        platoon, keep-right), every vehicle in the same period; a vehicle heading for its exit
         tries every period. A whole number of control periods. Default 0.5 s.
 
     Raises
@@ -509,7 +509,8 @@ class Scenario:
             periods = x / p.dt
             if abs(periods - round(periods)) > 1e-6 * max(1.0, periods):
                 raise ConfigError(f"lane_change.{key}", x, f"must be a whole number of "
-                                  f"control periods params.dt={p.dt} s")
+                                  f"control periods params.dt={p.dt} s (with another "
+                                  f"params.dt set lane_change.{key} too)")
         if nl > 1:
             if self.uncertainty.active:
                 raise ConfigError("lanes", nl, "more than one lane is simulated without "

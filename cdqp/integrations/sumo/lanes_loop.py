@@ -151,6 +151,7 @@ class _LanesLoop:
         self.lcn = np.zeros(LK.N_LC, np.int64)
         self.ls = np.zeros((LK.NLS, m), np.int64)
         self.ls[LK.LS_EXIT_LANE] = -1
+        self.ls[LK.LS_EXIT_AT] = -1
         n_ev = LK.EVENTS_PER_VEHICLE_STEP * (cap + 1) + 2 * m + 64
         self.ev_f = np.zeros((2, n_ev))
         self.ev_i = np.zeros((3, n_ev), np.int64)
@@ -255,7 +256,7 @@ class _LanesLoop:
         next0 = int(self.cnt[SK.C_NEXT_CAND])
         # exits (flagged above), manoeuvre ends, admissions: the simulator's own function
         LK.admit_lanes(k, vf, vi, self.sf, self.si, self.cnt, self.c, self.lc,
-                       self.cand_m, self.ev_f, self.ev_i, self.bufn, self.lcn)
+                       self.cand_m, self.ev_f, self.ev_i, self.bufn, self.lcn, self.ls)
         self._drain()
         n = int(self.cnt[SK.C_N])
         newcomers = {vid for vid in range(next0, int(self.cnt[SK.C_NEXT_CAND]))
@@ -315,30 +316,11 @@ class _LanesLoop:
                 raise SumoError(f"vehicle {vid} is not in SUMO")
             vf[SK.P, i] = pos
             vf[SK.V, i] = v
-            lane = int(vf[LK.LANE, i])
-            while pos >= vf[SK.S, i]:
-                s = float(vf[SK.S, i])
-                if lane == 0 or s >= road_end - 1e-9:
-                    vi[SK.EXITING, i] = 1
-                    self.cnt[SK.C_EXITING] += 1
-                    self.sf[SK.EXIT_T, vid] = t - dt + _crossing_time(max(s - p0, 0.0), v0,
-                                                                      a0)
-                    self.ls[LK.LS_EXIT_LANE, vid] = lane
-                    self.lcn[LK.LC_LANE_EXITS + lane] += 1
-                    if vid in obs:
-                        self.T.vehicle.unsubscribe(str(vid))
-                        self.T.vehicle.remove(str(vid), self.tc.REMOVE_ARRIVED)
-                    break
-                # not in the rightmost lane at its off-ramp: missed; the next exit
-                self.lcn[LK.LC_MISSED_EXITS] += 1
-                self.ls[LK.LS_MISSED, vid] += 1
-                self._push(t - dt, s, vid, LK.EV_MISSED_EXIT, lane)
-                nxt = road_end
-                for x in self.exits:
-                    if x > s + 1e-9:
-                        nxt = float(x)
-                        break
-                vf[SK.S, i] = nxt
+            if LK.reach_exit(i, vid, pos, t - dt, p0, v0, a0, vf, vi, self.sf, self.si,
+                             self.cnt, self.lcn, self.ls, self.exits, road_end,
+                             self.ev_f, self.ev_i, self.bufn) and vid in obs:
+                self.T.vehicle.unsubscribe(str(vid))
+                self.T.vehicle.remove(str(vid), self.tc.REMOVE_ARRIVED)
 
     def _forget_exited(self) -> None:
         """Drop the per-vehicle SUMO state of the vehicles leaving now."""
@@ -567,7 +549,6 @@ class _LanesLoop:
 
     def finish(self, n_steps: int) -> None:
         """Close the rows of the last period and the exits during it."""
-        SK = self.SK
         t = n_steps * self.p.dt
         self._register_departed()
         obs = self._read()
@@ -575,8 +556,8 @@ class _LanesLoop:
         self.LK.resort(self.vf, self.vi, self.cnt, self.lcn)
         self._check_sumo(obs, n_steps)
         self._forget_exited()
-        SK.remove_exited(t, self.vf, self.vi, self.sf, self.si, self.cnt, self.ev_f,
-                         self.ev_i, self.bufn)
+        self.LK.remove_exited_lanes(t, self.vf, self.vi, self.sf, self.si, self.cnt,
+                                    self.ev_f, self.ev_i, self.bufn, self.ls)
         self._drain()
         self._sync_counters()
 
@@ -615,6 +596,9 @@ class _LanesLoop:
         out["lane_changes"] = self.ls[LK.LS_CHANGES].copy()
         out["missed_exits"] = self.ls[LK.LS_MISSED].copy()
         out["exit_lane"] = self.ls[LK.LS_EXIT_LANE].copy()
+        at = self.ls[LK.LS_EXIT_AT]
+        out["exit_position_actual"] = np.where(at >= 0, self.exits[np.maximum(at, 0)],
+                                               np.nan)
         return out
 
     def events(self) -> dict[str, np.ndarray]:
