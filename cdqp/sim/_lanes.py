@@ -774,8 +774,9 @@ def step_pass_lanes(k, vf, vi, sf, si, cnt, gl, c, lc, ev_f, ev_i, rec_f, rec_i,
             gl[SK.G_V_OVER] = v_new - v_max
         if v_min - v_new > gl[SK.G_V_UNDER]:
             gl[SK.G_V_UNDER] = v_min - v_new
-        reach_exit(i, vid, p_new, t, p, v, a, vf, vi, sf, si, cnt, lcn, ls, exits,
-                   lc.road_length, ev_f, ev_i, bufn)
+        if p_new >= vf[SK.S, i]:  # (the call only when it reached its exit)
+            reach_exit(i, vid, p_new, t, p, v, a, vf, vi, sf, si, cnt, lcn, ls, exits,
+                       lc.road_length, ev_f, ev_i, bufn)
         # this vehicle is now the last one present in its lane(s)
         for q in range(2):
             ln = lane if q == 0 else other
@@ -864,6 +865,8 @@ def remove_exited_lanes(t, vf, vi, sf, si, cnt, ev_f, ev_i, bufn, ls):
     """:func:`cdqp.sim._kernel.remove_exited`, except that the deadline of a vehicle
     that missed an exit was judged where it passed the ramp (:func:`reach_exit`), not
     again at the exit it finally takes."""
+    if cnt[SK.C_EXITING] == 0:
+        return
     n = cnt[SK.C_N]
     stash = np.empty(n)
     ids = np.full(n, -1, np.int64)

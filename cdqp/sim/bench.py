@@ -8,8 +8,8 @@ and the scale run are also timed with the IDM nominal driver filtered by cdqp
 (``nominal="idm"``; scenario names ``paper+idm``, ``scale100km+idm``), without the
 paper controller's comparison run, and on two lanes (``lanes = 2``, lane changes on;
 names ``paper+2lanes``, ``scale100km+2lanes``) at the same fleet sizes, whose cost per
-vehicle-step is reported relative to the one-lane case (issue 13's target: at most
-1.5x).
+vehicle-step is reported relative to the one-lane case from alternating pairs of runs
+(issue 13's target: at most 1.5x).
 """
 
 from __future__ import annotations
@@ -106,14 +106,24 @@ def run_simulator_benchmark(quick: bool = False, out_dir: str | Path | None = No
         _time_runs(paper.replace(name="paper+2lanes", lanes=2), repeats, 0),
         _time_runs(scale.replace(name=f"{scale.name}+2lanes", lanes=2), scale_reps, 0),
     ]
-    for case in cases:  # the two-lane cost per vehicle-step against the one-lane case
-        if case["lanes"] > 1:
-            base = next(c for c in cases if c["lanes"] == 1
-                        and c["scenario"] == case["scenario"].rsplit("+2lanes", 1)[0]
-                        and c["record_every"] == case["record_every"]
-                        and c["predecessor"] == case["predecessor"])
-            case["cost_per_vehicle_step_vs_one_lane"] = (
-                base["vehicle_steps_per_s_median"] / case["vehicle_steps_per_s_median"])
+    # the two-lane cost per vehicle-step against the one-lane case, from runs that
+    # alternate (one lane, two lanes, one lane, ...) so that both see the same machine:
+    # the median of the per-pair ratios, with their spread
+    pairs = ((paper, repeats, 1), (paper, repeats, 0), (scale, scale_reps, 0))
+    for base, reps, rec in pairs:
+        two = base.replace(name=f"{base.name}+2lanes", lanes=2)
+        ratios = []
+        for _ in range(reps):
+            one_r = simulate(base, 0, record_every=rec, compare=False)
+            two_r = simulate(two, 0, record_every=rec, compare=False)
+            ratios.append((two_r.sim_time / two_r.vehicle_steps)
+                          / (one_r.sim_time / one_r.vehicle_steps))
+        case = next(c for c in cases if c["scenario"] == two.name
+                    and c["record_every"] == rec)
+        r = np.asarray(ratios)
+        case["cost_per_vehicle_step_vs_one_lane"] = float(np.median(r))
+        case["cost_ratio_min"] = float(r.min())
+        case["cost_ratio_max"] = float(r.max())
     out = {"cases": cases, "machine": {"python": platform.python_version(),
                                        "platform": platform.platform(),
                                        "processor": platform.processor()}}
@@ -141,8 +151,9 @@ def format_table(result: dict[str, Any]) -> str:
     ratios = [c for c in result["cases"] if "cost_per_vehicle_step_vs_one_lane" in c]
     if ratios:
         lines += ["", "two lanes (lane changes on) vs one lane, cost per vehicle-step "
-                  "(median sim time / vehicle-steps, same run):"]
+                  "(median of alternating one-lane/two-lane pairs, min-max):"]
         for c in ratios:
             lines.append(f"  {c['scenario']:<20} rec {c['record_every']:>2}: "
-                         f"{c['cost_per_vehicle_step_vs_one_lane']:.2f}x")
+                         f"{c['cost_per_vehicle_step_vs_one_lane']:.2f}x "
+                         f"({c['cost_ratio_min']:.2f}-{c['cost_ratio_max']:.2f})")
     return "\n".join(lines)
