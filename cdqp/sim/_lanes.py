@@ -572,6 +572,53 @@ def decide_lanes(k, vf, vi, n, c, out_f, out_i):
             la[ln] = a
 
 
+@numba.njit(cache=True, inline="always")
+def book_vehicle(i, vid, t, p, role, status, cond, rel, has_ahead, pid_ahead, id_ahead,
+                 vi, cnt, ev_f, ev_i, bufn):
+    """One vehicle's roles, platoon id, splits, merges, relaxations, late-leader and
+    emergency episodes after its decision (the simulator's and the SUMO bridge's):
+    ``pid_ahead``/``id_ahead`` are the platoon id and the id of its vehicle ahead in its
+    lane (-1 without)."""
+    prev_role = vi[SK.ROLE, i]
+    if role == K.LEADER:
+        cnt[SK.C_LEADER_STEPS] += 1
+        if prev_role != K.LEADER:
+            vi[SK.PID, i] = cnt[SK.C_NEXT_PID]
+            cnt[SK.C_NEXT_PID] += 1
+            if prev_role == K.FOLLOWER and has_ahead:
+                cnt[SK.C_SPLITS] += 1
+                SK.push_event(ev_f, ev_i, bufn, t, p, vid, SK.EV_SPLIT, cond)
+    else:
+        vi[SK.PID, i] = pid_ahead
+        if prev_role == K.LEADER and has_ahead:
+            cnt[SK.C_MERGES] += 1
+            SK.push_event(ev_f, ev_i, bufn, t, p, vid, SK.EV_MERGE, id_ahead)
+    vi[SK.ROLE, i] = role
+    was_relaxed = vi[SK.RELAXED, i] != 0
+    if rel and not was_relaxed:
+        cnt[SK.C_RELAX] += 1
+        SK.push_event(ev_f, ev_i, bufn, t, p, vid, SK.EV_RELAX, cond)
+    elif was_relaxed and not rel:
+        cnt[SK.C_RESTORE] += 1
+        SK.push_event(ev_f, ev_i, bufn, t, p, vid, SK.EV_RESTORE, 0)
+    vi[SK.RELAXED, i] = 1 if rel else 0
+    late = (cond >> K.LATE_LEADER) & 1
+    if late and not vi[SK.LATE, i]:
+        cnt[SK.C_LATE] += 1
+        SK.push_event(ev_f, ev_i, bufn, t, p, vid, SK.EV_LATE_START, 0)
+    elif vi[SK.LATE, i] and not late:
+        SK.push_event(ev_f, ev_i, bufn, t, p, vid, SK.EV_LATE_END, 0)
+    vi[SK.LATE, i] = late
+    if status == K.EMERGENCY:
+        cnt[SK.C_EMERG_STEPS] += 1
+        if not vi[SK.EMERG, i]:
+            cnt[SK.C_EMERG_EP] += 1
+            SK.push_event(ev_f, ev_i, bufn, t, p, vid, SK.EV_EMERGENCY, cond)
+        vi[SK.EMERG, i] = 1
+    else:
+        vi[SK.EMERG, i] = 0
+
+
 @numba.njit(cache=True)
 def step_pass_lanes(k, vf, vi, sf, si, cnt, gl, c, lc, ev_f, ev_i, rec_f, rec_i, bufn,
                     lcn, ls, exits):
@@ -643,44 +690,9 @@ def step_pass_lanes(k, vf, vi, sf, si, cnt, gl, c, lc, ev_f, ev_i, rec_f, rec_i,
                     gl[SK.G_NOM_MAX] = abs(change)
         vf[SK.A, i] = a
         # ---- roles, platoons, events (the lane's vehicle ahead) -----------------------
-        prev_role = vi[SK.ROLE, i]
-        if role == K.LEADER:
-            cnt[SK.C_LEADER_STEPS] += 1
-            if prev_role != K.LEADER:
-                vi[SK.PID, i] = cnt[SK.C_NEXT_PID]
-                cnt[SK.C_NEXT_PID] += 1
-                if prev_role == K.FOLLOWER and has_ahead:
-                    cnt[SK.C_SPLITS] += 1
-                    SK.push_event(ev_f, ev_i, bufn, t, p, vid, SK.EV_SPLIT, cond)
-        else:
-            vi[SK.PID, i] = lpid[lane] if has_ahead else -1
-            if prev_role == K.LEADER and has_ahead:
-                cnt[SK.C_MERGES] += 1
-                SK.push_event(ev_f, ev_i, bufn, t, p, vid, SK.EV_MERGE, lid[lane])
-        vi[SK.ROLE, i] = role
-        was_relaxed = vi[SK.RELAXED, i] != 0
-        if rel and not was_relaxed:
-            cnt[SK.C_RELAX] += 1
-            SK.push_event(ev_f, ev_i, bufn, t, p, vid, SK.EV_RELAX, cond)
-        elif was_relaxed and not rel:
-            cnt[SK.C_RESTORE] += 1
-            SK.push_event(ev_f, ev_i, bufn, t, p, vid, SK.EV_RESTORE, 0)
-        vi[SK.RELAXED, i] = 1 if rel else 0
-        late = (cond >> K.LATE_LEADER) & 1
-        if late and not vi[SK.LATE, i]:
-            cnt[SK.C_LATE] += 1
-            SK.push_event(ev_f, ev_i, bufn, t, p, vid, SK.EV_LATE_START, 0)
-        elif vi[SK.LATE, i] and not late:
-            SK.push_event(ev_f, ev_i, bufn, t, p, vid, SK.EV_LATE_END, 0)
-        vi[SK.LATE, i] = late
-        if status == K.EMERGENCY:
-            cnt[SK.C_EMERG_STEPS] += 1
-            if not vi[SK.EMERG, i]:
-                cnt[SK.C_EMERG_EP] += 1
-                SK.push_event(ev_f, ev_i, bufn, t, p, vid, SK.EV_EMERGENCY, cond)
-            vi[SK.EMERG, i] = 1
-        else:
-            vi[SK.EMERG, i] = 0
+        book_vehicle(i, vid, t, p, role, status, cond, rel, has_ahead,
+                     lpid[lane] if has_ahead else -1, lid[lane] if has_ahead else -1, vi,
+                     cnt, ev_f, ev_i, bufn)
         # ---- counters -------------------------------------------------------------------
         cnt[SK.C_VSTEPS] += 1
         cnt[SK.O_STATUS + status] += 1

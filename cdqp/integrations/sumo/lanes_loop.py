@@ -401,44 +401,12 @@ class _LanesLoop:
             status, role, act, dropped, cond, rel = (int(x) for x in out_i[:6, i])
             if out_i[6, i]:  # the old lane's hard rows clamped the action
                 lcn[LK.LC_CLAMPED] += 1
-            prev_role = int(vi[SK.ROLE, i])
-            if role == K.LEADER:
-                cnt[SK.C_LEADER_STEPS] += 1
-                if prev_role != K.LEADER:
-                    vi[SK.PID, i] = cnt[SK.C_NEXT_PID]
-                    cnt[SK.C_NEXT_PID] += 1
-                    if prev_role == K.FOLLOWER and has_ahead:
-                        cnt[SK.C_SPLITS] += 1
-                        self._push(t, p, vid, SK.EV_SPLIT, cond)
-            else:
-                vi[SK.PID, i] = lpid[lane] if has_ahead else -1
-                if prev_role == K.LEADER and has_ahead:
-                    cnt[SK.C_MERGES] += 1
-                    self._push(t, p, vid, SK.EV_MERGE, lid[lane])
-            vi[SK.ROLE, i] = role
-            was_relaxed = vi[SK.RELAXED, i] != 0
-            if rel and not was_relaxed:
-                cnt[SK.C_RELAX] += 1
-                self._push(t, p, vid, SK.EV_RELAX, cond)
-            elif was_relaxed and not rel:
-                cnt[SK.C_RESTORE] += 1
-                self._push(t, p, vid, SK.EV_RESTORE, 0)
-            vi[SK.RELAXED, i] = 1 if rel else 0
-            late = (cond >> K.LATE_LEADER) & 1
-            if late and not vi[SK.LATE, i]:
-                cnt[SK.C_LATE] += 1
-                self._push(t, p, vid, SK.EV_LATE_START, 0)
-            elif vi[SK.LATE, i] and not late:
-                self._push(t, p, vid, SK.EV_LATE_END, 0)
-            vi[SK.LATE, i] = late
-            if status == K.EMERGENCY:
-                cnt[SK.C_EMERG_STEPS] += 1
-                if not vi[SK.EMERG, i]:
-                    cnt[SK.C_EMERG_EP] += 1
-                    self._push(t, p, vid, SK.EV_EMERGENCY, cond)
-                vi[SK.EMERG, i] = 1
-            else:
-                vi[SK.EMERG, i] = 0
+            # the simulator's own bookkeeping (events into the compiled buffer, drained
+            # below in the same order)
+            LK.book_vehicle(i, vid, t, p, role, status, cond, rel != 0, has_ahead,
+                            lpid[lane] if has_ahead else -1,
+                            lid[lane] if has_ahead else -1, vi, cnt, self.ev_f,
+                            self.ev_i, self.bufn)
             cnt[SK.C_VSTEPS] += 1
             lcn[LK.LC_LANE_VSTEPS + lane] += 1
             for ln in (lane, other):  # the pair in the lane, then in the old lane
@@ -476,6 +444,7 @@ class _LanesLoop:
                 lid[ln] = vid
                 lpid[ln] = int(vi[SK.PID, i])
         cnt[SK.C_STEPS] += 1
+        self._drain()
         return rf, ri
 
     def _command(self, k: int, n: int, newcomers: set[int], started: set[int]) -> None:
