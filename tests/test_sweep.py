@@ -216,3 +216,18 @@ def test_an_unreachable_scheduler_leaves_nothing(tmp_path):
     with pytest.raises(ConfigError, match="--scheduler"):
         run_sweep(load_grid(grid), out, scheduler="tcp://127.0.0.1:9", progress=False)
     assert not out.exists()
+
+
+def test_lanes_grid_resolves_every_run_to_its_lane_count():
+    """examples/lanes_grid.toml (docs/lanes.md §7): 80 runs, lanes 1 and 2 at two
+    inflows, each a valid scenario with its lane count."""
+    from pathlib import Path
+
+    from cdqp.sweep.grid import resolve_run
+
+    grid = load_grid(Path(__file__).parents[1] / "examples" / "lanes_grid.toml")
+    runs = grid.runs()
+    assert len(runs) == 80
+    scenarios = [resolve_run(r) for r in runs]
+    assert sorted({(s.lanes, s.interarrival) for s in scenarios}) == [
+        (1, (0.25, 0.75)), (1, (0.5, 1.5)), (2, (0.25, 0.75)), (2, (0.5, 1.5))]
