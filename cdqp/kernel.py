@@ -361,8 +361,9 @@ def ahead_equivalent(v_p, floor, a_min, a_min_ahead):
     braking distance that one at ``v_p`` braking at ``a_min_ahead`` needs:
     ``floor + (v_p - floor) sqrt(a_min/a_min_ahead)`` (docs/derivation.md §7). With it
     every formula written for one braking bound holds for two: ``y^2/(2B) =
-    y_eq^2/(2A)``. ``v_p`` itself (bit for bit) when the bounds are equal."""
-    if a_min_ahead == a_min:
+    y_eq^2/(2A)``. ``v_p`` itself (bit for bit) when the bounds are equal or
+    ``a_min_ahead`` is 0 (the safety functions' "same as ``a_min``")."""
+    if a_min_ahead == a_min or a_min_ahead == 0.0:
         return v_p
     return floor + (v_p - floor) * math.sqrt(a_min / a_min_ahead)
 
@@ -378,13 +379,12 @@ def rear_safety_paper(v, gap, v_ahead, v_min, a_min, delta, a_min_ahead=0.0):
     ``v_ahead`` is then replaced by its :func:`ahead_equivalent` (docs/derivation.md §7,
     eq. S1').
     """
-    if a_min_ahead != 0.0:
-        v_ahead = ahead_equivalent(v_ahead, v_min, a_min, a_min_ahead)
-    v_hat = v - v_ahead
-    g = delta - gap
+    # (no variable is assigned twice: numba's SSA check warns about such variables when
+    # this is inlined several times into one function)
+    v_hat = v - ahead_equivalent(v_ahead, v_min, a_min, a_min_ahead)
     if v_hat > 0.0:
-        g += v_hat * (v_min - v) / a_min + v_hat * v_hat / (2.0 * a_min)
-    return g
+        return delta - gap + (v_hat * (v_min - v) / a_min + v_hat * v_hat / (2.0 * a_min))
+    return delta - gap
 
 
 @register_jitable(inline="always")
