@@ -83,18 +83,14 @@ def test_condition_l_continuous_form_in_continuous_time():
 
 
 @pytest.mark.parametrize("form,dt", [("sampled", 0.5), ("continuous", 0.1)])
-def test_a_min_ahead_needs_the_pair_test_with_a_min_ahead(form, dt):
+def test_the_pair_test_uses_the_harder_braking_bound(form, dt):
+    """With a_min_ahead < a_min the shipped gate (entry_code) admits nothing outside the
+    set of a_min_ahead and nothing unsafe (before the fix it admitted 25,057 unsafe
+    configurations of 125,000 in the continuous form, docs/lanes.md §2)."""
     p = Params(dt=dt, **B2)
-    fixed = LN.bruteforce_condition_l(p, DRAG, 40_000, form=form, seed=9, corrected=True)
-    assert fixed["accepted_unsafe"] == 0 and fixed["accepted_outside_set"] == 0
     shipped = LN.bruteforce_condition_l(p, DRAG, 40_000, form=form, seed=9)
-    if LN.shipped_pair_test_differs(p, DRAG):
-        # the shipped test judges the safety function with a_min alone (docs/lanes.md)
-        assert shipped["accepted_outside_set"] > 0
-        if form == "continuous":
-            assert shipped["accepted_unsafe"] > 1000
-    else:  # fixed in cdqp.sim._decide: the same verdicts
-        assert shipped["accepted_unsafe"] == 0
+    assert shipped["accepted"] > 1000
+    assert shipped["accepted_unsafe"] == 0 and shipped["accepted_outside_set"] == 0
 
 
 def test_pairs_that_must_be_refused():
@@ -113,14 +109,15 @@ def test_pairs_that_must_be_refused():
     # no vehicle ahead / behind: only the other pair counts
     assert entry_code(s, L, 0.0, v, False, 0.0, 0.0, True, -ok_gap, v) == 0
     assert entry_code(s, L, 0.0, 40.0, False, 0.0, 0.0, False, 0.0, 0.0) == 1
-    # the corrected gate refuses what only the set with a_min_ahead refuses
+    # the gate refuses what only the set with a_min_ahead refuses
     pb = Params(**B2)
     sb = _settings(pb)
     x = 5.0
     gap = 2.5 + K.sampled_margin(x, 3.0, pb.dt) + x * x / (8 * 3.0)  # g_A < 0 < g_B
     assert K.rear_safety_sampled(20 + x, gap, 20 + x, 20, -3, 2.5, 0.1) < 0
     assert K.rear_safety_sampled(20 + x, gap, 20 + x, 20, -3, 2.5, 0.1, -6.0) > 0
-    assert not LN.pair_ok_corrected(sb, 20 + x, gap, 20 + x)
+    assert entry_code(s, L, 0.0, 20 + x, True, L + gap, 20 + x, False, 0.0, 0.0) == 0
+    assert entry_code(sb, L, 0.0, 20 + x, True, L + gap, 20 + x, False, 0.0, 0.0) == 2
 
 
 # ---- Lemma L1 ----------------------------------------------------------------------------
@@ -130,7 +127,7 @@ def test_pairs_that_must_be_refused():
 def test_composition_lemma(kw):
     p = Params(**kw)
     rec = LN.composition(p, DRAG, 20_000, seed=11)
-    assert rec["states"] > 15_000 and rec["paper_states"] == 20_000
+    assert rec["states"] > 15_000
     assert all(v == 0 for v in rec["by_type"].values()), rec["by_type"]
     # the slack is at least delta (+ L + m): the composed pair is deep inside the set
     assert rec["min_slack_m"] >= p.delta
@@ -172,9 +169,9 @@ def test_closed_loop_with_lane_changes_is_safe(pred):
     assert np.all(res["flags"] == 0) and res["min_margin"].min() >= 0.0
 
 
-def test_closed_loop_a_min_ahead_with_the_corrected_gate():
+def test_closed_loop_a_min_ahead_with_the_shipped_gate():
     res = LN.lane_rollouts(Params(dt=0.5, **B2), DRAG, 700, predecessor="worst_case",
-                           seed=6, corrected=True)
+                           seed=6)
     assert res["counts"]["vehicle_steps"] >= 100_000
     assert np.all(res["flags"] == 0) and res["counts"]["new_pairs_outside_S"] == 0
 

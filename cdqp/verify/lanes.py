@@ -32,12 +32,6 @@ The control experiments ``control/lanes/changer_only`` (a change allowed when on
 changer's own pair passes) and ``control/lanes/no_clamp`` (a vehicle in two lanes
 ignores the vehicle ahead in the lane it is leaving) must fail.
 
-The shipped pair test judges the safety function with ``a_min`` alone; with
-``a_min_ahead < a_min`` it admits pairs outside the set of ``a_min_ahead`` (docs/lanes.md
-§2). While it does (:func:`shipped_pair_test_differs`), the ``a_min_ahead`` check rows
-gate the changes with :func:`pair_ok_corrected` and the shipped test's rows are
-findings (``..._shipped_pair_test``).
-
 Random numbers come from the counter-based generator of :mod:`cdqp.verify.zoh`, so a
 seeded run is reproducible whatever the thread schedule.
 """
@@ -93,41 +87,11 @@ _EMERGENCY = K.STATUS_NAMES.index("emergency")
 
 
 @numba.njit(cache=True)
-def pair_ok_corrected(s, v, gap, v_ahead):
-    """:func:`cdqp.sim._decide._pair_ok` (no actuator lag) with the safety function of
-    the set with ``a_min_ahead`` (eq. S1'; the shipped test judges it with ``a_min``
-    alone): the fix of docs/lanes.md §3. The same bit for bit when ``a_min_ahead =
-    a_min``."""
-    if gap < s.delta:
-        return False
-    if s.form == K.FORM_SAMPLED:
-        g = K.rear_safety_sampled(v, gap, v_ahead, s.v_min, s.a_min, s.delta, s.dt,
-                                  s.a_min_ahead)
-    else:
-        g = K.rear_safety_paper(v, gap, v_ahead, s.v_min, s.a_min, s.delta,
-                                s.a_min_ahead)
-    if g > K.SAFE_TOL:
-        return False
-    bounds = K.build_rows_nb(K.worst_case_of(s), K.sample(v, True, gap, v_ahead)).bounds
-    lo, hi = K.interval(bounds, K.HARD_MASK)
-    return lo <= hi + K.FEAS_TOL
-
-
-@numba.njit(cache=True)
-def condition_l(s, length, p0, v0, has_a, p_a, v_a, has_b, p_b, v_b, corrected):
+def condition_l(s, length, p0, v0, has_a, p_a, v_a, has_b, p_b, v_b):
     """Condition L: :func:`cdqp.sim._decide.entry_code` of the changer at ``(p0, v0)``
     with the new vehicle ahead and the new follower (0: admit; 2: fails w.r.t. the
-    vehicle ahead, 3: for the follower); with ``corrected`` the same with
-    :func:`pair_ok_corrected`."""
-    if not corrected:
-        return D.entry_code(s, length, p0, v0, has_a, p_a, v_a, has_b, p_b, v_b)
-    if not (s.v_min - 1e-9 <= v0 <= s.v_max + 1e-9):
-        return 1
-    if has_a and not pair_ok_corrected(s, v0, p_a - length - p0, v_a):
-        return 2
-    if has_b and not pair_ok_corrected(s, v_b, p0 - length - p_b, v0):
-        return 3
-    return 0
+    vehicle ahead, 3: for the follower) — the shipped test, the one under check."""
+    return D.entry_code(s, length, p0, v0, has_a, p_a, v_a, has_b, p_b, v_b)
 
 
 @numba.njit(cache=True)
@@ -143,30 +107,6 @@ def hard_lo(s, v):
     elif v <= s.v_min + K.BOUNDARY_TOL:
         lo = max(lo, 0.0)
     return lo
-
-
-@numba.njit(cache=True)
-def _disagree(s, v, gap, v_ahead):
-    n = 0
-    for i in range(v.shape[0]):
-        if D._pair_ok(s, v[i], gap[i], v_ahead[i], 0.0, 0.0) != \
-                pair_ok_corrected(s, v[i], gap[i], v_ahead[i]):
-            n += 1
-    return n
-
-
-def shipped_pair_test_differs(p: Any, drag: Any, n: int = 20000, seed: int = 0) -> int:
-    """How many of ``n`` random pairs (around the boundaries of both sets) the shipped
-    pair test and :func:`pair_ok_corrected` judge differently, in both forms, with
-    ``p``'s ``a_min_ahead`` (0 when it equals ``a_min``)."""
-    rng = np.random.default_rng(seed)
-    v = _speeds(rng, n, p.v_min, p.v_max)
-    va = _speeds(rng, n, p.v_min, p.v_max)
-    out = 0
-    for form in ("sampled", "continuous"):
-        gap = _gaps(rng, v - p.v_min, va - p.v_min, p, form == "sampled")
-        out += int(_disagree(_settings(p, drag, form), v, gap, va))
-    return out
 
 
 # ---- the brute force -----------------------------------------------------------------
@@ -248,12 +188,12 @@ def backup_min_gap(v, gap, v_p, brake, brake_ahead, v_min, dt, zoh_hold, n_grid)
 
 @numba.njit(cache=True, parallel=True)
 def _bruteforce_kernel(s, s_comm, length, v_c, v_a, gap_a, has_a, v_b, gap_b, has_b,
-                       zoh_hold, n_grid, seed, corrected, code, marg_a, marg_b, empty):
+                       zoh_hold, n_grid, seed, code, marg_a, marg_b, empty):
     A = -s.a_min
     B = -s.a_min_ahead
     for i in numba.prange(v_c.shape[0]):
         code[i] = condition_l(s, length, 0.0, v_c[i], has_a[i], length + gap_a[i],
-                              v_a[i], has_b[i], -length - gap_b[i], v_b[i], corrected)
+                              v_a[i], has_b[i], -length - gap_b[i], v_b[i])
         lo_own = hard_lo(s, v_c[i])
         lo_b = hard_lo(s, v_b[i])
         e = 0
@@ -344,8 +284,8 @@ def _gaps(rng: np.random.Generator, x: np.ndarray, y: np.ndarray, p: Any,
 
 
 def bruteforce_condition_l(p: Any, drag: Any, n: int, *, form: str = "sampled",
-                           seed: int = 0, length: float = 5.0, n_grid: int = 8,
-                           corrected: bool = False) -> dict[str, Any]:
+                           seed: int = 0, length: float = 5.0, n_grid: int = 8
+                           ) -> dict[str, Any]:
     """Condition L against a brute force on ``n`` random configurations.
 
     Parameters
@@ -366,8 +306,6 @@ def bruteforce_condition_l(p: Any, drag: Any, n: int, *, form: str = "sampled",
         Vehicle length [m].
     n_grid : int
         Grid points per quadratic piece, besides its ends and vertex.
-    corrected : bool
-        Use :func:`pair_ok_corrected` instead of the shipped pair test.
 
     Returns
     -------
@@ -393,7 +331,7 @@ def bruteforce_condition_l(p: Any, drag: Any, n: int, *, form: str = "sampled",
     marg_b = np.full(n, np.inf)
     empty = np.zeros(n, np.int64)
     _bruteforce_kernel(s, s_comm, float(length), v_c, v_a, gap_a, has_a, v_b, gap_b,
-                       has_b, sampled, int(n_grid), int(seed), bool(corrected), code, marg_a,
+                       has_b, sampled, int(n_grid), int(seed), code, marg_a,
                        marg_b, empty)
     bad_a = has_a & ((marg_a < -GAP_TOL) | ((empty & 3) != 0))
     bad_b = has_b & ((marg_b < -GAP_TOL) | ((empty & 12) != 0))
@@ -488,10 +426,11 @@ def composition(p: Any, drag: Any, n: int, *, seed: int = 0,
     """Lemma L1 on ``n`` random triples ``(f, c, l)``.
 
     ``(f, c)`` is in the sampled safe set (S3) with ``a_min_ahead``; ``(c, l)`` in it
-    for half the triples and, for the other half, only passes the pair test
-    (:func:`cdqp.sim._decide._pair_ok`: the safety function with ``a_min`` alone, and
-    non-empty hard rows). Separately, gaps on the paper's continuous set (eq. S1').
-    Vehicle lengths: ``length``, or 0 and 5 m for half the triples each.
+    for half the triples and, for the other half, is drawn near the boundary of the set
+    with ``a_min`` alone (larger than S when ``a_min_ahead < a_min``) and kept if it
+    passes the pair test (:func:`cdqp.sim._decide._pair_ok`). Separately, gaps on the
+    paper's continuous set (eq. S1'). Vehicle lengths: ``length``, or 0 and 5 m for half
+    the triples each.
 
     Returns
     -------
@@ -542,7 +481,6 @@ def composition(p: Any, drag: Any, n: int, *, seed: int = 0,
     by["paper"] = int((usep & ((gp_fl > gp_fc + gp_cl - p.delta - L + tolp)
                                | (gp_fl > 1e-9))).sum())
     return {"states": int(use.sum()), "paper_states": int(usep.sum()), "by_type": by,
-            "second_pair_only_pair_test": int((use & ~in_b & (g_cl > 1e-9)).sum()),
             "min_slack_m": float(-g_fl[use].max()) if use.any() else math.nan,
             "min_slack_minus_bound_m": float((bound - g_fl)[use].min())
             if use.any() else math.nan}
@@ -597,7 +535,7 @@ def _pair_rows(s, v, has, gap, v_ahead, a_comm):
 
 
 @numba.njit(cache=True)
-def _road(s, r, n_steps, seed, mode, p_try, p_exit, lc_max, hard_brake, corrected, cnt):
+def _road(s, r, n_steps, seed, mode, p_try, p_exit, lc_max, hard_brake, cnt):
     """One road: returns ``(flags, min gap - delta)``; counters into ``cnt``."""
     v_min = s.v_min
     v_max = s.v_max
@@ -685,8 +623,7 @@ def _road(s, r, n_steps, seed, mode, p_try, p_exit, lc_max, hard_brake, correcte
             jb = _behind_in(q, i, n, p, lane, frm, alive)
             code = condition_l(s, length, p[i], v[i], ja >= 0, p[ja] if ja >= 0 else 0.0,
                                v[ja] if ja >= 0 else 0.0, jb >= 0,
-                               p[jb] if jb >= 0 else 0.0, v[jb] if jb >= 0 else 0.0,
-                               corrected)
+                               p[jb] if jb >= 0 else 0.0, v[jb] if jb >= 0 else 0.0)
             if code == 2:
                 cnt[C_REF_AHEAD] += 1
             elif code == 3:
@@ -792,19 +729,19 @@ def _road(s, r, n_steps, seed, mode, p_try, p_exit, lc_max, hard_brake, correcte
 
 
 @numba.njit(cache=True, parallel=True)
-def _rollouts_kernel(s, n_steps, seed, mode, p_try, p_exit, lc_max, hard_brake, corrected,
-                     flags, min_margin, counts):
+def _rollouts_kernel(s, n_steps, seed, mode, p_try, p_exit, lc_max, hard_brake, flags,
+                     min_margin, counts):
     for r in numba.prange(flags.shape[0]):
         f, mm = _road(s, r, n_steps, seed, mode, p_try, p_exit, lc_max, hard_brake,
-                      corrected, counts[r])
+                      counts[r])
         flags[r] = f
         min_margin[r] = mm
 
 
 def lane_rollouts(p: Any, drag: Any, roads: int, *, predecessor: str = "communicated",
                   steps: int = 24, seed: int = 0, mode: int = MODE_L,
-                  p_try: float = 0.3, p_exit: float = 0.005, lc_max: int = 8,
-                  corrected: bool = False) -> dict[str, Any]:
+                  p_try: float = 0.3, p_exit: float = 0.005, lc_max: int = 8
+                  ) -> dict[str, Any]:
     """Closed-loop rollouts of ``roads`` random multi-lane roads for ``steps`` periods.
 
     Parameters
@@ -828,8 +765,6 @@ def lane_rollouts(p: Any, drag: Any, roads: int, *, predecessor: str = "communic
     lc_max : int
         Longest manoeuvre [periods] (``T_lc`` is 0, 1 or 2..``lc_max`` periods, a third
         each).
-    corrected : bool
-        Gate the changes with :func:`pair_ok_corrected` instead of the shipped test.
 
     Returns
     -------
@@ -843,7 +778,7 @@ def lane_rollouts(p: Any, drag: Any, roads: int, *, predecessor: str = "communic
     counts = np.zeros((roads, len(COUNT_NAMES)), np.int64)
     hard = p.a_min_ahead_value < p.a_min
     _rollouts_kernel(s, int(steps), int(seed), int(mode), float(p_try), float(p_exit),
-                     int(lc_max), bool(hard), bool(corrected), flags, mm, counts)
+                     int(lc_max), bool(hard), flags, mm, counts)
     tot = counts.sum(axis=0)
     return {"flags": flags, "min_margin": mm,
             "counts": {k: int(x) for k, x in zip(COUNT_NAMES, tot, strict=True)},
@@ -871,14 +806,8 @@ def check_lanes(ctx: VerifyContext) -> Iterator[CheckResult]:
     and period; brute force ``max(4096, n // 8)`` configurations per case and period
     (the continuous form: per case at the first of those periods); closed loop
     ``max(256, ceil(n / 12))`` roads per (case, period, predecessor model), ``ROLLOUT_STEPS``
-    periods each (the findings: ``max(256, n // 48)``); the controls ``max(512, n // 100)``
-    roads per period. The periods:
+    periods each; the controls ``max(512, n // 100)`` roads per period. The periods:
     ``dt0`` and the largest of ``config.dts``.
-
-    When the shipped pair test judges the safety function without ``a_min_ahead``
-    (:func:`shipped_pair_test_differs`), the rows of the case ``a_min_ahead`` gate the
-    changes with :func:`pair_ok_corrected` (``details.pair_test = "corrected"``), and
-    the same rows with the shipped test are findings (``..._shipped_pair_test``).
     """
     from .checks import CheckResult, entry
 
@@ -889,11 +818,7 @@ def check_lanes(ctx: VerifyContext) -> Iterator[CheckResult]:
     n_bf = max(4096, n // 8)
     n_roads = max(256, -(-n // 12))  # (ceil: 12 rows of them add up to n)
     n_ctrl = max(512, n // 100)
-    n_find = max(256, n // 48)
     cases = _cases(ctx.base)
-    # which cases need the corrected pair test (B != A and the shipped test ignores B)
-    fix = {name: bool(shipped_pair_test_differs(p, ctx.drag, seed=cfg.seed + 1000))
-           for name, p in cases}
     for dt in dts:
         for name, p0 in cases:
             p = p0.replace(dt=dt)
@@ -907,7 +832,6 @@ def check_lanes(ctx: VerifyContext) -> Iterator[CheckResult]:
                 details={"dt": dt, "v_min": p.v_min, "a_min": p.a_min,
                          "a_min_ahead": p.a_min_ahead_value,
                          "paper_states": rec["paper_states"],
-                         "second_pair_only_pair_test": rec["second_pair_only_pair_test"],
                          "min_slack_minus_bound_m": _fin(rec["min_slack_minus_bound_m"])}))
     for form in ("sampled", "continuous"):
         for dt in (dts if form == "sampled" else dts[:1]):
@@ -915,42 +839,23 @@ def check_lanes(ctx: VerifyContext) -> Iterator[CheckResult]:
                 p = p0.replace(dt=dt)
                 tag = name if form == "sampled" else f"continuous/{name}"
                 tail = f"/dt={dt:g}" if form == "sampled" else ""
-                for shipped in ((True, False) if fix[name] else (True,)):
-                    rec = bruteforce_condition_l(p, ctx.drag, n_bf, form=form,
-                                                 seed=cfg.seed + 1200,
-                                                 corrected=fix[name] and not shipped)
-                    if fix[name] and shipped:
-                        e = _bf_entry(entry, f"lanes/condition_l/bruteforce/{tag}_shipped_"
-                                      f"pair_test{tail}", p, rec, form, "shipped")
-                        e["claim"] = _FINDING
-                        yield CheckResult("finding", e)
-                    else:
-                        yield CheckResult("check", _bf_entry(
-                            entry, f"lanes/condition_l/bruteforce/{tag}{tail}", p, rec,
-                            form, "corrected" if fix[name] else "shipped"))
+                rec = bruteforce_condition_l(p, ctx.drag, n_bf, form=form,
+                                             seed=cfg.seed + 1200)
+                yield CheckResult("check", _bf_entry(
+                    entry, f"lanes/condition_l/bruteforce/{tag}{tail}", p, rec, form))
     for dt in dts:
         for name, p0 in cases:
             p = p0.replace(dt=dt)
             for pred in ("communicated", "worst_case"):
-                for shipped in ((True, False) if fix[name] else (True,)):
-                    res = lane_rollouts(p, ctx.drag,
-                                        n_find if fix[name] and shipped else n_roads,
-                                        predecessor=pred, steps=ROLLOUT_STEPS,
-                                        seed=cfg.seed + 1400,
-                                        corrected=fix[name] and not shipped)
-                    test = "shipped" if shipped else "corrected"
-                    if fix[name] and shipped:
-                        e = _roll_entry(entry, f"lanes/closed_loop/{name}_shipped_pair_test"
-                                        f"/dt={dt:g}/{pred}", _FINDING, p, pred, res, test)
-                        yield CheckResult("finding", e)
-                    else:
-                        yield CheckResult("check", _roll_entry(
-                            entry, f"lanes/closed_loop/{name}/dt={dt:g}/{pred}",
-                            "Theorem L: with every change gated by Condition L and vehicles "
-                            "in two lanes clamped, nobody's hard rows are empty, g_dt <= 0 "
-                            "for every consecutive pair of every lane at every sample (but "
-                            "the pairs admitted at it), the gap >= delta between samples, "
-                            "speeds in bounds, no emergency", p, pred, res, test))
+                res = lane_rollouts(p, ctx.drag, n_roads, predecessor=pred,
+                                    steps=ROLLOUT_STEPS, seed=cfg.seed + 1400)
+                yield CheckResult("check", _roll_entry(
+                    entry, f"lanes/closed_loop/{name}/dt={dt:g}/{pred}",
+                    "Theorem L: with every change gated by Condition L and vehicles "
+                    "in two lanes clamped, nobody's hard rows are empty, g_dt <= 0 "
+                    "for every consecutive pair of every lane at every sample (but "
+                    "the pairs admitted at it), the gap >= delta between samples, "
+                    "speeds in bounds, no emergency", p, pred, res))
     for dt in dts:
         p = ctx.base.replace(dt=dt)
         for mode, tag, what in (
@@ -964,26 +869,16 @@ def check_lanes(ctx: VerifyContext) -> Iterator[CheckResult]:
                                 steps=ROLLOUT_STEPS, seed=cfg.seed + 1500, mode=mode)
             yield CheckResult("control", _roll_entry(
                 entry, f"control/lanes/{tag}/dt={dt:g}", "Expected to fail: " + what, p,
-                "communicated", res, "shipped"))
+                "communicated", res))
 
 
-_FINDING = ("Finding (docs/lanes.md §3): the shipped pair test (cdqp.sim._decide._pair_ok) "
-            "judges the safety function with a_min alone; with a_min_ahead < a_min it admits "
-            "pairs outside the set (S1'/S3) of a_min_ahead, where build_rows lets the speed "
-            "floor give way (an emergency) so that the hard interval looks non-empty: the "
-            "backup then dips below delta (sampled form, large dt; continuous form: "
-            "always). Fix: pass s.a_min_ahead to rear_safety_sampled/rear_safety_paper "
-            "there (pair_ok_corrected)")
-
-
-def _bf_entry(entry: Any, name: str, p: Any, rec: dict[str, Any], form: str,
-              test: str) -> Any:
+def _bf_entry(entry: Any, name: str, p: Any, rec: dict[str, Any], form: str) -> Any:
     by = {"accepted_unsafe_gap": rec["accepted_unsafe_gap"],
           "accepted_unsafe_rows": rec["accepted_unsafe_rows"]}
     details = {k: v for k, v in rec.items()
                if k not in ("states", "example", "min_margin")}
     details.update({"dt": p.dt, "form": form, "v_min": p.v_min, "a_min": p.a_min,
-                    "a_min_ahead": p.a_min_ahead_value, "pair_test": test})
+                    "a_min_ahead": p.a_min_ahead_value})
     return entry(name, "Condition L (cdqp.sim._decide.entry_code) against a brute force: "
                  "every accepted configuration's followers keep gap >= delta under their "
                  "backup against the worst-case vehicle ahead (time grid + exact piece "
@@ -994,13 +889,13 @@ def _bf_entry(entry: Any, name: str, p: Any, rec: dict[str, Any], form: str,
 
 
 def _roll_entry(entry: Any, name: str, claim: str, p: Any, pred: str,
-                res: dict[str, Any], test: str) -> Any:
+                res: dict[str, Any]) -> Any:
     flags = res["flags"]
     mm = res["min_margin"]
     i = int(np.argmin(mm))
     details: dict[str, Any] = {"dt": p.dt, "predecessor": pred, "v_min": p.v_min,
                                "a_min": p.a_min, "a_min_ahead": p.a_min_ahead_value,
-                               "periods_per_road": ROLLOUT_STEPS, "pair_test": test}
+                               "periods_per_road": ROLLOUT_STEPS}
     details.update(res["counts"])
     details["steps_total"] = res["counts"]["vehicle_steps"]
     return entry(name, claim, flags.size, res["by_type"], min_margin=float(mm.min()),
