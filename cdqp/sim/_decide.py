@@ -237,9 +237,8 @@ def feasible_entry_speed(s, length, p0, v_draw, has_ahead, p_ahead, v_ahead, has
     clamped to ``[lo + m, hi - m]`` with ``m =`` :data:`ENTRY_SPEED_MARGIN` (the nearer
     end moved 1 mm/s inside, so that the newcomer does not enter exactly on the
     boundary of the safe set; the midpoint of an interval narrower than ``2 m``),
-    checked with :func:`entry_code` before it is returned (the ends themselves are
-    tried if that check failed, which the monotonicity rules out). The returned speed
-    always lies in ``[v_min, v_max]``.
+    checked with :func:`entry_code` before it is returned (NaN if it failed, which the
+    monotonicity rules out). The returned speed always lies in ``[v_min, v_max]``.
     """
     if v_draw != v_draw:
         return math.nan
@@ -271,11 +270,6 @@ def feasible_entry_speed(s, length, p0, v_draw, has_ahead, p_ahead, v_ahead, has
         w = min(max(w, lo + ENTRY_SPEED_MARGIN), hi - ENTRY_SPEED_MARGIN)
     else:
         w = 0.5 * (lo + hi)
-    if entry_code(s, length, p0, w, *args) == 0:
-        return w
-    # (not reached when the pair tests are monotone, as derived; a safeguard)
-    if entry_code(s, length, p0, hi, *args) == 0:
-        return hi
-    if entry_code(s, length, p0, lo, *args) == 0:
-        return lo
-    return math.nan
+    # checked, not assumed: a speed the test refuses is never returned (monotone pair
+    # tests, as derived, always pass it)
+    return w if entry_code(s, length, p0, w, *args) == 0 else math.nan

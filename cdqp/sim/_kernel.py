@@ -427,6 +427,53 @@ def newest_message(vf, j, t, slots):
     return vf[base + M_CMD, j], vf[base + M_ACT, j], age
 
 
+@numba.njit(cache=True, inline="always")
+def book_vehicle(i, vid, t, p, role, status, cond, rel, has_ahead, pid_ahead, id_ahead,
+                 vi, cnt, ev_f, ev_i, bufn):
+    """One vehicle's roles, platoon id, splits, merges, relaxations, late-leader and
+    emergency episodes after its decision (one lane, several lanes, the SUMO bridge):
+    ``pid_ahead``/``id_ahead`` are the platoon id and the id of its vehicle ahead in its
+    lane (-1 without)."""
+    prev_role = vi[ROLE, i]
+    if role == K.LEADER:
+        cnt[C_LEADER_STEPS] += 1
+        if prev_role != K.LEADER:
+            vi[PID, i] = cnt[C_NEXT_PID]
+            cnt[C_NEXT_PID] += 1
+            if prev_role == K.FOLLOWER and has_ahead:
+                cnt[C_SPLITS] += 1
+                push_event(ev_f, ev_i, bufn, t, p, vid, EV_SPLIT, cond)
+    else:
+        vi[PID, i] = pid_ahead
+        if prev_role == K.LEADER and has_ahead:
+            cnt[C_MERGES] += 1
+            push_event(ev_f, ev_i, bufn, t, p, vid, EV_MERGE, id_ahead)
+    vi[ROLE, i] = role
+    was_relaxed = vi[RELAXED, i] != 0
+    if rel and not was_relaxed:
+        cnt[C_RELAX] += 1
+        push_event(ev_f, ev_i, bufn, t, p, vid, EV_RELAX, cond)
+    elif was_relaxed and not rel:
+        cnt[C_RESTORE] += 1
+        push_event(ev_f, ev_i, bufn, t, p, vid, EV_RESTORE, 0)
+    vi[RELAXED, i] = 1 if rel else 0
+    late = (cond >> K.LATE_LEADER) & 1
+    if late and not vi[LATE, i]:
+        cnt[C_LATE] += 1
+        push_event(ev_f, ev_i, bufn, t, p, vid, EV_LATE_START, 0)
+    elif vi[LATE, i] and not late:
+        push_event(ev_f, ev_i, bufn, t, p, vid, EV_LATE_END, 0)
+    vi[LATE, i] = late
+    if status == K.EMERGENCY:
+        cnt[C_EMERG_STEPS] += 1
+        if not vi[EMERG, i]:
+            cnt[C_EMERG_EP] += 1
+            push_event(ev_f, ev_i, bufn, t, p, vid, EV_EMERGENCY, cond)
+        vi[EMERG, i] = 1
+    else:
+        vi[EMERG, i] = 0
+
+
 @numba.njit(cache=True)
 def step_pass(k, vf, vi, sf, si, cnt, gl, c, ev_f, ev_i, rec_f, rec_i, bufn,
               xf, xi, use_external):
@@ -561,44 +608,9 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, c, ev_f, ev_i, rec_f, rec_i, bufn,
             lost = c.loss > 0.0 and _u01(c.seed, vid, k, 5) < c.loss
             vf[base + M_ARR, i] = math.inf if lost else t + d
         # ---- roles, platoons, events --------------------------------------------------
-        prev_role = vi[ROLE, i]
-        if role == K.LEADER:
-            cnt[C_LEADER_STEPS] += 1
-            if prev_role != K.LEADER:
-                vi[PID, i] = cnt[C_NEXT_PID]
-                cnt[C_NEXT_PID] += 1
-                if prev_role == K.FOLLOWER and has_ahead:
-                    cnt[C_SPLITS] += 1
-                    push_event(ev_f, ev_i, bufn, t, p, vid, EV_SPLIT, cond)
-        else:
-            vi[PID, i] = vi[PID, i - 1] if has_ahead else -1
-            if prev_role == K.LEADER and has_ahead:
-                cnt[C_MERGES] += 1
-                push_event(ev_f, ev_i, bufn, t, p, vid, EV_MERGE, prev_id)
-        vi[ROLE, i] = role
-        was_relaxed = vi[RELAXED, i] != 0
-        if rel and not was_relaxed:
-            cnt[C_RELAX] += 1
-            push_event(ev_f, ev_i, bufn, t, p, vid, EV_RELAX, cond)
-        elif was_relaxed and not rel:
-            cnt[C_RESTORE] += 1
-            push_event(ev_f, ev_i, bufn, t, p, vid, EV_RESTORE, 0)
-        vi[RELAXED, i] = 1 if rel else 0
-        late = (cond >> K.LATE_LEADER) & 1
-        if late and not vi[LATE, i]:
-            cnt[C_LATE] += 1
-            push_event(ev_f, ev_i, bufn, t, p, vid, EV_LATE_START, 0)
-        elif vi[LATE, i] and not late:
-            push_event(ev_f, ev_i, bufn, t, p, vid, EV_LATE_END, 0)
-        vi[LATE, i] = late
-        if status == K.EMERGENCY:
-            cnt[C_EMERG_STEPS] += 1
-            if not vi[EMERG, i]:
-                cnt[C_EMERG_EP] += 1
-                push_event(ev_f, ev_i, bufn, t, p, vid, EV_EMERGENCY, cond)
-            vi[EMERG, i] = 1
-        else:
-            vi[EMERG, i] = 0
+        book_vehicle(i, vid, t, p, role, status, cond, rel, has_ahead,
+                     vi[PID, i - 1] if has_ahead else -1, prev_id, vi, cnt, ev_f, ev_i,
+                     bufn)
         # ---- counters -------------------------------------------------------------------
         cnt[C_VSTEPS] += 1
         cnt[O_STATUS + status] += 1

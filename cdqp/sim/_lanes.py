@@ -2,10 +2,10 @@ r"""The compiled fleet step on a road with several lanes (numba; docs/lanes.md).
 
 The layout is :mod:`cdqp.sim._kernel`'s, with five more float rows per vehicle (its
 lane, the lane it is leaving during a manoeuvre, when the manoeuvre ends, when the last
-one ended, why it changes). Vehicles of *all* lanes live in one array ordered front to
-back by position; a vehicle is *present* in its lane and, during a lane change, in the
-lane it is leaving too. Its vehicle ahead in a lane is the nearest vehicle ahead present
-in that lane.
+one ended, whether it waits for a gap to its exit). Vehicles of *all* lanes live in one
+array ordered front to back by position; a vehicle is *present* in its lane and, during
+a lane change, in the lane it is leaving too. Its vehicle ahead in a lane is the nearest
+vehicle ahead present in that lane.
 
 One control period ``[t_k, t_k + dt)``:
 
@@ -53,15 +53,14 @@ invalidate_stale_cache(__file__, *R.SOURCES, _decide.__file__, SK.__file__)
 
 # ---- layouts (beyond cdqp.sim._kernel's) -----------------------------------------------
 # vehicle floats: the lane [index], the lane being left (-1: none), when the manoeuvre
-# ends [s], when the last one ended [s], the reason of the current/last change
+# ends [s], when the last one ended [s]
 LANE = SK.NVF
 LC_FROM = SK.NVF + 1
 LC_END = SK.NVF + 2
 LC_LAST = SK.NVF + 3
-LC_REASON = SK.NVF + 4
 #: 1 while a vehicle heading for its exit waits for a gap in the lane to its right
-SEEK = SK.NVF + 5
-NVF_LANES = SK.NVF + 6
+SEEK = SK.NVF + 4
+NVF_LANES = SK.NVF + 5
 #: [m/s^2] how hard a vehicle waiting for a gap to its exit lane brakes (never below
 #: its own lower hard rows): the traffic on its right passes it and opens gaps
 SEEK_DECEL = 1.0
@@ -129,7 +128,7 @@ def _behind_in(vf, i, n, lane):
     """The nearest slot behind ``i`` present in ``lane`` (-1: none)."""
     j = i + 1
     while j < n:
-        if vf[LANE, j] == lane or vf[LC_FROM, j] == lane:
+        if _present(vf, j, lane):
             return j
         j += 1
     return -1
@@ -244,7 +243,6 @@ def admit_lanes(k, vf, vi, sf, si, cnt, c, lc, cand, ev_f, ev_i, bufn, lcn, ls):
         vf[LC_FROM, j] = -1.0
         vf[LC_END, j] = -math.inf
         vf[LC_LAST, j] = -math.inf
-        vf[LC_REASON, j] = 0.0
         vf[SEEK, j] = 0.0
         vi[SK.ID, j] = vid
         vi[SK.ROLE, j] = -1
@@ -458,7 +456,6 @@ def lane_decisions(k, vf, vi, cnt, c, lc, ev_f, ev_i, bufn, lcn, ls):
                     lcn[LC_LANE_INTO + target] += 1
                     ls[LS_CHANGES, vid] += 1
                     vf[LANE, i] = target
-                    vf[LC_REASON, i] = reason
                     if lc.duration > 0.0:
                         vf[LC_FROM, i] = cur
                         vf[LC_END, i] = t + lc.duration
@@ -572,53 +569,6 @@ def decide_lanes(k, vf, vi, n, c, out_f, out_i):
             la[ln] = a
 
 
-@numba.njit(cache=True, inline="always")
-def book_vehicle(i, vid, t, p, role, status, cond, rel, has_ahead, pid_ahead, id_ahead,
-                 vi, cnt, ev_f, ev_i, bufn):
-    """One vehicle's roles, platoon id, splits, merges, relaxations, late-leader and
-    emergency episodes after its decision (the simulator's and the SUMO bridge's):
-    ``pid_ahead``/``id_ahead`` are the platoon id and the id of its vehicle ahead in its
-    lane (-1 without)."""
-    prev_role = vi[SK.ROLE, i]
-    if role == K.LEADER:
-        cnt[SK.C_LEADER_STEPS] += 1
-        if prev_role != K.LEADER:
-            vi[SK.PID, i] = cnt[SK.C_NEXT_PID]
-            cnt[SK.C_NEXT_PID] += 1
-            if prev_role == K.FOLLOWER and has_ahead:
-                cnt[SK.C_SPLITS] += 1
-                SK.push_event(ev_f, ev_i, bufn, t, p, vid, SK.EV_SPLIT, cond)
-    else:
-        vi[SK.PID, i] = pid_ahead
-        if prev_role == K.LEADER and has_ahead:
-            cnt[SK.C_MERGES] += 1
-            SK.push_event(ev_f, ev_i, bufn, t, p, vid, SK.EV_MERGE, id_ahead)
-    vi[SK.ROLE, i] = role
-    was_relaxed = vi[SK.RELAXED, i] != 0
-    if rel and not was_relaxed:
-        cnt[SK.C_RELAX] += 1
-        SK.push_event(ev_f, ev_i, bufn, t, p, vid, SK.EV_RELAX, cond)
-    elif was_relaxed and not rel:
-        cnt[SK.C_RESTORE] += 1
-        SK.push_event(ev_f, ev_i, bufn, t, p, vid, SK.EV_RESTORE, 0)
-    vi[SK.RELAXED, i] = 1 if rel else 0
-    late = (cond >> K.LATE_LEADER) & 1
-    if late and not vi[SK.LATE, i]:
-        cnt[SK.C_LATE] += 1
-        SK.push_event(ev_f, ev_i, bufn, t, p, vid, SK.EV_LATE_START, 0)
-    elif vi[SK.LATE, i] and not late:
-        SK.push_event(ev_f, ev_i, bufn, t, p, vid, SK.EV_LATE_END, 0)
-    vi[SK.LATE, i] = late
-    if status == K.EMERGENCY:
-        cnt[SK.C_EMERG_STEPS] += 1
-        if not vi[SK.EMERG, i]:
-            cnt[SK.C_EMERG_EP] += 1
-            SK.push_event(ev_f, ev_i, bufn, t, p, vid, SK.EV_EMERGENCY, cond)
-        vi[SK.EMERG, i] = 1
-    else:
-        vi[SK.EMERG, i] = 0
-
-
 @numba.njit(cache=True)
 def step_pass_lanes(k, vf, vi, sf, si, cnt, gl, c, lc, ev_f, ev_i, rec_f, rec_i, bufn,
                     lcn, ls, exits):
@@ -690,7 +640,7 @@ def step_pass_lanes(k, vf, vi, sf, si, cnt, gl, c, lc, ev_f, ev_i, rec_f, rec_i,
                     gl[SK.G_NOM_MAX] = abs(change)
         vf[SK.A, i] = a
         # ---- roles, platoons, events (the lane's vehicle ahead) -----------------------
-        book_vehicle(i, vid, t, p, role, status, cond, rel, has_ahead,
+        SK.book_vehicle(i, vid, t, p, role, status, cond, rel, has_ahead,
                      lpid[lane] if has_ahead else -1, lid[lane] if has_ahead else -1, vi,
                      cnt, ev_f, ev_i, bufn)
         # ---- counters -------------------------------------------------------------------

@@ -209,8 +209,10 @@ class _Buffers:
         self.flush()
         if not self.rec_parts:
             return np.zeros((SK.NRF, 0)), np.zeros((self.n_ri, 0), np.int32)
-        return (np.concatenate([a for a, _ in self.rec_parts], axis=1),
-                np.concatenate([b for _, b in self.rec_parts], axis=1))
+        if len(self.rec_parts) > 1:  # joined once (the lanes' columns read them again)
+            self.rec_parts = [(np.concatenate([a for a, _ in self.rec_parts], axis=1),
+                               np.concatenate([b for _, b in self.rec_parts], axis=1))]
+        return self.rec_parts[0]
 
 
 def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
@@ -393,7 +395,7 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
     result = _assemble(scenario, seed, candidates, buf, sf, si, cnt, gl, record_every,
                        final_t, wall0, sim_time, vf, vi, sim_cpu)
     if lanes:
-        result = _with_lanes(result, buf, lcn, ls)
+        result = _with_lanes(result, buf, lcn, ls, exits)
     if compare is None:  # (the paper's controller needs v_min > 0: its deadline draw)
         compare = scenario.nominal != "paper" and scenario.params.v_min > 0
     if compare:
@@ -419,8 +421,8 @@ def _lane_config(sc: Scenario) -> tuple[LK.LaneConfig, np.ndarray]:
     return lc, np.asarray([*sc.off_ramps, sc.road_length], float)
 
 
-def _with_lanes(result: SimResult, buf: _Buffers, lcn: np.ndarray,
-                ls: np.ndarray) -> SimResult:
+def _with_lanes(result: SimResult, buf: _Buffers, lcn: np.ndarray, ls: np.ndarray,
+                exits: np.ndarray) -> SimResult:
     """``result`` with the lane columns of the records, the per-candidate lane data and
     the lane counters (``info["lanes"]``)."""
     records = result.records
@@ -428,8 +430,6 @@ def _with_lanes(result: SimResult, buf: _Buffers, lcn: np.ndarray,
         _rf, ri = buf.records()
         records = {**records, "lane": ri[LK.RI_LANE].astype(np.int64),
                    "lane_from": ri[LK.RI_LCFROM].astype(np.int64)}
-    sc = result.scenario
-    exits = np.asarray([*sc.off_ramps, sc.road_length], float)
     at = ls[LK.LS_EXIT_AT]
     vehicles = {**result.vehicles, "lane_changes": ls[LK.LS_CHANGES].copy(),
                 "missed_exits": ls[LK.LS_MISSED].copy(),
