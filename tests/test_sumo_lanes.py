@@ -60,8 +60,10 @@ def test_lane_changes_are_commanded_and_executed_by_sumo(case, request):
     n = sum(run.lanes["lane_changes"].values())
     assert n >= 1
     assert sw["lane_changes_commanded"] == n
-    # SUMO's lane index changed to the commanded lane at the next step, every time
-    assert sw["lane_changes_executed"] + sw["lane_changes_unobserved"] == n
+    # SUMO's lane index changed to the commanded lane at the next step, every time (a
+    # newcomer that changes at once is inserted in its new lane: counted apart)
+    assert (sw["lane_changes_executed"] + sw["lane_changes_unobserved"]
+            + sw["lane_changes_at_insertion"]) == n
     assert sw["lane_changes_executed"] >= 1
     assert sw["lane_switch_max_delay_steps"] <= 1
     assert sw["lane_switches_late"] == 0
@@ -148,7 +150,9 @@ def test_outputs_have_the_simulators_lane_columns(two_lanes, tmp_path):
 def test_one_lane_road_is_unchanged(tmp_path):
     """lanes = 1: the plain XML (and so the network) of the road before lanes existed,
     its cache key, and the one-lane loop without lane columns."""
-    hw = Highway.from_scenario(load_scenario("paper"))
+    sc = load_scenario("paper")
+    assert sc.lanes == 1
+    hw = Highway.from_scenario(sc)
     assert hw.lanes == 1
     assert repr(hw) == ("Highway(road_length=1750.0, on_ramps=(100.0, 600.0, 1100.0), "
                         "off_ramps=(500.0, 1000.0, 1500.0), ramp_length=100.0, "

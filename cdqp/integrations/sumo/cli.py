@@ -215,7 +215,8 @@ def _run_control(args: argparse.Namespace, scenario: Scenario) -> int:
         sw = sumo_run.lanes["sumo"]
         print(f"  {scenario.lanes} lanes: {sw['lane_changes_commanded']} lane changes "
               f"commanded, {sw['lane_changes_executed']} executed by SUMO at the next step"
-              f" (+{sw['lane_changes_unobserved']} at the road's end); SUMO lane != "
+              f" (+{sw['lane_changes_unobserved']} at the road's end, "
+              f"+{sw['lane_changes_at_insertion']} at insertion); SUMO lane != "
               f"cdqp lane in {sw['sumo_lane_mismatches']} samples")
     print(f"outputs: {out}/ (trajectories.parquet, vehicles.parquet, sumo_summary.json"
           + (", events.parquet" if sumo_run.lanes is not None else "")

@@ -238,9 +238,13 @@ def compare_lanes(sumo: SumoRun, sim: SimResult, i_s: np.ndarray | None = None,
     differ = sorted(ch_s ^ ch_c)
     first_change = None
     if differ:
+        from ...sim.lane_output import decode_lane_events
+
         k, vid, d = differ[0]
-        first_change = {"t": k * dt, "vehicle_id": vid, "lane_from": (d // 8) % 8,
-                        "lane_to": d % 8, "reason": LK.REASON_NAMES[d // 64],
+        reason, lane_from, lane_to = (int(x[0]) for x in decode_lane_events(
+            np.array([LK.EV_LANE_CHANGE]), np.array([d])))
+        first_change = {"t": k * dt, "vehicle_id": vid, "lane_from": lane_from,
+                        "lane_to": lane_to, "reason": LK.REASON_NAMES[reason],
                         "in": "sumo" if (k, vid, d) in ch_s else "cdqp_sim"}
     block: dict[str, Any] = {}
     add_lane_summary(block, sim)

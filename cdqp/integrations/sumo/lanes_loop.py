@@ -5,7 +5,7 @@ executes the lane changes it is told to (its own lane-change model is off), chec
 collisions itself. The decisions are those of ``cdqp simulate`` on a road with lanes
 (:mod:`cdqp.sim._lanes`, docs/lanes.md): this loop keeps the simulator's own vehicle
 arrays (``vf``/``vi``, front to back over all lanes, the lane rows ``LANE``,
-``LC_FROM``, ``LC_END``, ``LC_LAST``, ``LC_REASON``, ``SEEK``) and, every period, puts
+``LC_FROM``, ``LC_END``, ``LC_LAST``, ``SEEK``) and, every period, puts
 SUMO's positions and speeds into them before calling the simulator's compiled
 functions — so both engines decide with the same code.
 
@@ -64,7 +64,7 @@ from .network import SumoNetwork
 if TYPE_CHECKING:
     from ...sim.scenario import Candidates, Scenario
 
-__all__ = ["LANE_CHANGE_MODE_CDQP", "check_lanes", "lane_info"]
+__all__ = ["LANE_CHANGE_MODE_CDQP", "check_lanes"]
 
 #: SUMO lane-change mode of every vehicle: no change of SUMO's own (bits 0-7 = 0) and a
 #: TraCI ``changeLane`` executed without SUMO's safety checks (bits 8-9 = 0)
@@ -99,19 +99,6 @@ def check_lanes(scenario: Scenario, mode: str) -> None:
                           "vehicle must count as present in both lanes until then")
 
 
-def lane_info(lcn: np.ndarray, lanes: int) -> dict[str, Any]:
-    """The lane counters as the simulator's ``SimResult.info["lanes"]`` block
-    (:func:`cdqp.sim.lane_output.lane_info`)."""
-    from ...sim.lane_output import lane_info as _info
-
-    return _info(lcn, lanes)
-
-
-def _crossing_time(dist: float, v: float, a: float) -> float:
-    disc = max(v * v + 2.0 * a * dist, 0.0)
-    return 2.0 * dist / (v + math.sqrt(disc)) if v + math.sqrt(disc) > 0 else 0.0
-
-
 class _LanesLoop:
     """State of one co-simulation on a road with lanes (the steps of the module
     docstring)."""
@@ -125,8 +112,7 @@ class _LanesLoop:
         from ...sim import _lanes as LK
         from ...sim.engine import _config, _lane_config
 
-        check_lanes(scenario, "control")
-        self.SK, self.LK = SK, LK
+        self.SK, self.LK = SK, LK  # (cosimulate checked check_lanes)
         self.sc = scenario
         self.p = scenario.params
         self.cand = cand
@@ -137,7 +123,6 @@ class _LanesLoop:
         self.lc, self.exits = _lane_config(scenario)
         self.nl = int(scenario.lanes)
         m = len(cand)
-        self.m = m
         self.cand_m = cand.as_matrix()
         cap = m + 1
         self.vf = np.zeros((LK.NVF_LANES, cap))
@@ -159,8 +144,6 @@ class _LanesLoop:
         self.out_f = np.zeros((3, cap))
         self.out_i = np.zeros((7, cap), np.int64)
         self.ev: list[tuple[float, float, int, int, int]] = []
-        #: the speed each candidate entered with [m/s] (NaN: it did not)
-        self.entry_v = np.full(m, np.nan)
         self.feasible_rule = getattr(scenario, "entry_rule", "draw") == "feasible"
         # per vehicle in SUMO (by candidate id)
         self.offset: dict[int, float] = {}
@@ -172,11 +155,10 @@ class _LanesLoop:
             "entered": 0, "discarded": 0, "exited": 0, "splits": 0, "merges": 0,
             "leader_mismatches": 0, "lane_changes_commanded": 0,
             "lane_changes_executed": 0, "lane_changes_unobserved": 0,
+            "lane_changes_at_insertion": 0,
             "lane_change_retries": 0,
             "lane_switch_max_delay_steps": 0, "lane_switches_late": 0,
             "sumo_lane_mismatches": 0, "missed_exits": 0}
-        if self.feasible_rule:
-            self.counters["entry_speed_adjusted"] = 0
         self.collisions: dict[tuple[str, str], dict[str, Any]] = {}
         self.min_gap = math.inf           # smallest cdqp gap from SUMO's leader distances
         self.min_gap_both_lanes = math.inf  # ... from positions, both lanes of a manoeuvre
@@ -261,12 +243,6 @@ class _LanesLoop:
         n = int(self.cnt[SK.C_N])
         newcomers = {vid for vid in range(next0, int(self.cnt[SK.C_NEXT_CAND]))
                      if self.si[SK.STATE, vid] == SK.ON_ROAD}
-        for i in range(n):
-            vid = int(vi[SK.ID, i])
-            if vid in newcomers:
-                self.entry_v[vid] = vf[SK.V, i]
-                if self.feasible_rule and vf[SK.V, i] != self.cand.initial_speed[vid]:
-                    self.counters["entry_speed_adjusted"] += 1
         lane0 = vf[LK.LANE, :n].copy()
         LK.lane_decisions(k, vf, vi, self.cnt, self.c, self.lc, self.ev_f, self.ev_i,
                           self.bufn, self.lcn, self.ls)
@@ -383,7 +359,6 @@ class _LanesLoop:
         has_l = [False] * nl
         lp = [0.0] * nl
         lv = [0.0] * nl
-        la = [0.0] * nl
         lpid = [-1] * nl
         lid = [-1] * nl
         rf = np.empty((len(RECORD_FLOATS), n))
@@ -403,7 +378,7 @@ class _LanesLoop:
                 lcn[LK.LC_CLAMPED] += 1
             # the simulator's own bookkeeping (events into the compiled buffer, drained
             # below in the same order)
-            LK.book_vehicle(i, vid, t, p, role, status, cond, rel != 0, has_ahead,
+            SK.book_vehicle(i, vid, t, p, role, status, cond, rel != 0, has_ahead,
                             lpid[lane] if has_ahead else -1,
                             lid[lane] if has_ahead else -1, vi, cnt, self.ev_f,
                             self.ev_i, self.bufn)
@@ -440,7 +415,6 @@ class _LanesLoop:
                 has_l[ln] = True
                 lp[ln] = p
                 lv[ln] = v
-                la[ln] = a
                 lid[ln] = vid
                 lpid[ln] = int(vi[SK.PID, i])
         cnt[SK.C_STEPS] += 1
@@ -480,7 +454,8 @@ class _LanesLoop:
                 self.commanded[vid] = v_next
                 if i in started:
                     self.counters["lane_changes_commanded"] += 1
-                    self.counters["lane_changes_executed"] += 1
+                    # (inserted in its new lane: nothing for SUMO to execute or observe)
+                    self.counters["lane_changes_at_insertion"] += 1
             else:
                 if i in started:
                     T.vehicle.changeLane(sid, lane, max(t_lc, dt))
@@ -515,6 +490,8 @@ class _LanesLoop:
         c["splits"] = int(self.cnt[SK.C_SPLITS])
         c["merges"] = int(self.cnt[SK.C_MERGES])
         c["missed_exits"] = int(self.lcn[LK.LC_MISSED_EXITS])
+        if self.feasible_rule:  # (admit_lanes counts the moved entry speeds)
+            c["entry_speed_adjusted"] = int(self.cnt[SK.C_ENTRY_ADJ])
 
     def finish(self, n_steps: int) -> None:
         """Close the rows of the last period and the exits during it."""
@@ -560,8 +537,9 @@ class _LanesLoop:
         out = {"state": state, "entry_time": self.sf[SK.ENTRY_T].copy(),
                "exit_time": self.sf[SK.EXIT_T].copy(),
                "deadline": self.sf[SK.DEADLINE_T].copy(), "discard_reason": reason}
-        if self.feasible_rule:
-            out["entry_speed"] = self.entry_v.copy()
+        if self.feasible_rule:  # (admit_lanes records the speed each one entered with)
+            admitted = (state != SK.PENDING) & (state != SK.DISCARDED)
+            out["entry_speed"] = np.where(admitted, self.sf[SK.ENTRY_V], np.nan)
         out["lane_changes"] = self.ls[LK.LS_CHANGES].copy()
         out["missed_exits"] = self.ls[LK.LS_MISSED].copy()
         out["exit_lane"] = self.ls[LK.LS_EXIT_LANE].copy()
@@ -585,12 +563,15 @@ class _LanesLoop:
 
     def lanes(self) -> dict[str, Any]:
         """The simulator's ``info["lanes"]`` block, plus what SUMO did with the changes."""
+        from ...sim.lane_output import lane_info
+
         info = lane_info(self.lcn, self.nl)
         c = self.counters
         info["sumo"] = {
             "lane_changes_commanded": c["lane_changes_commanded"],
             "lane_changes_executed": c["lane_changes_executed"],
             "lane_changes_unobserved": c["lane_changes_unobserved"],
+            "lane_changes_at_insertion": c["lane_changes_at_insertion"],
             "lane_change_retries": c["lane_change_retries"],
             "lane_switch_max_delay_steps": c["lane_switch_max_delay_steps"],
             "lane_switches_late": c["lane_switches_late"],

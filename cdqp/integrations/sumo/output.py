@@ -287,7 +287,9 @@ def _lanes_markdown(c: dict[str, Any]) -> list[str]:
         f"commanded, {sw.get('lane_changes_executed', 0)} seen in the new lane (at most "
         f"{sw.get('lane_switch_max_delay_steps', 0)} step after the command), "
         f"{sw.get('lane_changes_unobserved', 0)} not seen (the vehicle left at the road's "
-        f"end in that step), {sw.get('lane_switches_late', 0)} late; samples with SUMO's "
+        f"end in that step), {sw.get('lane_changes_at_insertion', 0)} by newcomers "
+        f"inserted in their new lane, {sw.get('lane_switches_late', 0)} late; samples "
+        f"with SUMO's "
         f"lane different from cdqp's: {sw.get('sumo_lane_mismatches', 0)}",
         f"- smallest gap from positions over both lanes of every manoeuvre: "
         f"{sw.get('min_gap_both_lanes', math.nan):.6f} m; SUMO's leader distance vs the "
