@@ -470,16 +470,9 @@ class _LanesLoop:
             self.last[vid] = (p, v, a)
 
     def _advance(self) -> None:
-        """One SUMO step; records the colliding pairs SUMO reports."""
-        T = self.T
-        T.simulationStep()
-        for c in T.simulation.getCollisions():
-            key = (c.collider, c.victim)
-            if key not in self.collisions:
-                self.collisions[key] = {
-                    "time": T.simulation.getTime(), "collider": c.collider,
-                    "victim": c.victim, "type": c.type, "lane": c.lane, "pos": c.pos,
-                    "collider_speed": c.colliderSpeed, "victim_speed": c.victimSpeed}
+        from .loop import advance
+
+        advance(self.T, self.collisions)
 
     def _sync_counters(self) -> None:
         SK, LK = self.SK, self.LK

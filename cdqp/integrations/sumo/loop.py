@@ -87,6 +87,19 @@ def _deadline(t0: float, p0: float, s_exit: float, v0: float, u: float,
     return t0 + fast + u * (dist / v_min - fast)
 
 
+def advance(T: ModuleType, collisions: dict[tuple[str, str], dict[str, Any]]) -> None:
+    """One SUMO step; records the colliding pairs SUMO reports into ``collisions`` (the
+    first report of each pair), for every co-simulation loop."""
+    T.simulationStep()
+    for c in T.simulation.getCollisions():
+        key = (c.collider, c.victim)
+        if key not in collisions:
+            collisions[key] = {
+                "time": T.simulation.getTime(), "collider": c.collider,
+                "victim": c.victim, "type": c.type, "lane": c.lane, "pos": c.pos,
+                "collider_speed": c.colliderSpeed, "victim_speed": c.victimSpeed}
+
+
 def _crossing_time(dist: float, v: float, a: float) -> float:
     disc = max(v * v + 2.0 * a * dist, 0.0)
     return 2.0 * dist / (v + math.sqrt(disc)) if v + math.sqrt(disc) > 0 else 0.0
@@ -331,16 +344,7 @@ class _Loop:
         return rf, ri
 
     def _advance(self) -> None:
-        """One SUMO step; records the colliding pairs SUMO reports."""
-        T = self.T
-        T.simulationStep()
-        for c in T.simulation.getCollisions():
-            key = (c.collider, c.victim)
-            if key not in self.collisions:
-                self.collisions[key] = {
-                    "time": T.simulation.getTime(), "collider": c.collider,
-                    "victim": c.victim, "type": c.type, "lane": c.lane, "pos": c.pos,
-                    "collider_speed": c.colliderSpeed, "victim_speed": c.victimSpeed}
+        advance(self.T, self.collisions)
 
     def step(self, k: int) -> None:
         t = k * self.p.dt
