@@ -769,17 +769,22 @@ def entry_feasible(scenario: Scenario | Params, position: float, speed: float,
     -------
     EntryDecision
     """
+    p, settings = _entry_settings(scenario, form)
+    code = entry_code(settings, float(p.vehicle_length), float(position), float(speed),
+                      ahead is not None, *(ahead or (0.0, 0.0)), behind is not None,
+                      *(behind or (0.0, 0.0)))
+    return EntryDecision(code == 0, ENTRY_REASONS[code])
+
+
+def _entry_settings(scenario: Scenario | Params, form: str | None) -> tuple[Params, Any]:
+    """The parameters and the kernel settings the entry test runs with."""
     if isinstance(scenario, Scenario):
         p = scenario.params
         form = form or scenario.form
     else:
         p = scenario
         form = form or "sampled"
-    settings = K.make_settings(p, ZabatDrag(), FORMS.index(form))  # (no drag row used)
-    code = entry_code(settings, float(p.vehicle_length), float(position), float(speed),
-                      ahead is not None, *(ahead or (0.0, 0.0)), behind is not None,
-                      *(behind or (0.0, 0.0)))
-    return EntryDecision(code == 0, ENTRY_REASONS[code])
+    return p, K.make_settings(p, ZabatDrag(), FORMS.index(form))  # (no drag row used)
 
 
 def entry_speed(scenario: Scenario | Params, position: float, speed: float,
@@ -787,9 +792,9 @@ def entry_speed(scenario: Scenario | Params, position: float, speed: float,
                 behind: tuple[float, float] | None = None, *,
                 form: str | None = None) -> float | None:
     """The feasible entry rule: the speed [m/s] nearest to ``speed`` in
-    ``[v_min, v_max]`` at which :func:`entry_feasible` admits the newcomer (``speed``
-    itself when it passes), or None when no speed does (docs/simulator.md, "The entry
-    rule").
+    ``[v_min, v_max]`` at which :func:`entry_feasible` admits the newcomer, 1 mm/s
+    inside the admissible interval (``speed`` itself when it passes), or None when no
+    speed does (docs/simulator.md, "The entry rule").
 
     The admissible speeds form an interval: the newcomer's pair with the vehicle ahead
     passes up to some speed, the pair of the vehicle behind from some speed on; its
@@ -800,13 +805,7 @@ def entry_speed(scenario: Scenario | Params, position: float, speed: float,
     -------
     float or None
     """
-    if isinstance(scenario, Scenario):
-        p = scenario.params
-        form = form or scenario.form
-    else:
-        p = scenario
-        form = form or "sampled"
-    settings = K.make_settings(p, ZabatDrag(), FORMS.index(form))  # (no drag row used)
+    p, settings = _entry_settings(scenario, form)
     v = feasible_entry_speed(settings, float(p.vehicle_length), float(position),
                              float(speed), ahead is not None, *(ahead or (0.0, 0.0)),
                              behind is not None, *(behind or (0.0, 0.0)))
@@ -966,17 +965,24 @@ def _params_from(value: Any, base: Params) -> Params:
         raise ConfigError(f"params.{exc.field}", exc.value, exc.rule) from None
 
 
+def _table_keys(key: str, value: Any, cls: type, what: str) -> dict[str, Any]:
+    """A sub-table ``[key]`` of dataclass ``cls``'s fields as a dict, refusing a value
+    that is not a table and any unknown field (named ``key.field``)."""
+    if not isinstance(value, Mapping):
+        raise ConfigError(key, value, "must be a table")
+    names = [f.name for f in fields(cls)]
+    for k, v in value.items():
+        if k not in names:
+            raise ConfigError(f"{key}.{k}", v, f"unknown {what}; known: {names}")
+    return dict(value)
+
+
 def _idm_from(value: Any, base: Scenario) -> IDMParams:
     """An ``[idm]`` table on top of ``base.idm`` (a ``v0`` left out keeps following
     ``params.v_max`` if it did)."""
-    if not isinstance(value, Mapping):
-        raise ConfigError("idm", value, "must be a table")
-    names = [f.name for f in fields(IDMParams)]
-    changes: dict[str, Any] = {}
-    for k, v in value.items():
-        if k not in names:
-            raise ConfigError(f"idm.{k}", v, f"unknown IDM parameter; known: {names}")
-        changes[k] = _as_float(f"idm.{k}", v)
+    changes: dict[str, Any] = {
+        k: _as_float(f"idm.{k}", v)
+        for k, v in _table_keys("idm", value, IDMParams, "IDM parameter").items()}
     if "v0" not in changes and base.idm.v0 == base.params.v_max:
         changes["v0"] = None
     return dataclasses.replace(base.idm, **changes)
@@ -984,14 +990,8 @@ def _idm_from(value: Any, base: Scenario) -> IDMParams:
 
 def _lane_change_from(value: Any, base: LaneChangeParams) -> LaneChangeParams:
     """A ``[lane_change]`` table on top of ``base``."""
-    if not isinstance(value, Mapping):
-        raise ConfigError("lane_change", value, "must be a table")
-    names = [f.name for f in fields(LaneChangeParams)]
-    for k, v in value.items():
-        if k not in names:
-            raise ConfigError(f"lane_change.{k}", v,
-                              f"unknown lane-change parameter; known: {names}")
-    return dataclasses.replace(base, **dict(value))
+    return dataclasses.replace(base, **_table_keys("lane_change", value, LaneChangeParams,
+                                                   "lane-change parameter"))
 
 
 def _drag_fields(model: DragModel) -> dict[str, float]:
