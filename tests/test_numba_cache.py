@@ -40,7 +40,8 @@ def _assert_guard_works(mod: Path, dep: Path, where: Path) -> None:
     assert not any(f.exists() for f in files)
 
 
-def test_stale_entries_in_the_source_tree_are_deleted(tmp_path):
+def test_stale_entries_in_the_source_tree_are_deleted(tmp_path, monkeypatch):
+    monkeypatch.setattr(config, "CACHE_DIR", "")  # (as without NUMBA_CACHE_DIR)
     mod, dep = _module(tmp_path)
     assert cache_dirs(str(mod))[0] == mod.parent / "__pycache__"
     _assert_guard_works(mod, dep, mod.parent / "__pycache__")

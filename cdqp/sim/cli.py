@@ -38,6 +38,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="record trajectories every K periods (0: off; default 1)")
     parser.add_argument("--no-figures", action="store_true", help="skip the figures")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from .._infra.interpreted import ENGINES
+
+    parser.add_argument("--engine", choices=ENGINES, default="auto",
+                        help="how the fleet step runs, same results bit for bit: "
+                             "compiled (numba; compiles once, 20-40 s), interpreted "
+                             "(plain Python, nothing compiled) or auto (default: compiled "
+                             "when cached, else interpreted while that is projected "
+                             "under 10 s)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -80,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
         warnings.simplefilter("always")  # (then said once each, below)
         result = simulate(scenario, args.seed, record_every=args.record_every,
                           progress=long_run and not args.no_progress
-                          and sys.stderr.isatty(), compile_notice=not args.no_progress)
+                          and sys.stderr.isatty(), compile_notice=not args.no_progress,
+                          engine=args.engine)
     for message in dict.fromkeys(str(w.message) for w in seen):
         print(f"warning: {message}", file=sys.stderr)
     summary = write_run(result, out, figures=not args.no_figures)

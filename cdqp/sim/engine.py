@@ -23,13 +23,14 @@ import math
 import os
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .. import kernel as K
+from .._infra.interpreted import ENGINES
 from ..params import FORMS, LEADER_POLICIES, PREDECESSOR_MODELS
 from . import _kernel as SK
 from . import _lanes as LK
@@ -38,7 +39,7 @@ from .scenario import ENTRY_RULES, NOMINALS, Candidates, Scenario, draw_candidat
 if TYPE_CHECKING:
     from ..controller import Controller
 
-__all__ = ["SimResult", "simulate"]
+__all__ = ["AUTO_INTERPRET_S", "ENGINES", "SimResult", "simulate"]
 
 
 @dataclass(frozen=True)
@@ -220,7 +221,7 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
              candidates: Candidates | None = None,
              python_decisions: bool | None = None,
              compare: bool | None = None,
-             compile_notice: bool | None = None) -> SimResult:
+             compile_notice: bool | None = None, engine: str = "auto") -> SimResult:
     """Simulate ``scenario`` (paper §IV) and return everything it produced.
 
     Parameters
@@ -248,6 +249,15 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
     compile_notice : bool, optional
         Say on stderr when the simulator compiles (a first run, or the first after the
         kernel changed), with the seconds elapsed; default: as ``progress``.
+    engine : {"auto", "compiled", "interpreted"}
+        How the fleet step runs (:data:`ENGINES`; docs/simulator.md, "Engines"), the
+        results the same bit for bit: ``"compiled"`` the numba kernel (compiled on the
+        first run, 20-40 s, then loaded from numba's cache); ``"interpreted"`` the same
+        functions as plain Python (about 40 000 vehicle-steps/s, nothing compiled);
+        ``"auto"`` (default) the compiled kernel when it is compiled or cached
+        already, else interpreted for as long as the rest of the run, interpreted, is
+        projected to take under :data:`AUTO_INTERPRET_S` — past that it compiles and
+        goes on compiled. ``SimResult.info["engine"]`` says which ran.
 
     Returns
     -------
@@ -256,6 +266,8 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
     wall0 = time.perf_counter()
     from ..errors import ConfigError
 
+    if not isinstance(engine, str) or engine not in ENGINES:
+        raise ConfigError("engine", engine, f"must be one of {', '.join(ENGINES)}")
     if not isinstance(scenario, Scenario):
         raise ConfigError("scenario", type(scenario).__name__,
                           "must be a Scenario (cdqp.sim.load_scenario builds one)")
@@ -335,16 +347,30 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
         ctl = Controller(p, scenario.drag, form=scenario.form,
                          predecessor=scenario.predecessor,
                          leader_policy=scenario.leader_policy, backend=scenario.backend)
-    # compile / load from cache outside the timed region
     notice = progress if compile_notice is None else compile_notice
-    if lanes:
-        with _compile_notice(notice and not _kernel_cached(LK.run_chunk_lanes)):
-            LK.run_chunk_lanes(0, 0, vf, vi, sf, si, cnt, gl, c, lc, cand, buf.ev_f,
-                               buf.ev_i, buf.rec_f, buf.rec_i, buf.bufn, lcn, ls, exits)
-    else:
-        with _compile_notice(notice and not _kernel_cached(SK.run_chunk)):
-            SK.run_chunk(0, 0, vf, vi, sf, si, cnt, gl, c, cand, buf.ev_f, buf.ev_i,
-                         buf.rec_f, buf.rec_i, buf.bufn, xf, xi)
+    # the kernel the run starts with (the compiled one compiled / loaded from the cache
+    # here, outside the timed region)
+    entry = LK.run_chunk_lanes if lanes else SK.run_chunk
+    family = "lanes" if lanes else "one_lane"
+    ran = ("compiled" if engine == "compiled" or (engine == "auto" and (
+        _compiled_ready(entry) or _INTERPRETED_S[family] >= AUTO_INTERPRET_S))
+        else "interpreted")
+    switched_at = -1
+    sk, lk = (SK, LK) if ran == "compiled" else _interpreted_kernels()
+
+    def warm(k: int) -> None:
+        """Compile (or load) the kernel this run uses, before step ``k``."""
+        with _compile_notice(notice and not _kernel_cached(entry)):
+            if lanes:  # (a call of no steps)
+                LK.run_chunk_lanes(k, k, vf, vi, sf, si, cnt, gl, c, lc, cand, buf.ev_f,
+                                   buf.ev_i, buf.rec_f, buf.rec_i, buf.bufn, lcn, ls,
+                                   exits)
+            else:
+                SK.run_chunk(k, k, vf, vi, sf, si, cnt, gl, c, cand, buf.ev_f, buf.ev_i,
+                             buf.rec_f, buf.rec_i, buf.bufn, xf, xi)
+
+    if ran == "compiled":
+        warm(0)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -361,17 +387,28 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
         if use_python:
             assert ctl is not None  # built above exactly when use_python
             k_next, reason = _python_chunk(ctl, k, k1, vf, vi, sf, si, cnt, gl, c,
-                                           cand, buf, scenario)
+                                           cand, buf, scenario, sk)
         elif lanes:
-            k_next, reason = LK.run_chunk_lanes(k, k1, vf, vi, sf, si, cnt, gl, c, lc,
-                                                cand, buf.ev_f, buf.ev_i, buf.rec_f,
-                                                buf.rec_i, buf.bufn, lcn, ls, exits)
+            with _semantics(lk is not LK):
+                k_next, reason = lk.run_chunk_lanes(k, k1, vf, vi, sf, si, cnt, gl, c,
+                                                    lc, cand, buf.ev_f, buf.ev_i,
+                                                    buf.rec_f, buf.rec_i, buf.bufn, lcn,
+                                                    ls, exits)
         else:
-            k_next, reason = SK.run_chunk(k, k1, vf, vi, sf, si, cnt, gl, c, cand,
-                                          buf.ev_f, buf.ev_i, buf.rec_f, buf.rec_i,
-                                          buf.bufn, xf, xi)
+            with _semantics(sk is not SK):
+                k_next, reason = sk.run_chunk(k, k1, vf, vi, sf, si, cnt, gl, c, cand,
+                                              buf.ev_f, buf.ev_i, buf.rec_f, buf.rec_i,
+                                              buf.bufn, xf, xi)
         sim_time += time.perf_counter() - t0
         sim_cpu += time.process_time() - c0
+        if (engine == "auto" and sk is not SK and k_next < n_steps
+                and _INTERPRETED_S[family] + sim_time
+                + _projected_rest(sim_time, int(cnt[SK.C_VSTEPS]), int(cnt[SK.C_N]),
+                                  n_steps - int(k_next)) > AUTO_INTERPRET_S):
+            _INTERPRETED_S[family] += sim_time
+            warm(int(k_next))  # the rest compiled: same arrays, same results
+            sk, lk = SK, LK
+            switched_at = int(k_next)
         if bar is not None:
             bar.update(k_next - k)
         k = int(k_next)
@@ -384,16 +421,23 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
             buf.flush(int(reason))
     if bar is not None:
         bar.close()
+    if sk is not SK:
+        _INTERPRETED_S[family] += sim_time
     # exits during the last period
-    if lanes:
-        LK.remove_exited_lanes(n_steps * p.dt, vf, vi, sf, si, cnt, buf.ev_f, buf.ev_i,
-                               buf.bufn, ls)
-    else:
-        SK.remove_exited(n_steps * p.dt, vf, vi, sf, si, cnt, buf.ev_f, buf.ev_i, buf.bufn)
-    SK.flush_on_road(vf, vi, sf, cnt)
+    with _semantics(sk is not SK):
+        if lanes:
+            lk.remove_exited_lanes(n_steps * p.dt, vf, vi, sf, si, cnt, buf.ev_f,
+                                   buf.ev_i, buf.bufn, ls)
+        else:
+            sk.remove_exited(n_steps * p.dt, vf, vi, sf, si, cnt, buf.ev_f, buf.ev_i,
+                             buf.bufn)
+        sk.flush_on_road(vf, vi, sf, cnt)
     final_t = n_steps * p.dt
     result = _assemble(scenario, seed, candidates, buf, sf, si, cnt, gl, record_every,
                        final_t, wall0, sim_time, vf, vi, sim_cpu)
+    result = dataclasses.replace(result, info={
+        **result.info, "engine": ran if switched_at < 0 else "interpreted, then compiled",
+        "engine_switch_step": switched_at})
     if lanes:
         result = _with_lanes(result, buf, lcn, ls, exits)
     if compare is None:  # (the paper's controller needs v_min > 0: its deadline draw)
@@ -402,7 +446,8 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
         w0 = time.perf_counter()
         ref = simulate(scenario.replace(nominal="paper"), seed, record_every=0,
                        chunk_steps=chunk_steps, candidates=candidates,
-                       python_decisions=python_decisions, compare=False)
+                       python_decisions=python_decisions, compare=False, engine=engine,
+                       compile_notice=compile_notice)
         info = {**result.info, "reference_wall_time": time.perf_counter() - w0}
         result = dataclasses.replace(result, reference=ref, info=info)
     return result
@@ -443,6 +488,47 @@ def _with_lanes(result: SimResult, buf: _Buffers, lcn: np.ndarray, ls: np.ndarra
     lanes = lane_info(lcn, result.scenario.lanes)
     return dataclasses.replace(result, records=records, vehicles=vehicles,
                                info={**result.info, "lanes": lanes})
+
+
+#: ``engine="auto"`` interprets while the time this process has spent interpreting the
+#: kernel, plus the rest of the run interpreted as projected, stays under this [s]; a
+#: compile costs 20-40 s once (docs/simulator.md, "Engines")
+AUTO_INTERPRET_S = 10.0
+#: seconds this process has spent stepping interpreted, per kernel (``engine="auto"``)
+_INTERPRETED_S = {"one_lane": 0.0, "lanes": 0.0}
+
+
+def _interpreted_kernels() -> tuple[Any, Any]:
+    """The interpreted twins of :mod:`cdqp.sim._kernel` and :mod:`cdqp.sim._lanes`
+    (:func:`cdqp._infra.interpreted.twin`)."""
+    from .._infra.interpreted import twin
+
+    t = twin(SK.__name__, LK.__name__)
+    return t[SK.__name__], t[LK.__name__]
+
+
+def _semantics(interpreted: bool) -> Any:
+    """:func:`cdqp._infra.interpreted.compiled_semantics` around interpreted kernel
+    calls (a no-op context around compiled ones)."""
+    if not interpreted:
+        return nullcontext()
+    from .._infra.interpreted import compiled_semantics
+
+    return compiled_semantics()
+
+
+def _compiled_ready(dispatcher: Any) -> bool:
+    """Whether ``dispatcher`` is compiled in this process or cached on disk."""
+    return bool(getattr(dispatcher, "signatures", None)) or _kernel_cached(dispatcher)
+
+
+def _projected_rest(spent_s: float, vehicle_steps: int, on_road: int,
+                    steps_left: int) -> float:
+    """Seconds the rest of a run would take interpreted [s]: the vehicle-steps per
+    second so far, the vehicles on the road now for every step left."""
+    if vehicle_steps <= 0 or spent_s <= 0.0:
+        return 0.0
+    return spent_s / vehicle_steps * max(on_road, 1) * steps_left
 
 
 def _kernel_cached(dispatcher: Any) -> bool:
@@ -490,8 +576,10 @@ def _compile_notice(show: bool) -> Iterator[None]:
 def _python_chunk(ctl: Controller, k0: int, k1: int, vf: np.ndarray, vi: np.ndarray,
                   sf: np.ndarray, si: np.ndarray, cnt: np.ndarray, gl: np.ndarray,
                   c: SK.SimConfig, cand: np.ndarray, buf: _Buffers,
-                  scenario: Scenario) -> tuple[int, int]:
-    """The decision step in Python through ``ctl.solve`` (any backend)."""
+                  scenario: Scenario, sk: Any = SK) -> tuple[int, int]:
+    """The decision step in Python through ``ctl.solve`` (any backend); the
+    bookkeeping and motion by ``sk`` (:mod:`cdqp.sim._kernel` or its interpreted
+    twin)."""
     from ..state import VehicleState
     from ._decide import idm_accel
 
@@ -503,10 +591,12 @@ def _python_chunk(ctl: Controller, k0: int, k1: int, vf: np.ndarray, vi: np.ndar
     cond_bits = {name: 1 << j for j, name in enumerate(K.COND_NAMES)}
     L = scenario.params.vehicle_length
     for k in range(k0, k1):
-        reason = SK.capacity_check(k, vf, cnt, c, cand, buf.ev_f, buf.rec_f, buf.bufn)
-        if reason != SK.OK:
-            return k, reason
-        SK.admit(k, vf, vi, sf, si, cnt, c, cand, buf.ev_f, buf.ev_i, buf.bufn)
+        with _semantics(sk is not SK):
+            reason = sk.capacity_check(k, vf, cnt, c, cand, buf.ev_f, buf.rec_f,
+                                       buf.bufn)
+            if reason != SK.OK:
+                return k, reason
+            sk.admit(k, vf, vi, sf, si, cnt, c, cand, buf.ev_f, buf.ev_i, buf.bufn)
         n = int(cnt[SK.C_N])
         t = k * scenario.params.dt
         xf = np.zeros((SK.NXF, max(n, 1)))
@@ -538,8 +628,9 @@ def _python_chunk(ctl: Controller, k0: int, k1: int, vf: np.ndarray, vi: np.ndar
             xi[SK.XI_DROP, i] = sum(row_bits[x] for x in r.dropped)
             xi[SK.XI_COND, i] = sum(cond_bits[x] for x in r.conditions)
             xi[SK.XI_REL, i] = int(r.deadline_relaxed)
-        SK.step_pass(k, vf, vi, sf, si, cnt, gl, c, buf.ev_f, buf.ev_i, buf.rec_f,
-                     buf.rec_i, buf.bufn, xf, xi, True)
+        with _semantics(sk is not SK):
+            sk.step_pass(k, vf, vi, sf, si, cnt, gl, c, buf.ev_f, buf.ev_i, buf.rec_f,
+                         buf.rec_i, buf.bufn, xf, xi, True)
     return k1, SK.OK
 
 

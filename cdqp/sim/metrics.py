@@ -195,6 +195,9 @@ def summarize(result: SimResult) -> dict[str, Any]:
             "sim_cpu_time_s": result.info.get("sim_cpu_time"),
             "vehicle_steps_per_s": (result.vehicle_steps / result.sim_time
                                     if result.sim_time > 0 else None),
+            "engine": result.info.get("engine"),
+            "engine_switch_step": (None if result.info.get("engine_switch_step", -1) < 0
+                                   else result.info["engine_switch_step"]),
         },
     }
     if sc.nominal != "paper":
@@ -376,7 +379,8 @@ def summary_table(summary: dict[str, Any]) -> str:
          f"(saving {100 * s['energy']['saving_fraction']:.2f} %)"),
         ("vehicle-steps", s["vehicle_steps"]),
         ("sim time / wall time",
-         f"{s['timing']['sim_time_s'] * 1e3:.1f} ms / {s['timing']['wall_time_s']:.2f} s"),
+         f"{s['timing']['sim_time_s'] * 1e3:.1f} ms / {s['timing']['wall_time_s']:.2f} s"
+         + (f" ({s['timing']['engine']})" if s["timing"].get("engine") else "")),
     ]
     nom = s.get("nominal")
     if nom is not None:  # IDM runs
