@@ -246,10 +246,9 @@ def test_bench_startup_quick(tmp_path, capsys):
     cases = data["cases"]
     for name in ("import numpy, numba (baseline)", "import cdqp", "cdqp --help",
                  "cdqp --version", "cdqp simulate paper, first run (empty numba cache)",
-                 "cdqp simulate paper, second run (cached)"):
+                 "cdqp simulate paper, second run"):
         assert _positive(cases[name]["median"]), name
         assert name in text
     assert data["ratios_to_baseline"]["import numpy, numba (baseline)"] == 1.0
-    # compiling is what the first run pays: it is slower than the cached one
-    assert (cases["cdqp simulate paper, first run (empty numba cache)"]["median"]
-            > cases["cdqp simulate paper, second run (cached)"]["median"])
+    # (quick: the compiled rows are the full run's only)
+    assert not any(name.startswith("--engine compiled") for name in cases)

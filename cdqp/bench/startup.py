@@ -7,8 +7,11 @@ Every measure is a fresh interpreter (``subprocess``), timed end to end from the
   library pays), ``python -c "pass"`` (the interpreter alone);
 - ``python -c "import cdqp"``, ``cdqp --help``, ``cdqp --version``;
 - ``cdqp simulate paper`` (the README's main command) the first time — with an empty
-  numba cache (a fresh ``NUMBA_CACHE_DIR``), so everything it runs is compiled — and the
-  second time, from that cache.
+  numba cache (a fresh ``NUMBA_CACHE_DIR``): the default ``--engine auto`` then runs the
+  fleet step interpreted, as a compile would take longer than the run — and the second
+  time;
+- (not with ``quick``) the same first run with ``--engine compiled``: what compiling
+  everything it runs costs, and the run after it, from the cache.
 """
 
 from __future__ import annotations
@@ -81,8 +84,16 @@ def run_startup_benchmark(quick: bool = False, out_dir: str | Path | None = None
         first = [_time([*cmd, "--out", str(Path(work) / "run0")], env, work)]
         second = [_time([*cmd, "--out", str(Path(work) / f"run{i + 1}")], env, work)
                   for i in range(2 if quick else 3)]
-    cases["cdqp simulate paper, first run (empty numba cache)"] = _stats(first)
-    cases["cdqp simulate paper, second run (cached)"] = _stats(second)
+        cases["cdqp simulate paper, first run (empty numba cache)"] = _stats(first)
+        cases["cdqp simulate paper, second run"] = _stats(second)
+        if not quick:
+            env = {**env, "NUMBA_CACHE_DIR": str(Path(work) / "numba-cache-compiled")}
+            ccmd = [*cmd, "--engine", "compiled"]
+            cfirst = [_time([*ccmd, "--out", str(Path(work) / "c0")], env, work)]
+            csecond = [_time([*ccmd, "--out", str(Path(work) / f"c{i + 1}")], env, work)
+                       for i in range(3)]
+            cases["--engine compiled, first run (compiles)"] = _stats(cfirst)
+            cases["--engine compiled, second run (from the cache)"] = _stats(csecond)
     base = cases["import numpy, numba (baseline)"]["median"]
     ratios = {name: c["median"] / base for name, c in cases.items()}
     result = {"cases": cases, "ratios_to_baseline": ratios, "quick": quick,

@@ -109,9 +109,10 @@ def _time_cdqp(sc: Scenario, cand: Candidates, steps: int) -> tuple[float, int]:
     from ..sim import simulate
 
     dt = sc.params.dt
-    short = simulate(sc.replace(duration=dt), 0, record_every=0, candidates=cand)
+    short = simulate(sc.replace(duration=dt), 0, record_every=0, candidates=cand,
+                     engine="compiled")
     long = simulate(sc.replace(duration=(steps + 1) * dt), 0, record_every=0,
-                    candidates=cand)
+                    candidates=cand, engine="compiled")
     n_end = long.counters["entered"] - long.counters["exited"]
     if n_end != len(cand):
         raise SumoBenchError(f"cdqp: {n_end} of {len(cand)} vehicles on the road at the "
@@ -287,7 +288,8 @@ def run_sumo_benchmark(quick: bool = False, out_dir: str | Path | None = None, *
     from ..sim import simulate
 
     warm_sc, warm_cand = _population(10, 5)
-    simulate(warm_sc, 0, record_every=0, candidates=warm_cand)  # compile / load cache
+    simulate(warm_sc, 0, record_every=0, candidates=warm_cand,
+             engine="compiled")  # compile / load the cache
     cases = []
     for n in sizes:
         k = steps or _steps_for(n, quick)

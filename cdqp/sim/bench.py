@@ -44,12 +44,14 @@ def scale_scenario(road_km: float = 100.0, duration: float = 20.0,
                     predecessor=predecessor)
 
 
-def _time_runs(scenario: Scenario, repeats: int, record_every: int) -> dict[str, Any]:
+def _time_runs(scenario: Scenario, repeats: int, record_every: int,
+               engine: str = "compiled") -> dict[str, Any]:
     sims, cpus, walls, steps = [], [], [], 0
     on_road = 0
     for _ in range(repeats):
         t0 = time.perf_counter()
-        r = simulate(scenario, 0, record_every=record_every, compare=False)
+        r = simulate(scenario, 0, record_every=record_every, compare=False,
+                     engine=engine)
         walls.append(time.perf_counter() - t0)
         sims.append(r.sim_time)
         cpus.append(r.info["sim_cpu_time"])
@@ -57,7 +59,7 @@ def _time_runs(scenario: Scenario, repeats: int, record_every: int) -> dict[str,
         on_road = max(on_road, int(r.counters["entered"] - r.counters["exited"]))
     s = np.asarray(sims)
     return {"scenario": scenario.name, "nominal": scenario.nominal,
-            "lanes": scenario.lanes,
+            "lanes": scenario.lanes, "engine": engine,
             "predecessor": scenario.predecessor,
             "record_every": record_every, "repeats": repeats,
             "vehicle_steps": steps, "vehicles_on_road_max": on_road,
@@ -89,7 +91,7 @@ def run_simulator_benchmark(quick: bool = False, out_dir: str | Path | None = No
     scale_reps = 2 if quick else 5
     dur = 5.0 if quick else 20.0
     paper = Scenario()
-    simulate(paper.replace(duration=1.0), 0)  # compile or load the cache once
+    simulate(paper.replace(duration=1.0), 0, engine="compiled")  # compile or load once
     paper_idm = paper.replace(name="paper+idm", nominal="idm")
     scale = scale_scenario(duration=dur)
     scale_idm = scale.replace(name=f"{scale.name}+idm", nominal="idm")
@@ -105,6 +107,10 @@ def run_simulator_benchmark(quick: bool = False, out_dir: str | Path | None = No
         _time_runs(paper.replace(name="paper+2lanes", lanes=2), repeats, 1),
         _time_runs(paper.replace(name="paper+2lanes", lanes=2), repeats, 0),
         _time_runs(scale.replace(name=f"{scale.name}+2lanes", lanes=2), scale_reps, 0),
+        # the same functions interpreted (engine="interpreted": what auto runs before a
+        # compile pays for itself; docs/simulator.md, "Engines")
+        _time_runs(paper.replace(name="paper+interp"), 1 if quick else 3, 1,
+                   engine="interpreted"),
     ]
     # the two-lane cost per vehicle-step against the one-lane case, from runs that
     # alternate (one lane, two lanes, one lane, ...) so that both see the same machine:
@@ -114,8 +120,8 @@ def run_simulator_benchmark(quick: bool = False, out_dir: str | Path | None = No
         two = base.replace(name=f"{base.name}+2lanes", lanes=2)
         ratios = []
         for _ in range(reps):
-            one_r = simulate(base, 0, record_every=rec, compare=False)
-            two_r = simulate(two, 0, record_every=rec, compare=False)
+            one_r = simulate(base, 0, record_every=rec, compare=False, engine="compiled")
+            two_r = simulate(two, 0, record_every=rec, compare=False, engine="compiled")
             ratios.append((two_r.sim_time / two_r.vehicle_steps)
                           / (one_r.sim_time / one_r.vehicle_steps))
         case = next(c for c in cases if c["scenario"] == two.name
@@ -148,6 +154,13 @@ def format_table(result: dict[str, Any]) -> str:
             f"{c['sim_time_min_s']:>8.4f}-{c['sim_time_max_s']:<10.4f} "
             f"{c['vehicle_steps_per_s_median']:>13.3e} "
             f"{c['vehicle_steps_per_cpu_s_median']:>11.3e}")
+    interp = [c for c in result["cases"] if c.get("engine") == "interpreted"]
+    comp = [c for c in result["cases"] if c["scenario"] == "paper" and c["record_every"] == 1
+            and c.get("engine", "compiled") == "compiled"]
+    if interp and comp:
+        ratio = interp[0]["sim_time_median_s"] / comp[0]["sim_time_median_s"]
+        lines += ["", "paper+interp is the same run interpreted (engine='interpreted', "
+                  f"nothing compiled): {ratio:.0f}x the compiled stepping time"]
     ratios = [c for c in result["cases"] if "cost_per_vehicle_step_vs_one_lane" in c]
     if ratios:
         lines += ["", "two lanes (lane changes on) vs one lane, cost per vehicle-step "
