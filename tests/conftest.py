@@ -21,6 +21,30 @@ def controller(params) -> Controller:
     return Controller(params)
 
 
+# Tests that compile the same numba kernels run in one pytest-xdist worker (``--dist
+# loadgroup``, pyproject.toml), so that a cold run compiles each kernel family once
+# rather than once per worker; the others are spread over the workers.
+_COMPILE_GROUPS = {
+    # the verifier's parallel kernels (zoh, robust, lanes, theorems, rss, filter)
+    "verify": ("test_verify.py", "test_robust.py", "test_lane_condition.py",
+               "test_rss.py", "test_sampled_safety.py", "test_stop_and_go.py",
+               "test_plant.py", "test_response.py", "test_control.py"),
+    # the simulator's kernels, compiled (the engines' identity, the benchmark)
+    "simulator": ("test_interpreted.py", "test_bench_cli.py"),
+}
+_GROUP_OF = {f: g for g, files in _COMPILE_GROUPS.items() for f in files}
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        group = _GROUP_OF.get(item.path.name)
+        if item.nodeid.startswith("tests/test_cli_bad_input.py::test_verify_report"):
+            group = "verify"
+        if group is not None:
+            item.add_marker(pytest.mark.xdist_group(group))
+
+
 def pytest_sessionfinish(session, exitstatus):
     """In CI (``CI`` set) every optional dependency is installed: a skip is a failure."""
     if not os.environ.get("CI"):

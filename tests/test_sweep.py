@@ -208,7 +208,10 @@ def test_local_workers_never_exceed_the_runs():
     assert 1 <= local_workers(None, 1000) <= (__import__("os").cpu_count() or 1)
 
 
-def test_an_unreachable_scheduler_leaves_nothing(tmp_path):
+def test_an_unreachable_scheduler_leaves_nothing(tmp_path, monkeypatch):
+    from cdqp.sweep import runner
+
+    monkeypatch.setattr(runner, "SCHEDULER_TIMEOUT_S", 1.0)  # (10 s by default)
     grid = tmp_path / "g.toml"
     grid.write_text('[sweep]\nbase = "paper"\nseeds = [0]\n[set]\nduration = 5.0\n',
                     encoding="utf-8")

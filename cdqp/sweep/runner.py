@@ -108,12 +108,16 @@ def local_workers(workers: int | None, n_runs: int) -> int:
     return max(1, min(n, n_runs))
 
 
+#: how long a sweep tries to reach a ``--scheduler`` before it refuses it [s]
+SCHEDULER_TIMEOUT_S = 10.0
+
+
 def _cluster_client(scheduler: str | None, workers: int | None, n_runs: int = 1 << 30):
     from distributed import Client, LocalCluster
 
     if scheduler:
         try:
-            return Client(scheduler, timeout="10s"), None
+            return Client(scheduler, timeout=f"{SCHEDULER_TIMEOUT_S}s"), None
         except (OSError, ValueError, TypeError) as exc:
             raise ConfigError("--scheduler", scheduler,
                               f"no Dask scheduler reachable there: {exc}") from None

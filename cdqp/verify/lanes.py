@@ -731,7 +731,8 @@ def _road(s, r, n_steps, seed, mode, p_try, p_exit, lc_max, hard_brake, cnt):
 @numba.njit(cache=True, parallel=True)
 def _rollouts_kernel(s, n_steps, seed, mode, p_try, p_exit, lc_max, hard_brake, flags,
                      min_margin, counts):
-    for r in numba.prange(flags.shape[0]):
+    for r_ in numba.prange(flags.shape[0]):
+        r = np.int64(r_)  # (one signature: a parallel loop's index is uint64)
         f, mm = _road(s, r, n_steps, seed, mode, p_try, p_exit, lc_max, hard_brake,
                       counts[r])
         flags[r] = f

@@ -463,7 +463,8 @@ def _rollout_kernel(form, pred_model, scenario, leader_policy, v_min, v_max, a_m
                     a_min_ahead, adv_a_min, out_flags, out_first, out_min_margin,
                     out_max_g, out_steps, out_settled, out_events, out_min_hard_width):
     n = v0.shape[0]
-    for i in numba.prange(n):
+    for i_ in numba.prange(n):
+        i = np.int64(i_)  # (one signature: a parallel loop's index is uint64)
         rec = _roll_one(i, form, pred_model, scenario, leader_policy, v_min, v_max, a_min,
                         a_max, delta, dt, safety_eps, vehicle_length, model_code, mp0, mp1,
                         mp2, mp3, v0[i], gap0[i], vp0[i], n_steps, stop_when_settled, seed,
