@@ -1700,7 +1700,7 @@ def decide_sample(s, x, relaxed, tasks, nominal):
     lie below ``a_min`` by an ulp). The body of :func:`solve_one` and of every vehicle of
     :func:`solve_batch_kernel`. Returns ``(a, status, role, active, dropped, cond,
     violated, lo, hi, relaxed, g)``."""
-    rows = build_rows(s, x)
+    rows = build_rows_nb(s, x)
     if tasks < 0:
         res = decide(rows, relaxed, s.leader_policy)
     else:

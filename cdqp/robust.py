@@ -170,7 +170,7 @@ def robust_rows(s, u, x, a_own, age, a_actual):
     outside the safe set."""
     worst, z_lo, z_hi, gap_hi, va_hi, consistent = virtual_state(s, u, x, a_own, age,
                                                                  a_actual)
-    rows = K.build_rows(s, worst)
+    rows = K.build_rows_nb(s, worst)
     if not consistent or rows.oom & _ANNOUNCED_OUT:
         # certainly outside the model (a speed, or an announcement no consistent speed
         # makes admissible): the nominal rows' out-of-model answer, no lifting

@@ -30,7 +30,7 @@ def _rows(s, v, has_ahead, gap, v_ahead, a_comm, p, s_exit, t_f, t):
     else:
         gap = 0.0
         v_ahead = 0.0
-    return K.build_rows(s, K.Sample(v, has_ahead, gap, v_ahead, a_comm, ratio, True, p,
+    return K.build_rows_nb(s, K.Sample(v, has_ahead, gap, v_ahead, a_comm, ratio, True, p,
                                     s_exit, t_f, t))
 
 
@@ -144,7 +144,7 @@ def _pair_ok(s, v, gap, v_ahead, lag, a):
                                 s.a_min_ahead)
     if g > K.SAFE_TOL:
         return False
-    bounds = K.build_rows(K.worst_case_of(s), K.sample(v, True, gap, v_ahead)).bounds
+    bounds = K.build_rows_nb(K.worst_case_of(s), K.sample(v, True, gap, v_ahead)).bounds
     lo, hi = K.interval(bounds, K.HARD_MASK)
     return lo <= hi + K.FEAS_TOL
 

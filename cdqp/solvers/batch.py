@@ -61,7 +61,7 @@ def _bounds_kernel(s, v, has_ahead, gap, v_ahead, a_ahead, ratio_in, has_dl, pos
                 gap[i] if gap[i] > 0.0 else 0.0)
         else:
             r = 0.0
-        b = K.build_rows(s, K.Sample(v[i], has_ahead[i], gap[i], v_ahead[i], a_ahead[i], r,
+        b = K.build_rows_nb(s, K.Sample(v[i], has_ahead[i], gap[i], v_ahead[i], a_ahead[i], r,
                                      has_dl[i], position[i], exit_position[i], deadline[i],
                                      t[i])).bounds
         for k in range(K.N_ROWS):
