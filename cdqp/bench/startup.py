@@ -66,7 +66,7 @@ def run_startup_benchmark(quick: bool = False, out_dir: str | Path | None = None
         ``cases`` (name -> median/min/max [s]), ``ratios`` (to the baseline).
     """
     py = sys.executable
-    reps = 3 if quick else 7
+    reps = 2 if quick else 7
     sim_args = ["--set", "duration=5"] if quick else []
     cases: dict[str, dict[str, float]] = {}
     for name, cmd in (("python -c pass", [py, "-c", "pass"]),
@@ -83,7 +83,7 @@ def run_startup_benchmark(quick: bool = False, out_dir: str | Path | None = None
                *sim_args]
         first = [_time([*cmd, "--out", str(Path(work) / "run0")], env, work)]
         second = [_time([*cmd, "--out", str(Path(work) / f"run{i + 1}")], env, work)
-                  for i in range(2 if quick else 3)]
+                  for i in range(1 if quick else 3)]
         cases["cdqp simulate paper, first run (empty numba cache)"] = _stats(first)
         cases["cdqp simulate paper, second run"] = _stats(second)
         if not quick:

@@ -62,9 +62,10 @@ def execute_run(task: Mapping[str, Any]) -> dict[str, Any]:
         from ..sim.metrics import summarize
 
         scenario = load_scenario(apply_run_overrides(task["base"], task["overrides"]))
-        # (compiled: a sweep is many runs, the one compile pays for itself; the engines
-        # give the same results bit for bit, docs/simulator.md "Engines")
-        result = simulate(scenario, int(task["seed"]), record_every=0, engine="compiled")
+        # (engine "auto" in each worker process: the cached kernel if there is one, else
+        # interpreted until a compile pays for itself; the engines give the same
+        # results bit for bit, docs/simulator.md "Engines")
+        result = simulate(scenario, int(task["seed"]), record_every=0)
         record["summary"] = summarize(result)
     except Exception as exc:  # a run's failure is data, not a crash of the sweep
         record["status"] = "failed"
