@@ -33,6 +33,7 @@ from typing import NamedTuple
 
 import numba
 import numpy as np
+from numba.extending import register_jitable
 
 from .. import kernel as K
 from .. import robust as R
@@ -199,7 +200,7 @@ def crossing_time(dist, v, a):
 
 
 @numba.njit(cache=True)
-def push_event(ev_f, ev_i, bufn, t, x, vid, kind, detail):
+def _push(ev_f, ev_i, bufn, t, x, vid, kind, detail):
     j = bufn[1]
     ev_f[0, j] = t
     ev_f[1, j] = x
@@ -207,6 +208,16 @@ def push_event(ev_f, ev_i, bufn, t, x, vid, kind, detail):
     ev_i[1, j] = kind
     ev_i[2, j] = detail
     bufn[1] = j + 1
+
+
+@register_jitable(inline="always")
+def push_event(ev_f, ev_i, bufn, t, x, vid, kind, detail):
+    """Append event ``kind`` of vehicle ``vid`` at time ``t`` [s] with value ``x`` and
+    integer ``detail`` to the event buffers. (Inlined; the event kinds are constants,
+    which numba would type as literals and compile :func:`_push` for once each: cast
+    here, so it is compiled once.)"""
+    _push(ev_f, ev_i, bufn, float(t), float(x), np.int64(vid), np.int64(kind),
+          np.int64(detail))
 
 
 @numba.njit(cache=True)
