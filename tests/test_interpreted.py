@@ -133,14 +133,18 @@ def test_the_twin_calls_no_dispatcher():
 
 
 def test_an_interpreted_run_compiles_nothing(tmp_path):
-    """In a fresh process with an empty numba cache, an interpreted paper run leaves the
-    kernel uncompiled and numba's cache without a compiled kernel."""
+    """In a fresh process with an empty numba cache, an interpreted paper run (and an IDM
+    one) leaves the kernel uncompiled and numba's cache without a compiled kernel."""
     code = ("import cdqp.sim as S; from cdqp.sim import _kernel as SK, _lanes as LK;"
+            "from cdqp.sim import _decide as D;"
             "from cdqp.sim.config import load_scenario;"
             "r = S.simulate(load_scenario('paper', ['duration=20']), 0,"
             " engine='interpreted');"
+            "S.simulate(load_scenario('paper', ['duration=5', 'nominal=idm']), 0,"
+            " engine='interpreted');"
             "print(r.info['engine'], len(SK.run_chunk.signatures),"
-            " len(SK.step_pass.signatures), len(LK.run_chunk_lanes.signatures))")
+            " len(SK.step_pass.signatures) + len(D.idm_accel.signatures),"
+            " len(LK.run_chunk_lanes.signatures))")
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "nb")}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                          text=True, check=True).stdout.split()
@@ -193,3 +197,40 @@ def test_cli_engine_is_reported_in_the_summary(tmp_path, capsys):
     assert summary["timing"]["engine"] == "interpreted"
     assert summary["timing"]["engine_switch_step"] is None
     assert "(interpreted)" in capsys.readouterr().out
+
+
+# Python's float arithmetic raises where compiled code goes on with inf/NaN: an extreme
+# drag model overflows math.exp / float ** in the interpreter (review finding)
+OVERFLOWING = {
+    "zabat_exp": ["duration=20", "drag.c2=100000", "uncertainty.gap_error=3.0",
+                  "uncertainty.errors='extreme'", "uncertainty.controller='nominal'"],
+    "hussein_rakha_pow": ["duration=20", 'drag.name="hussein_rakha"', "drag.b=400",
+                          "drag.gap_floor=10"],
+}
+
+
+@pytest.mark.parametrize("case", list(OVERFLOWING))
+def test_auto_runs_compiled_where_python_arithmetic_raises(case, monkeypatch):
+    import warnings
+
+    with warnings.catch_warnings():  # (b = 400 overflows d**b in Assumption 1's check)
+        warnings.simplefilter("ignore", RuntimeWarning)
+        sc = load_scenario("paper", OVERFLOWING[case])
+    with pytest.raises(ConfigError, match=r"engine='interpreted'.*OverflowError"):
+        S.simulate(sc, 1, engine="interpreted")
+    monkeypatch.setattr(E, "_compiled_ready", lambda d: False)  # (a fresh install)
+    monkeypatch.setattr(E, "_INTERPRETED_S", {"one_lane": 0.0, "lanes": 0.0})
+    a = S.simulate(sc, 1)
+    assert a.info["engine"] == "interpreted, then compiled"
+    assert a.info["engine_switch_step"] % 100 == 0  # (the chunk that raised, again)
+    _assert_identical(a, S.simulate(sc, 1, engine="compiled"))
+
+
+def test_auto_with_a_python_backend_does_not_compile_to_switch(monkeypatch):
+    """The backend's solves dominate such a run: auto does not pay a compile for the
+    bookkeeping around them (review finding: it switched and saved ~3 s of 19)."""
+    monkeypatch.setattr(E, "_compiled_ready", lambda d: False)
+    monkeypatch.setattr(E, "_INTERPRETED_S", {"one_lane": 99.0, "lanes": 0.0})
+    monkeypatch.setattr(E, "AUTO_INTERPRET_S", 0.0)
+    r = S.simulate(load_scenario("paper", ["duration=5", "backend=osqp"]), 1)
+    assert r.info["engine"] == "interpreted"

@@ -20,8 +20,13 @@ The twin computes the same IEEE-754 operations in the same order as the compiled
 the same bit for bit; ``tests/test_interpreted.py`` checks that on every simulator mode,
 down to the bytes of the written files. Run the twin inside :func:`compiled_semantics`, so that
 numpy's scalars, like the compiled code, neither warn on ``inf - inf`` nor wrap an
-integer overflow with a warning. What still differs is only what the kernels never do on
-purpose: an out-of-bounds index raises ``IndexError`` instead of reading garbage.
+integer overflow with a warning. What still differs is where Python raises and compiled
+code does not: Python's ``math.exp`` and ``float ** float`` raise ``OverflowError``
+where numba gives ``inf`` (an extreme drag model), ``math.sqrt`` of a negative raises
+``ValueError`` where numba gives NaN, an out-of-bounds index raises ``IndexError``; and
+numpy's ``0.0 / 0.0`` is NaN where numba raises ``ZeroDivisionError``.
+:func:`cdqp.sim.simulate` undoes a chunk of periods that raised such an error and runs it
+compiled (``engine="auto"``) or says so (``engine="interpreted"``).
 
 Why: compiling the simulator takes 20-40 s on a first run, a paper run interpreted about
 1.5 s (``docs/simulator.md``, "Engines").
@@ -63,9 +68,10 @@ def u01_python(seed: int, i: int, k: int, j: int) -> float:
 def compiled_semantics() -> Any:
     """A context in which numpy scalar arithmetic behaves as numba's compiled code:
     overflow, underflow and invalid operations (``inf - inf``, ``0 * inf``) give their
-    IEEE-754 results silently, and a division by zero raises (numba's default
-    ``error_model="python"`` raises ``ZeroDivisionError``; numpy here
-    ``FloatingPointError``)."""
+    IEEE-754 results silently, and a finite number divided by zero raises (numba's
+    default ``error_model="python"`` raises ``ZeroDivisionError``; numpy here
+    ``FloatingPointError``). ``0 / 0`` is an invalid operation to numpy: NaN here, where
+    numba raises."""
     import numpy as np
 
     return np.errstate(divide="raise", over="ignore", under="ignore", invalid="ignore")

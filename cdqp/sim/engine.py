@@ -264,7 +264,7 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
     SimResult
     """
     wall0 = time.perf_counter()
-    from ..errors import ConfigError
+    from ..errors import CdqpError, ConfigError
 
     if not isinstance(engine, str) or engine not in ENGINES:
         raise ConfigError("engine", engine, f"must be one of {', '.join(ENGINES)}")
@@ -352,8 +352,11 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
     # here, outside the timed region)
     entry = LK.run_chunk_lanes if lanes else SK.run_chunk
     family = "lanes" if lanes else "one_lane"
+    # (a QP backend's run is the backend's solves: compiling the bookkeeping around them
+    # saves little, so auto compiles it only when that is free, i.e. cached)
     ran = ("compiled" if engine == "compiled" or (engine == "auto" and (
-        _compiled_ready(entry) or _INTERPRETED_S[family] >= AUTO_INTERPRET_S))
+        _compiled_ready(entry) or (not use_python
+                                   and _INTERPRETED_S[family] >= AUTO_INTERPRET_S)))
         else "interpreted")
     switched_at = -1
     sk, lk = (SK, LK) if ran == "compiled" else _interpreted_kernels()
@@ -380,28 +383,56 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
     sim_time = 0.0
     sim_cpu = 0.0
     k = 0
+    def chunk(sk: Any, lk: Any, k: int, k1: int) -> tuple[int, int]:
+        if use_python:
+            assert ctl is not None  # built above exactly when use_python
+            return _python_chunk(ctl, k, k1, vf, vi, sf, si, cnt, gl, c, cand, buf,
+                                 scenario, sk)
+        with _semantics(sk is not SK):
+            if lanes:
+                return lk.run_chunk_lanes(k, k1, vf, vi, sf, si, cnt, gl, c, lc, cand,
+                                          buf.ev_f, buf.ev_i, buf.rec_f, buf.rec_i,
+                                          buf.bufn, lcn, ls, exits)
+            return sk.run_chunk(k, k1, vf, vi, sf, si, cnt, gl, c, cand, buf.ev_f,
+                                buf.ev_i, buf.rec_f, buf.rec_i, buf.bufn, xf, xi)
+
     while k < n_steps:
         k1 = min(n_steps, k + chunk_steps)
         t0 = time.perf_counter()
         c0 = time.process_time()
-        if use_python:
-            assert ctl is not None  # built above exactly when use_python
-            k_next, reason = _python_chunk(ctl, k, k1, vf, vi, sf, si, cnt, gl, c,
-                                           cand, buf, scenario, sk)
-        elif lanes:
-            with _semantics(lk is not LK):
-                k_next, reason = lk.run_chunk_lanes(k, k1, vf, vi, sf, si, cnt, gl, c,
-                                                    lc, cand, buf.ev_f, buf.ev_i,
-                                                    buf.rec_f, buf.rec_i, buf.bufn, lcn,
-                                                    ls, exits)
+        if sk is SK:
+            k_next, reason = chunk(sk, lk, k, k1)
         else:
-            with _semantics(sk is not SK):
-                k_next, reason = sk.run_chunk(k, k1, vf, vi, sf, si, cnt, gl, c, cand,
-                                              buf.ev_f, buf.ev_i, buf.rec_f, buf.rec_i,
-                                              buf.bufn, xf, xi)
+            # what the chunk may change, to run it again compiled if Python's arithmetic
+            # raises where the compiled code carries on with inf or NaN
+            state = [vf, vi, sf, si, cnt, gl, buf.bufn, *((lcn, ls) if lanes else ())]
+            saved = [a.copy() for a in state]
+            try:
+                k_next, reason = chunk(sk, lk, k, k1)
+            except _PYTHON_ARITHMETIC as exc:
+                if isinstance(exc, CdqpError):  # (cdqp's own, e.g. a state's check)
+                    raise
+                if engine == "interpreted":
+                    raise ConfigError(
+                        "engine", engine, f"interpreted, Python's arithmetic raised "
+                        f"{type(exc).__name__} ({exc}) in the periods from t = "
+                        f"{k * p.dt:g} s on, where compiled code carries on with IEEE "
+                        "inf/NaN: run this scenario with engine='compiled' (or 'auto', "
+                        "which does so by itself)") from exc
+                for a, b in zip(state, saved, strict=True):
+                    a[...] = b  # (the chunk's partial effects undone)
+                sim_time += time.perf_counter() - t0
+                sim_cpu += time.process_time() - c0
+                _INTERPRETED_S[family] += sim_time
+                warm(k)
+                sk, lk = SK, LK
+                switched_at = k
+                t0 = time.perf_counter()
+                c0 = time.process_time()
+                k_next, reason = chunk(sk, lk, k, k1)
         sim_time += time.perf_counter() - t0
         sim_cpu += time.process_time() - c0
-        if (engine == "auto" and sk is not SK and k_next < n_steps
+        if (engine == "auto" and sk is not SK and not use_python and k_next < n_steps
                 and _INTERPRETED_S[family] + sim_time
                 + _projected_rest(sim_time, int(cnt[SK.C_VSTEPS]), int(cnt[SK.C_N]),
                                   n_steps - int(k_next)) > AUTO_INTERPRET_S):
@@ -507,6 +538,12 @@ def _interpreted_kernels() -> tuple[Any, Any]:
     return t[SK.__name__], t[LK.__name__]
 
 
+#: what Python's float arithmetic raises where numba's compiled code goes on with IEEE
+#: inf or NaN (``math.exp`` overflow, ``float ** float`` overflow, ``math.sqrt`` or
+#: ``math.log`` of a negative, numpy's division by zero under ``compiled_semantics``)
+_PYTHON_ARITHMETIC = (OverflowError, ValueError, FloatingPointError, ZeroDivisionError)
+
+
 def _semantics(interpreted: bool) -> Any:
     """:func:`cdqp._infra.interpreted.compiled_semantics` around interpreted kernel
     calls (a no-op context around compiled ones)."""
@@ -581,7 +618,8 @@ def _python_chunk(ctl: Controller, k0: int, k1: int, vf: np.ndarray, vi: np.ndar
     bookkeeping and motion by ``sk`` (:mod:`cdqp.sim._kernel` or its interpreted
     twin)."""
     from ..state import VehicleState
-    from ._decide import idm_accel
+
+    idm_accel = sk.idm_accel  # (the compiled one, or the interpreted twin's)
 
     communicated = scenario.predecessor == "communicated"
     idm = scenario.nominal == "idm"
