@@ -1279,8 +1279,11 @@ flow_ratio_builtin = compiled_flow_ratio
 
 
 # ---- compiled versions ---------------------------------------------------------------
+# (compiled code calls these, so that each is compiled once and cached, not once per
+# calling chain as a register_jitable function is; Python calls the plain functions)
 build_rows_nb = numba.njit(cache=True)(build_rows)
 decide_nb = numba.njit(cache=True)(decide)
+decide_filter_nb = numba.njit(cache=True)(decide_filter)
 
 
 #: codes of :func:`validate_batch` -> (field, rule)
@@ -1702,9 +1705,9 @@ def decide_sample(s, x, relaxed, tasks, nominal):
     violated, lo, hi, relaxed, g)``."""
     rows = build_rows_nb(s, x)
     if tasks < 0:
-        res = decide(rows, relaxed, s.leader_policy)
+        res = decide_nb(rows, relaxed, s.leader_policy)
     else:
-        res = decide_filter(rows, relaxed, tasks, nominal)
+        res = decide_filter_nb(rows, relaxed, tasks, nominal)
     a, status, role, act, dropped, cond, violated, lo, hi, rel = with_out_of_model(
         res, rows.oom)
     if a < s.a_min:

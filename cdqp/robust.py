@@ -219,11 +219,11 @@ robust_rows_nb = numba.njit(cache=True)(robust_rows)
 @register_jitable
 def decide_robust(s, u, x, a_own, age, a_actual, relaxed, tasks, nominal):
     """:func:`cdqp.kernel.decide_sample` on the robust rows (same results)."""
-    rows = robust_rows(s, u, x, a_own, age, a_actual)
+    rows = robust_rows_nb(s, u, x, a_own, age, a_actual)
     if tasks < 0:
-        res = K.decide(rows, relaxed, s.leader_policy)
+        res = K.decide_nb(rows, relaxed, s.leader_policy)
     else:
-        res = K.decide_filter(rows, relaxed, tasks, nominal)
+        res = K.decide_filter_nb(rows, relaxed, tasks, nominal)
     a, status, role, act, dropped, cond, violated, lo, hi, rel = K.with_out_of_model(
         res, rows.oom)
     if a < s.a_min:

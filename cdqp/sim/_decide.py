@@ -43,7 +43,7 @@ def decide_vehicle(s, v, has_ahead, gap, v_ahead, a_comm, p, s_exit, t_f, t, rel
     communicated. Returns ``(a, status, role, active, dropped, cond, relaxed_out, g)``.
     """
     rows = _rows(s, v, has_ahead, gap, v_ahead, a_comm, p, s_exit, t_f, t)
-    a, status, role, act, dropped, cond, _viol, _lo, _hi, rel = K.decide(
+    a, status, role, act, dropped, cond, _viol, _lo, _hi, rel = K.decide_nb(
         rows, relaxed, s.leader_policy)
     return a, status, role, act, dropped, cond, rel, rows.g
 
@@ -111,7 +111,7 @@ def filter_vehicle(s, v, has_ahead, gap, v_ahead, a_comm, p, s_exit, t_f, t, rel
     ``(a, status, role, active, dropped, cond, relaxed_out, g)``.
     """
     rows = _rows(s, v, has_ahead, gap, v_ahead, a_comm, p, s_exit, t_f, t)
-    res = K.decide_filter(rows, relaxed, tasks, nominal)
+    res = K.decide_filter_nb(rows, relaxed, tasks, nominal)
     a, status, role, act, dropped, cond, _viol, _lo, _hi, rel = K.with_out_of_model(
         res, rows.oom)
     return a, status, role, act, dropped, cond, rel, rows.g

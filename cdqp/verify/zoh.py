@@ -98,7 +98,7 @@ def filter_decide_nb(rows, nominal):
     """The safety filter of ``nominal`` [m/s^2] on built rows: hard rows only, no
     deadline (:func:`cdqp.kernel.decide_filter`, ``tasks = 0``), with the out-of-model
     conditions folded in (:func:`cdqp.kernel.with_out_of_model`)."""
-    return K.with_out_of_model(K.decide_filter(rows, False, 0, nominal), rows.oom)
+    return K.with_out_of_model(K.decide_filter_nb(rows, False, 0, nominal), rows.oom)
 
 
 @register_jitable
