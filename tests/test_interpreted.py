@@ -234,3 +234,5 @@ def test_auto_with_a_python_backend_does_not_compile_to_switch(monkeypatch):
     monkeypatch.setattr(E, "AUTO_INTERPRET_S", 0.0)
     r = S.simulate(load_scenario("paper", ["duration=5", "backend=osqp"]), 1)
     assert r.info["engine"] == "interpreted"
+    # (nor does its time, the backend's solves, count against the kernel's budget)
+    assert E._INTERPRETED_S == {"one_lane": 99.0, "lanes": 0.0}

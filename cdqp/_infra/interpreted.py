@@ -13,7 +13,7 @@ it is reachable through the globals of the roots), and in each copy
 * every plain function defined in the module is re-bound the same way (so what it calls
   is the copy's, never a dispatcher that would compile),
 * every reference to a module of the graph points at that module's copy,
-* the names in :data:`OVERRIDES` get their pure-Python equivalents.
+* every reference to an object :data:`OVERRIDES` names gets its pure-Python equivalent.
 
 The twin computes the same IEEE-754 operations in the same order as the compiled code
 (numba compiles without fast-math: no reassociation, no contraction), so the results are
@@ -176,7 +176,7 @@ def twin(*roots: str) -> dict[str, types.ModuleType]:
     for n in names:
         space = spaces[n]
         for attr, val in vars(sys.modules[n]).items():
-            if attr in ("__dict__", "__name__", "__doc__"):
+            if attr in ("__name__", "__doc__"):  # (the copy's own)
                 continue
             if id(val) in replace:
                 space[attr] = replace[id(val)]

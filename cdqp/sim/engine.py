@@ -30,7 +30,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from .. import kernel as K
-from .._infra.interpreted import ENGINES
+from .._infra.interpreted import ENGINES, compiled_semantics
 from ..params import FORMS, LEADER_POLICIES, PREDECESSOR_MODELS
 from . import _kernel as SK
 from . import _lanes as LK
@@ -255,9 +255,11 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
         first run, 20-40 s, then loaded from numba's cache); ``"interpreted"`` the same
         functions as plain Python (about 40 000 vehicle-steps/s, nothing compiled);
         ``"auto"`` (default) the compiled kernel when it is compiled or cached
-        already, else interpreted for as long as the rest of the run, interpreted, is
-        projected to take under :data:`AUTO_INTERPRET_S` — past that it compiles and
-        goes on compiled. ``SimResult.info["engine"]`` says which ran.
+        already, else interpreted while the time this process has spent interpreting
+        plus the rest of the run, projected, stays under :data:`AUTO_INTERPRET_S` —
+        past that (or where Python's arithmetic raises and compiled code would not) it
+        compiles and goes on compiled; with a QP backend it never compiles to switch.
+        ``SimResult.info["engine"]`` says which ran.
 
     Returns
     -------
@@ -358,8 +360,9 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
         _compiled_ready(entry) or (not use_python
                                    and _INTERPRETED_S[family] >= AUTO_INTERPRET_S)))
         else "interpreted")
+    interpreted = ran == "interpreted"
+    sk, lk = _interpreted_kernels() if interpreted else (SK, LK)
     switched_at = -1
-    sk, lk = (SK, LK) if ran == "compiled" else _interpreted_kernels()
 
     def warm(k: int) -> None:
         """Compile (or load) the kernel this run uses, before step ``k``."""
@@ -372,7 +375,21 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
                 SK.run_chunk(k, k, vf, vi, sf, si, cnt, gl, c, cand, buf.ev_f, buf.ev_i,
                              buf.rec_f, buf.rec_i, buf.bufn, xf, xi)
 
-    if ran == "compiled":
+    def chunk(k: int, k1: int) -> tuple[int, int]:
+        """Periods ``k .. k1 - 1`` with the engine of the moment."""
+        if use_python:
+            assert ctl is not None  # built above exactly when use_python
+            return _python_chunk(ctl, k, k1, vf, vi, sf, si, cnt, gl, c, cand, buf,
+                                 scenario, sk)
+        with _semantics(interpreted):
+            if lanes:
+                return lk.run_chunk_lanes(k, k1, vf, vi, sf, si, cnt, gl, c, lc, cand,
+                                          buf.ev_f, buf.ev_i, buf.rec_f, buf.rec_i,
+                                          buf.bufn, lcn, ls, exits)
+            return sk.run_chunk(k, k1, vf, vi, sf, si, cnt, gl, c, cand, buf.ev_f,
+                                buf.ev_i, buf.rec_f, buf.rec_i, buf.bufn, xf, xi)
+
+    if not interpreted:
         warm(0)
     bar = None
     if progress:
@@ -383,63 +400,50 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
     sim_time = 0.0
     sim_cpu = 0.0
     k = 0
-    def chunk(sk: Any, lk: Any, k: int, k1: int) -> tuple[int, int]:
-        if use_python:
-            assert ctl is not None  # built above exactly when use_python
-            return _python_chunk(ctl, k, k1, vf, vi, sf, si, cnt, gl, c, cand, buf,
-                                 scenario, sk)
-        with _semantics(sk is not SK):
-            if lanes:
-                return lk.run_chunk_lanes(k, k1, vf, vi, sf, si, cnt, gl, c, lc, cand,
-                                          buf.ev_f, buf.ev_i, buf.rec_f, buf.rec_i,
-                                          buf.bufn, lcn, ls, exits)
-            return sk.run_chunk(k, k1, vf, vi, sf, si, cnt, gl, c, cand, buf.ev_f,
-                                buf.ev_i, buf.rec_f, buf.rec_i, buf.bufn, xf, xi)
-
     while k < n_steps:
         k1 = min(n_steps, k + chunk_steps)
         t0 = time.perf_counter()
         c0 = time.process_time()
-        if sk is SK:
-            k_next, reason = chunk(sk, lk, k, k1)
+        raised = False
+        if not interpreted:
+            k_next, reason = chunk(k, k1)
         else:
             # what the chunk may change, to run it again compiled if Python's arithmetic
             # raises where the compiled code carries on with inf or NaN
             state = [vf, vi, sf, si, cnt, gl, buf.bufn, *((lcn, ls) if lanes else ())]
             saved = [a.copy() for a in state]
             try:
-                k_next, reason = chunk(sk, lk, k, k1)
+                k_next, reason = chunk(k, k1)
             except _PYTHON_ARITHMETIC as exc:
                 if isinstance(exc, CdqpError):  # (cdqp's own, e.g. a state's check)
                     raise
                 if engine == "interpreted":
                     raise ConfigError(
-                        "engine", engine, f"interpreted, Python's arithmetic raised "
+                        "engine", engine, f"Python's arithmetic raised "
                         f"{type(exc).__name__} ({exc}) in the periods from t = "
                         f"{k * p.dt:g} s on, where compiled code carries on with IEEE "
                         "inf/NaN: run this scenario with engine='compiled' (or 'auto', "
                         "which does so by itself)") from exc
-                for a, b in zip(state, saved, strict=True):
-                    a[...] = b  # (the chunk's partial effects undone)
-                sim_time += time.perf_counter() - t0
-                sim_cpu += time.process_time() - c0
-                _INTERPRETED_S[family] += sim_time
-                warm(k)
-                sk, lk = SK, LK
-                switched_at = k
-                t0 = time.perf_counter()
-                c0 = time.process_time()
-                k_next, reason = chunk(sk, lk, k, k1)
+                for arr, copy in zip(state, saved, strict=True):
+                    arr[...] = copy  # (the chunk's partial effects undone)
+                raised = True  # (the chunk again, compiled, below)
+                k_next, reason = k, SK.OK
         sim_time += time.perf_counter() - t0
         sim_cpu += time.process_time() - c0
-        if (engine == "auto" and sk is not SK and not use_python and k_next < n_steps
+        if interpreted and engine == "auto" and (raised or (
+                not use_python and k_next < n_steps
                 and _INTERPRETED_S[family] + sim_time
                 + _projected_rest(sim_time, int(cnt[SK.C_VSTEPS]), int(cnt[SK.C_N]),
-                                  n_steps - int(k_next)) > AUTO_INTERPRET_S):
-            _INTERPRETED_S[family] += sim_time
-            warm(int(k_next))  # the rest compiled: same arrays, same results
+                                  n_steps - int(k_next)) > AUTO_INTERPRET_S)):
+            # the rest compiled: same arrays, same results
+            if not use_python:
+                _INTERPRETED_S[family] += sim_time
+            warm(int(k_next))
+            interpreted = False
             sk, lk = SK, LK
             switched_at = int(k_next)
+            if raised:
+                continue
         if bar is not None:
             bar.update(k_next - k)
         k = int(k_next)
@@ -452,10 +456,10 @@ def simulate(scenario: Scenario, seed: int | np.random.Generator = 0, *,
             buf.flush(int(reason))
     if bar is not None:
         bar.close()
-    if sk is not SK:
+    if interpreted and not use_python:  # (a QP backend's solves are not the kernel's)
         _INTERPRETED_S[family] += sim_time
     # exits during the last period
-    with _semantics(sk is not SK):
+    with _semantics(interpreted):
         if lanes:
             lk.remove_exited_lanes(n_steps * p.dt, vf, vi, sf, si, cnt, buf.ev_f,
                                    buf.ev_i, buf.bufn, ls)
@@ -547,11 +551,7 @@ _PYTHON_ARITHMETIC = (OverflowError, ValueError, FloatingPointError, ZeroDivisio
 def _semantics(interpreted: bool) -> Any:
     """:func:`cdqp._infra.interpreted.compiled_semantics` around interpreted kernel
     calls (a no-op context around compiled ones)."""
-    if not interpreted:
-        return nullcontext()
-    from .._infra.interpreted import compiled_semantics
-
-    return compiled_semantics()
+    return compiled_semantics() if interpreted else nullcontext()
 
 
 def _compiled_ready(dispatcher: Any) -> bool:
