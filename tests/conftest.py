@@ -41,6 +41,8 @@ def pytest_collection_modifyitems(config, items):
         group = _GROUP_OF.get(item.path.name)
         if item.nodeid.startswith("tests/test_cli_bad_input.py::test_verify_report"):
             group = "verify"
+        if item.nodeid == "tests/test_startup.py::test_the_first_run_says_it_compiles":
+            group = "simulator"  # (it runs the compiled simulator)
         if group is not None:
             item.add_marker(pytest.mark.xdist_group(group))
 

@@ -40,7 +40,7 @@ def test_robustness_price(tmp_path):
     import csv
 
     _run("robustness_price.py", "--out", "price", "--seeds", "1", "--quick",
-         "--workers", "2", cwd=tmp_path)
+         "--workers", "1", cwd=tmp_path)
     rows = list(csv.DictReader((tmp_path / "price/price.csv").open()))
     assert len(rows) == 2 * 7  # 5 bounds (2 of them two ways) x 2 values
     assert all(int(r["collisions"]) == 0 and int(r["runs"]) == 1 for r in rows)

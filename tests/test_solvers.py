@@ -6,6 +6,7 @@ one table :data:`TOL` below.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -90,7 +91,11 @@ def _cases(n: int, seed: int) -> list[tuple[QP, float]]:
     return out
 
 
-CASES = _cases(1000, seed=20240601)
+@functools.cache
+def cases() -> list[tuple[QP, float]]:
+    """The 1000 final problems every backend solves (built on first use, not when the
+    module is collected: building them compiles the scalar kernel)."""
+    return _cases(1000, seed=20240601)
 
 
 @pytest.fixture(scope="module", params=BACKENDS)
@@ -112,10 +117,10 @@ def _agree(b: Backend, qp: QP, a_ref: float) -> bool:
 
 
 def test_agrees_with_closed_form_on_1000_states(backend):
-    ok = [_agree(backend, qp, a) for qp, a in CASES]
+    ok = [_agree(backend, qp, a) for qp, a in cases()]
     assert 1 - np.mean(ok) <= tol(backend.name, "fail_rate")
     # the oracle itself: the closed form backend solves the same QPs to the kernel's a
-    for qp, a in CASES[:200]:
+    for qp, a in cases()[:200]:
         assert CF.solve(qp).x[0] == pytest.approx(a, abs=1e-12)
 
 
@@ -294,7 +299,7 @@ class _Wrong(Backend):
 
 
 def test_wrong_answers_are_explicit_failures():
-    qp, _ = CASES[0]
+    qp, _ = cases()[0]
     sol = _Wrong().solve(qp)
     assert not sol.found and sol.status == "check_failed" and "violates" in sol.message
     ctl = Controller(PARAMS)
@@ -327,7 +332,7 @@ def test_compiled_one_variable_check_matches_the_general_check():
     rng = np.random.default_rng(4)
     kinds = {"": 0, "violates": 0, "stationarity": 0, "negative multiplier": 0,
              "complementarity": 0}
-    for qp, a in CASES[:300]:
+    for qp, a in cases()[:300]:
         m = qp.m
         for _ in range(4):
             x = np.array([a + rng.choice([0.0, 1e-9, 1e-3, -0.3])])
@@ -407,7 +412,7 @@ def test_proxqp_duality_gap_setting():
     assert abs(float(x[0]) - a) > 0.1  # qpsolvers' defaults: "success", 0.21 off
     sol = b.solve(qp)  # cdqp's settings: an explicit failure, never the wrong answer
     assert (not sol.found and sol.message) or abs(sol.x[0] - a) <= 1e-6
-    for qp, a in CASES[:200]:
+    for qp, a in cases()[:200]:
         sol = b.solve(qp)
         if sol.found:
             assert abs(sol.x[0] - a) <= 1e-6

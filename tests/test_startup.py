@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -60,31 +61,48 @@ def test_the_first_run_says_it_compiles(monkeypatch, capsys):
     from cdqp.sim import load_scenario
 
     sc = load_scenario("paper", ["duration=2"])
+    # (the compiled engine: under "auto" a process that has not compiled the kernel yet
+    # runs it interpreted, and only says so when it switches)
     monkeypatch.setattr(engine, "_kernel_cached", lambda d: False)
-    engine.simulate(sc, 0, compile_notice=True)
+    engine.simulate(sc, 0, compile_notice=True, engine="compiled")
     err = capsys.readouterr().err
     assert "compiling the simulator (first run only" in err and "done in" in err
-    engine.simulate(sc, 0, compile_notice=False)
+    engine.simulate(sc, 0, compile_notice=False, engine="compiled")
     assert capsys.readouterr().err == ""
     monkeypatch.setattr(engine, "_kernel_cached", lambda d: True)
-    engine.simulate(sc, 0, compile_notice=True)
+    engine.simulate(sc, 0, compile_notice=True, engine="compiled")
     assert capsys.readouterr().err == ""
 
 
 def test_kernel_cache_probe_reads_numba_index(tmp_path):
     """The probe says "not cached" for a cached kernel never compiled, and "cached" once
     it has run (a numba without the internals it reads would make it say "cached"
-    always: this test then fails)."""
+    always: this test then fails); and "not cached" again once the source changed (an
+    upgrade): numba's index for the function is still there, under the same name, but
+    stale, and numba compiles again."""
     import importlib.util
 
     from cdqp.sim.engine import _kernel_cached
 
     src = tmp_path / "probe_mod.py"
-    src.write_text("import numba\n\n@numba.njit(cache=True)\ndef f(x):\n"
-                   "    return x + 1.0\n", encoding="utf-8")
-    spec = importlib.util.spec_from_file_location("probe_mod", src)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+
+    def load(body: str):
+        src.write_text("import numba\n\n@numba.njit(cache=True)\ndef f(x):\n"
+                       f"    return {body}\n", encoding="utf-8")
+        spec = importlib.util.spec_from_file_location("probe_mod", src)
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+
+    mod = load("x + 1.0")
     assert not _kernel_cached(mod.f)
     assert mod.f(1.0) == 2.0
+    assert _kernel_cached(mod.f)
+    index = sorted(p.name for p in (tmp_path / "__pycache__").glob("*.nbi"))
+    st = src.stat()
+    mod = load("x + 2.0 * 1.0")  # another source, the same function name and line
+    os.utime(src, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    assert sorted(p.name for p in (tmp_path / "__pycache__").glob("*.nbi")) == index
+    assert not _kernel_cached(mod.f)
+    assert mod.f(1.0) == 3.0
     assert _kernel_cached(mod.f)

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager, nullcontext
@@ -569,14 +568,22 @@ def _projected_rest(spent_s: float, vehicle_steps: int, on_road: int,
 
 
 def _kernel_cached(dispatcher: Any) -> bool:
-    """Whether numba has an on-disk cache index for ``dispatcher`` (a first run, or one
-    after the kernel's source changed, has none and compiles)."""
+    """Whether numba's on-disk cache holds ``dispatcher`` for this source and machine.
+
+    numba keeps an index per function (its name and first line); the index is stale when
+    the source file changed since (numba then compiles again and overwrites it), and an
+    entry is only loaded when its bytecode hash and target match. A first run, or one
+    after an upgrade that changed the kernel's source, has no usable entry: not cached.
+    """
     try:
         cache = dispatcher._cache
-        return os.path.exists(os.path.join(cache._cache_path,
-                                           cache._cache_file._index_name))
+        index = cache._cache_file._load_index()  # {} if absent, stale or another numba
+        want = cache._index_key(None, dispatcher.targetctx.codegen())[1:]
     except AttributeError:  # a numba without these internals: say nothing
         return True
+    except Exception:  # an unreadable index: numba compiles again
+        return False
+    return any(key[1:] == want for key in index)
 
 
 @contextmanager
