@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 
 import numba
+import numpy as np
 
 from .. import kernel as K
 from .. import robust as R
@@ -252,13 +253,14 @@ def feasible_entry_speed(s, length, p0, v_draw, has_ahead, p_ahead, v_ahead, has
     if has_ahead and not _ahead_ok(s, length, p0, v_hi, p_ahead, v_ahead, lag):
         if not _ahead_ok(s, length, p0, v_lo, p_ahead, v_ahead, lag):
             return math.nan
-        hi = _bisect_end(s, length, p0, v_lo, v_hi, True, p_ahead, v_ahead, lag, 0.0)
+        hi = _bisect_end(s, length, p0, v_lo, v_hi, np.bool_(True), p_ahead, v_ahead,
+                         lag, 0.0)
     lo = v_lo
     if has_behind and not _behind_ok(s, length, p0, v_lo, p_behind, v_behind, lag,
                                      a_behind):
         if not _behind_ok(s, length, p0, v_hi, p_behind, v_behind, lag, a_behind):
             return math.nan
-        lo = _bisect_end(s, length, p0, v_hi, v_lo, False, p_behind, v_behind, lag,
+        lo = _bisect_end(s, length, p0, v_hi, v_lo, np.bool_(False), p_behind, v_behind, lag,
                          a_behind)
     if lo > hi:
         return math.nan

@@ -659,7 +659,7 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, c, ev_f, ev_i, rec_f, rec_i, bufn,
             vf[PT_ACC, i] += dt
             gl[G_PTIME] += dt
         else:
-            _flush_platoon(cnt, chain)
+            _flush_platoon(cnt, np.int64(chain))
             chain = 1
         if a - a_max > gl[G_A_OVER]:
             gl[G_A_OVER] = a - a_max
@@ -724,7 +724,7 @@ def step_pass(k, vf, vi, sf, si, cnt, gl, c, ev_f, ev_i, rec_f, rec_i, bufn,
         prev_v = v
         prev_aact = aact
         prev_id = vid
-    _flush_platoon(cnt, chain)
+    _flush_platoon(cnt, np.int64(chain))
     cnt[C_STEPS] += 1
 
 
@@ -738,8 +738,10 @@ def run_chunk(k0, k1, vf, vi, sf, si, cnt, gl, c, cand, ev_f, ev_i, rec_f, rec_i
         if reason != OK:
             return k, reason
         admit(k, vf, vi, sf, si, cnt, c, cand, ev_f, ev_i, bufn)
+        # (np.bool_: a literal False would compile step_pass a second time, for the
+        # literal, beside the bool the Python path passes)
         step_pass(k, vf, vi, sf, si, cnt, gl, c, ev_f, ev_i, rec_f, rec_i, bufn,
-                  xf, xi, False)
+                  xf, xi, np.bool_(False))
         k += 1
     return k, OK
 

@@ -166,9 +166,10 @@ def _entry_in_lane(c, j, n, vf, lane, p0, v0, adjust):
     va = vf[SK.V, ja] if has_a else 0.0
     pb = vf[SK.P, jb] if has_b else 0.0
     vb = vf[SK.V, jb] if has_b else 0.0
-    code = entry_code(c.s, L, p0, v0, has_a, pa, va, has_b, pb, vb)
+    code = entry_code(c.s, L, p0, v0, has_a, pa, va, has_b, pb, vb, 0.0, 0.0)
     if code != 0 and adjust:
-        v1 = _decide.feasible_entry_speed(c.s, L, p0, v0, has_a, pa, va, has_b, pb, vb)
+        v1 = _decide.feasible_entry_speed(c.s, L, p0, v0, has_a, pa, va, has_b, pb, vb,
+                                          0.0, 0.0)
         if v1 == v1:  # not NaN
             return 0, v1
     return code, v0
@@ -269,7 +270,7 @@ def admit_lanes(k, vf, vi, sf, si, cnt, c, lc, cand, ev_f, ev_i, bufn, lcn, ls):
 @numba.njit(cache=True)
 def _hard_hi(c, v, gap, v_ahead, a_msg, p, s_exit, t_f, t):
     """``(lo, hi)`` of a vehicle's hard rows with respect to one vehicle ahead."""
-    rows = _rows(c.s, v, True, gap, v_ahead, a_msg, p, s_exit, t_f, t)
+    rows = _rows(c.s, v, np.bool_(True), gap, v_ahead, a_msg, p, s_exit, t_f, t)
     return K.interval(rows.bounds, K.HARD_MASK)
 
 
@@ -287,9 +288,11 @@ def _deadline_ok(c, vf, j, v, p, s_exit, t_f, t, communicated):
         gap = vf[SK.P, j] - c.length - p
         va = vf[SK.V, j]
         a_msg = vf[SK.A, j] if communicated else math.nan
-        res = decide_vehicle(c.s, v, True, gap, va, a_msg, p, s_exit, t_f, t, False)
+        res = decide_vehicle(c.s, v, np.bool_(True), gap, va, a_msg, p, s_exit, t_f, t,
+                             np.bool_(False))
     else:
-        res = decide_vehicle(c.s, v, False, 0.0, 0.0, math.nan, p, s_exit, t_f, t, False)
+        res = decide_vehicle(c.s, v, np.bool_(False), 0.0, 0.0, math.nan, p, s_exit, t_f,
+                             t, np.bool_(False))
     return (res[5] >> K.INFEASIBLE4) & 1 == 0
 
 
@@ -445,7 +448,7 @@ def lane_decisions(k, vf, vi, cnt, c, lc, ev_f, ev_i, bufn, lcn, ls):
                                   vf[SK.P, j_a] if j_a >= 0 else 0.0,
                                   vf[SK.V, j_a] if j_a >= 0 else 0.0, j_b >= 0,
                                   vf[SK.P, j_b] if j_b >= 0 else 0.0,
-                                  vf[SK.V, j_b] if j_b >= 0 else 0.0)
+                                  vf[SK.V, j_b] if j_b >= 0 else 0.0, 0.0, 0.0)
                 if code != 0:
                     lcn[LC_REFUSED + reason] += 1
                     if reason == R_EXIT:
@@ -496,7 +499,7 @@ def decide_one(c, t, v, p, s_exit, t_f, relaxed, has_ahead, gap, v_a, a_a, has2,
             s, v, has_ahead, gap, v_a, a_msg, p, s_exit, t_f, t, relaxed)
     clamped = False
     if has2:
-        rows2 = _rows(s, v, True, gap2, v_a2, a_a2 if communicated else math.nan, p,
+        rows2 = _rows(s, v, np.bool_(True), gap2, v_a2, a_a2 if communicated else math.nan, p,
                       s_exit, t_f, t)
         lo2, hi2 = K.interval(rows2.bounds, K.HARD_MASK)
         if rows2.g > gval:
