@@ -770,9 +770,10 @@ def entry_feasible(scenario: Scenario | Params, position: float, speed: float,
     EntryDecision
     """
     p, settings = _entry_settings(scenario, form)
+    # (lag and a_behind passed, as the compiled callers do: one compiled signature)
     code = entry_code(settings, float(p.vehicle_length), float(position), float(speed),
                       ahead is not None, *(ahead or (0.0, 0.0)), behind is not None,
-                      *(behind or (0.0, 0.0)))
+                      *(behind or (0.0, 0.0)), 0.0, 0.0)
     return EntryDecision(code == 0, ENTRY_REASONS[code])
 
 
@@ -808,7 +809,7 @@ def entry_speed(scenario: Scenario | Params, position: float, speed: float,
     p, settings = _entry_settings(scenario, form)
     v = feasible_entry_speed(settings, float(p.vehicle_length), float(position),
                              float(speed), ahead is not None, *(ahead or (0.0, 0.0)),
-                             behind is not None, *(behind or (0.0, 0.0)))
+                             behind is not None, *(behind or (0.0, 0.0)), 0.0, 0.0)
     return None if math.isnan(v) else float(v)
 
 
