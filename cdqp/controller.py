@@ -32,18 +32,16 @@ True
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import math
-import os
 import time
 from collections.abc import Mapping
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from . import kernel as K
+from ._infra.threads import run_ranges
 from .drag import DragModel, ZabatDrag, check_assumption1
 from .errors import ParameterError, StateError
 from .params import FORMS, LEADER_POLICIES, PREDECESSOR_MODELS, Params, check_finite
@@ -1541,24 +1539,15 @@ def task_rows(tasks: int, role: int) -> int:
 
 #: below this many vehicles one thread is faster than two
 PARALLEL_MIN = 20_000
-_POOL: ThreadPoolExecutor | None = None
 
 
 def _run_chunked(kernel, n: int, args: tuple) -> list:
-    """Run a GIL-free ``kernel(start, stop, *args)`` over ``[0, n)`` on all cores.
+    """Run a GIL-free ``kernel(start, stop, *args)`` over ``[0, n)`` on all cores
+    (:func:`cdqp._infra.threads.run_ranges`; inline below :data:`PARALLEL_MIN`).
 
     Returns the kernel's return values, one per chunk, in index order.
     """
-    global _POOL
-    workers = os.cpu_count() or 1
-    if n < PARALLEL_MIN or workers == 1:
-        return [kernel(0, n, *args)]
-    if _POOL is None:
-        _POOL = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="cdqp")
-    edges = np.linspace(0, n, workers + 1).astype(np.int64)
-    futures = [_POOL.submit(kernel, int(a), int(b), *args)
-               for a, b in itertools.pairwise(edges)]
-    return [f.result() for f in futures]
+    return run_ranges(kernel, n, *args, min_chunk=PARALLEL_MIN // 2)
 
 
 def _mark_invalid(res: BatchResult, invalid: np.ndarray, raw: dict[str, np.ndarray],

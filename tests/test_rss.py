@@ -420,7 +420,7 @@ def test_every_public_function_documents_every_parameter():
     objs += [("RSSParams.safe_distance", RSSParams.safe_distance)]
     objs += [(n, getattr(VR, n)) for n in VR.__all__ if callable(getattr(VR, n))]
     objs += [("kernel_distance", RSS.kernel_distance), ("verify.rss.main", VR.main)]
-    assert any(name == "backup_min_margin" for name, _ in objs)  # a numba dispatcher
+    assert any(name == "backup_min_margin" for name, _ in objs)  # (over a compiled kernel)
     missing = []
     for name, obj in objs:
         fn = obj.__init__ if inspect.isclass(obj) else obj

@@ -6,4 +6,6 @@
   and swapped in whole (no half-written run).
 - :mod:`cdqp._infra.stdio`: captures the C-level output QP solvers print during timing
   loops, and counts it.
+- :mod:`cdqp._infra.threads`: runs a GIL-free compiled range kernel over ``[0, n)`` on
+  threads (the verifier's batch checks), bit-identical to one sequential call.
 """

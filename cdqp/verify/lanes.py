@@ -48,6 +48,7 @@ import numpy as np
 from .. import kernel as K
 from .. import robust as R
 from .._infra.numba_cache import invalidate_stale_cache
+from .._infra.threads import run_ranges
 from ..sim import _decide as D
 from . import zoh
 from .zoh import _u01
@@ -91,7 +92,7 @@ def condition_l(s, length, p0, v0, has_a, p_a, v_a, has_b, p_b, v_b):
     """Condition L: :func:`cdqp.sim._decide.entry_code` of the changer at ``(p0, v0)``
     with the new vehicle ahead and the new follower (0: admit; 2: fails w.r.t. the
     vehicle ahead, 3: for the follower) — the shipped test, the one under check."""
-    return D.entry_code(s, length, p0, v0, has_a, p_a, v_a, has_b, p_b, v_b)
+    return D.entry_code(s, length, p0, v0, has_a, p_a, v_a, has_b, p_b, v_b, 0.0, 0.0)
 
 
 @numba.njit(cache=True)
@@ -186,12 +187,13 @@ def backup_min_gap(v, gap, v_p, brake, brake_ahead, v_min, dt, zoh_hold, n_grid)
     return best
 
 
-@numba.njit(cache=True, parallel=True)
-def _bruteforce_kernel(s, s_comm, length, v_c, v_a, gap_a, has_a, v_b, gap_b, has_b,
-                       zoh_hold, n_grid, seed, code, marg_a, marg_b, empty):
+@numba.njit(cache=True, nogil=True)
+def _bruteforce_kernel(start, stop, s, s_comm, length, v_c, v_a, gap_a, has_a, v_b, gap_b,
+                       has_b, zoh_hold, n_grid, seed, code, marg_a, marg_b, empty):
+    """Configurations ``start <= i < stop`` (:func:`cdqp._infra.threads.run_ranges`)."""
     A = -s.a_min
     B = -s.a_min_ahead
-    for i in numba.prange(v_c.shape[0]):
+    for i in range(start, stop):
         code[i] = condition_l(s, length, 0.0, v_c[i], has_a[i], length + gap_a[i],
                               v_a[i], has_b[i], -length - gap_b[i], v_b[i])
         lo_own = hard_lo(s, v_c[i])
@@ -330,9 +332,9 @@ def bruteforce_condition_l(p: Any, drag: Any, n: int, *, form: str = "sampled",
     marg_a = np.full(n, np.inf)
     marg_b = np.full(n, np.inf)
     empty = np.zeros(n, np.int64)
-    _bruteforce_kernel(s, s_comm, float(length), v_c, v_a, gap_a, has_a, v_b, gap_b,
-                       has_b, sampled, int(n_grid), int(seed), code, marg_a,
-                       marg_b, empty)
+    run_ranges(_bruteforce_kernel, n, s, s_comm, float(length), v_c, v_a, gap_a, has_a,
+               v_b, gap_b, has_b, sampled, int(n_grid), int(seed), code, marg_a, marg_b,
+               empty)
     bad_a = has_a & ((marg_a < -GAP_TOL) | ((empty & 3) != 0))
     bad_b = has_b & ((marg_b < -GAP_TOL) | ((empty & 12) != 0))
     acc = code == 0
@@ -555,7 +557,7 @@ def _road(s, r, n_steps, seed, mode, p_try, p_exit, lc_max, hard_brake, cnt):
     order = np.zeros(MAXV, np.int64)
     length = 5.0 if _u01(seed, r, 0, 0) < 0.5 else 0.0
     nl = 2 if _u01(seed, r, 0, 1) < 0.5 else 3
-    n = 0
+    n = np.int64(0)  # (a literal 0 would compile _ahead_in and _behind_in twice)
     c = 0.5 * A * dt
     for q in range(nl):
         nv = 2 + int(3.0 * _u01(seed, r, 0, 2 + q))
@@ -663,7 +665,7 @@ def _road(s, r, n_steps, seed, mode, p_try, p_exit, lc_max, hard_brake, cnt):
             if two:
                 j2 = _ahead_in(frm[i], i, n, p, lane, frm, alive)
                 if j2 >= 0:
-                    rows2 = _pair_rows(s, v[i], True, p[j2] - length - p[i], v[j2],
+                    rows2 = _pair_rows(s, v[i], np.bool_(True), p[j2] - length - p[i], v[j2],
                                        a[j2] if comm else math.nan)
                     _lo, hi2 = K.interval(rows2.bounds, K.HARD_MASK)
                     lo2 = lo1
@@ -689,7 +691,7 @@ def _road(s, r, n_steps, seed, mode, p_try, p_exit, lc_max, hard_brake, cnt):
                 ai = lo1 + (hi1 - lo1) * _u01(seed, r, kk, 16 * i + 6)
             else:
                 res = D.decide_vehicle(s, v[i], has1, gap1, va1, ac1, p[i], p[i] - 1.0,
-                                       0.0, 0.0, False)
+                                       0.0, 0.0, np.bool_(False))
                 ai = res[0]
                 if res[1] == _EMERGENCY:
                     flags |= F_EMERG
@@ -728,11 +730,11 @@ def _road(s, r, n_steps, seed, mode, p_try, p_exit, lc_max, hard_brake, cnt):
     return flags, mm
 
 
-@numba.njit(cache=True, parallel=True)
-def _rollouts_kernel(s, n_steps, seed, mode, p_try, p_exit, lc_max, hard_brake, flags,
-                     min_margin, counts):
-    for r_ in numba.prange(flags.shape[0]):
-        r = np.int64(r_)  # (one signature: a parallel loop's index is uint64)
+@numba.njit(cache=True, nogil=True)
+def _rollouts_kernel(start, stop, s, n_steps, seed, mode, p_try, p_exit, lc_max, hard_brake,
+                     flags, min_margin, counts):
+    """Roads ``start <= r < stop`` (:func:`cdqp._infra.threads.run_ranges`)."""
+    for r in range(start, stop):  # (int64 start, stop: r is int64, _road has one signature)
         f, mm = _road(s, r, n_steps, seed, mode, p_try, p_exit, lc_max, hard_brake,
                       counts[r])
         flags[r] = f
@@ -778,8 +780,8 @@ def lane_rollouts(p: Any, drag: Any, roads: int, *, predecessor: str = "communic
     mm = np.full(roads, np.inf)
     counts = np.zeros((roads, len(COUNT_NAMES)), np.int64)
     hard = p.a_min_ahead_value < p.a_min
-    _rollouts_kernel(s, int(steps), int(seed), int(mode), float(p_try), float(p_exit),
-                     int(lc_max), bool(hard), flags, mm, counts)
+    run_ranges(_rollouts_kernel, roads, s, int(steps), int(seed), int(mode), float(p_try),
+               float(p_exit), int(lc_max), bool(hard), flags, mm, counts)
     tot = counts.sum(axis=0)
     return {"flags": flags, "min_margin": mm,
             "counts": {k: int(x) for k, x in zip(COUNT_NAMES, tot, strict=True)},

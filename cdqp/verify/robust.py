@@ -35,6 +35,7 @@ import numpy as np
 from .. import kernel as K
 from .. import robust as R
 from .._infra.numba_cache import invalidate_stale_cache
+from .._infra.threads import run_ranges
 from ..params import Params
 from ..uncertainty import Uncertainty
 from .zoh import _u01
@@ -168,9 +169,10 @@ def _roll_state(i, s, u_model, gap_err, speed_err, own_err, delay, lag, loss, er
             s.a_min + (s.a_max - s.a_min) * _u01(seed, i, k, 10))
         x = K.Sample(v_m, True, gap_m, vp_m, a_msg, 0.0, False, 0.0, 0.0, 0.0, 0.0)
         if robust:
-            res = R.decide_robust(s, u_model, x, a, age, a_act, False, 0, nominal)
+            res = R.decide_robust(s, u_model, x, a, age, a_act, np.bool_(False), np.int64(0),
+                                  nominal)
         else:
-            res = K.decide_sample(s, x, False, 0, nominal)
+            res = K.decide_sample(s, x, np.bool_(False), np.int64(0), nominal)
         u_f = res[0]
         cond = res[5]
         if (cond >> K.HARD_INFEASIBLE) & 1:
@@ -233,10 +235,11 @@ def _roll_state(i, s, u_model, gap_err, speed_err, own_err, delay, lag, loss, er
     n_done[i] = n_steps
 
 
-@numba.njit(cache=True, parallel=True)
-def _rollouts(s, u_model, gap_err, speed_err, own_err, delay, lag, loss, err_mode,
-              delay_worst, robust, bias, v0, a0, vp0, ap0, gap0, n_steps, seed, min_slack,
-              n_viol, n_empty, n_yield, n_done, first_bad, min_speed, n_emerg, n_left):
+@numba.njit(cache=True, nogil=True)
+def _rollouts(start, stop, s, u_model, gap_err, speed_err, own_err, delay, lag, loss,
+              err_mode, delay_worst, robust, bias, v0, a0, vp0, ap0, gap0, n_steps, seed,
+              min_slack, n_viol, n_empty, n_yield, n_done, first_bad, min_speed, n_emerg,
+              n_left):
     """Roll every initial state ``i`` for ``n_steps`` periods; per state: the smallest
     true ``gap - delta`` seen [m], the periods with a violation, with an empty row set
     (``hard_infeasible``), with the speed floor yielding, and the periods run; the
@@ -244,14 +247,14 @@ def _rollouts(s, u_model, gap_err, speed_err, own_err, delay, lag, loss, err_mod
     (``n_emerg``, ``n_left``: both 0 under Theorem R);
     ``first_bad[i]`` the first bad period's inputs (period, measured ``v, gap, v_ahead``,
     own ``a``, message command, age, actual, true ``v, gap, v_ahead``; NaN if none), to
-    replay it."""
-    n = v0.shape[0]
+    replay it. The states ``start <= i < stop`` (:func:`cdqp._infra.threads.run_ranges`
+    runs the ranges on threads)."""
     # (a longer delay than the buffer holds: a lost message)
     nbuf = min(math.ceil(delay / s.dt), n_steps) + 2
-    for i in numba.prange(n):
-        # (one compiled function per state, its index int64: the parallel loop's own
-        # body stays small, and what it calls is compiled once, not for two index types)
-        _roll_state(np.int64(i), s, u_model, gap_err, speed_err, own_err, delay, lag, loss,
+    for i in range(start, stop):
+        # (one compiled function per state, its index int64 as start and stop are: the
+        # loop's own body stays small, and what it calls is compiled for one index type)
+        _roll_state(i, s, u_model, gap_err, speed_err, own_err, delay, lag, loss,
                     err_mode, delay_worst, robust, bias, v0, a0, vp0, ap0, gap0, n_steps,
                     seed, nbuf, min_slack, n_viol, n_empty, n_yield, n_done, first_bad,
                     min_speed, n_emerg, n_left)
@@ -373,12 +376,12 @@ def robust_rollouts(params: Params, model: Uncertainty, *, true: Uncertainty | N
     min_speed = np.empty(states)
     n_emerg = np.empty(states, np.int64)
     n_left = np.empty(states, np.int64)
-    _rollouts(s, model.packed_at(params.dt), true.gap_error, true.speed_error,
-              float(true.packed()[4]), true.comm_delay, true.actuator_lag, float(loss),
-              ERR_MODES.index(errors), bool(delay_worst), bool(robust),
-              float(announce_bias), v, a, vp, ap, gap,
-              int(steps), int(seed), min_slack, n_viol, n_empty, n_yield, n_done, first_bad,
-              min_speed, n_emerg, n_left)
+    run_ranges(_rollouts, states, s, model.packed_at(params.dt), true.gap_error,
+               true.speed_error, float(true.packed()[4]), true.comm_delay,
+               true.actuator_lag, float(loss), ERR_MODES.index(errors), bool(delay_worst),
+               bool(robust), float(announce_bias), v, a, vp, ap, gap,
+               int(steps), int(seed), min_slack, n_viol, n_empty, n_yield, n_done,
+               first_bad, min_speed, n_emerg, n_left)
     worst = float(min_slack.min()) if states else math.inf
     return RobustRollouts(states, int(n_done.sum()), int(n_viol.sum()),
                           int((n_viol > 0).sum()), int(n_empty.sum()), int(n_yield.sum()),

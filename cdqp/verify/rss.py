@@ -34,6 +34,7 @@ import numpy as np
 
 from .. import kernel as K
 from .._infra.numba_cache import invalidate_stale_cache
+from .._infra.threads import run_ranges
 from ..rss import kernel_distance, response_excess, rss_safe_distance
 
 if TYPE_CHECKING:  # checks.py may import this module to register check_rss
@@ -109,8 +110,31 @@ def sample_rss_states(n: int, seed: int, base: Any, dts: tuple[float, ...]
             "delta": np.full(n, float(base.delta))}
 
 
-@numba.njit(cache=True, parallel=True)
-def backup_min_margin(v, gap, v_front, brake, brake_ahead, dt, delta):  # pragma: no cover
+@numba.njit(cache=True, nogil=True)  # pragma: no cover
+def _backup_min_margin_range(start, stop, v, gap, v_front, brake, brake_ahead, dt, delta,
+                             out):
+    """:func:`backup_min_margin` of the states ``start <= i < stop``, into ``out[i]``."""
+    for i in range(start, stop):
+        x = v[i]
+        s = gap[i]
+        y = v_front[i]
+        h = dt[i]
+        low = s - delta[i]
+        while x > 0.0:
+            a = max(-brake[i], -x / h)
+            mg = K.period_min_gap(s, x, a, y, -brake_ahead[i], 0.0, h) - delta[i]
+            low = min(low, mg)
+            disp, y_end = K.predecessor_step(y, -brake_ahead[i], h, 0.0, brake_ahead[i],
+                                             True)
+            s += disp - (x * h + 0.5 * a * h * h)
+            x = x + a * h
+            if x <= 1e-12 * v[i]:
+                x = 0.0
+            y = y_end
+        out[i] = low
+
+
+def backup_min_margin(v, gap, v_front, brake, brake_ahead, dt, delta):
     """Smallest ``gap - delta`` [m] at any instant (between samples too) while the
     follower applies cdqp's backup ``max(-brake, -v/dt)`` held per period and the
     vehicle ahead brakes at ``brake_ahead`` to a standstill (``v_min = 0``); until the
@@ -138,27 +162,16 @@ def backup_min_margin(v, gap, v_front, brake, brake_ahead, dt, delta):  # pragma
     -------
     numpy.ndarray
         The smallest ``gap - delta`` [m] of each rollout.
+
+    Notes
+    -----
+    The compiled ``_backup_min_margin_range`` over index ranges on threads
+    (:func:`cdqp._infra.threads.run_ranges`; one output per state).
     """
     n = v.size
     out = np.empty(n)
-    for i in numba.prange(n):
-        x = v[i]
-        s = gap[i]
-        y = v_front[i]
-        h = dt[i]
-        low = s - delta[i]
-        while x > 0.0:
-            a = max(-brake[i], -x / h)
-            mg = K.period_min_gap(s, x, a, y, -brake_ahead[i], 0.0, h) - delta[i]
-            low = min(low, mg)
-            disp, y_end = K.predecessor_step(y, -brake_ahead[i], h, 0.0, brake_ahead[i],
-                                             True)
-            s += disp - (x * h + 0.5 * a * h * h)
-            x = x + a * h
-            if x <= 1e-12 * v[i]:
-                x = 0.0
-            y = y_end
-        out[i] = low
+    run_ranges(_backup_min_margin_range, n, v, gap, v_front, brake, brake_ahead, dt, delta,
+               out)
     return out
 
 

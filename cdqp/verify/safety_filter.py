@@ -42,6 +42,7 @@ from numba.extending import register_jitable
 
 from .. import kernel as K
 from .._infra.numba_cache import invalidate_stale_cache
+from .._infra.threads import run_ranges
 from . import zoh
 from .zoh import piece_min
 
@@ -266,17 +267,12 @@ def _project_one(pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps, 
     return bits, a, best, n_feas, cut, a < a_min or a > a_max
 
 
-@numba.njit(cache=True, parallel=True)
-def projection_kernel(pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps, v, gap,
-                      vp, a_ahead, nominal, n_grid, answer_offset, out_bits, out_a, out_best,
-                      out_feasible, out_in_step_cut, out_outside):
-    """Filter answer vs. brute force per state (see :func:`check_projection`).
-
-    ``out_in_step_cut[i]``: grid points that pass the speed and end-of-period tests but
-    fail the in-period gap test (the ``safety_in_step`` row's own contribution);
-    ``out_outside[i]``: the answer is outside ``[a_min, a_max]`` at all (by rounding).
-    """
-    for i in numba.prange(v.shape[0]):
+@numba.njit(cache=True, nogil=True)
+def _projection_range(start, stop, pred_model, v_min, v_max, a_min, a_max, delta, dt,
+                      safety_eps, v, gap, vp, a_ahead, nominal, n_grid, answer_offset,
+                      out_bits, out_a, out_best, out_feasible, out_in_step_cut, out_outside):
+    """:func:`projection_kernel` on the states ``start <= i < stop``."""
+    for i in range(start, stop):
         r = _project_one(pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps,
                          v[i], gap[i], vp[i], a_ahead[i], nominal[i], n_grid,
                          answer_offset)
@@ -286,6 +282,22 @@ def projection_kernel(pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_
         out_feasible[i] = r[3]
         out_in_step_cut[i] = r[4]
         out_outside[i] = r[5]
+
+
+def projection_kernel(pred_model, v_min, v_max, a_min, a_max, delta, dt, safety_eps, v, gap,
+                      vp, a_ahead, nominal, n_grid, answer_offset, out_bits, out_a, out_best,
+                      out_feasible, out_in_step_cut, out_outside):
+    """Filter answer vs. brute force per state (see :func:`check_projection`).
+
+    ``out_in_step_cut[i]``: grid points that pass the speed and end-of-period tests but
+    fail the in-period gap test (the ``safety_in_step`` row's own contribution);
+    ``out_outside[i]``: the answer is outside ``[a_min, a_max]`` at all (by rounding).
+    The compiled ``_projection_range`` over index ranges on threads
+    (:func:`cdqp._infra.threads.run_ranges`; per-state outputs).
+    """
+    run_ranges(_projection_range, v.shape[0], pred_model, v_min, v_max, a_min, a_max,
+               delta, dt, safety_eps, v, gap, vp, a_ahead, nominal, n_grid, answer_offset,
+               out_bits, out_a, out_best, out_feasible, out_in_step_cut, out_outside)
 
 
 def sample_projection_states(n, params, *, seed=0):
@@ -499,7 +511,20 @@ def _judge_one(pred_model, v_min, v_max, a_min, a_max, delta, dt, vi, gi, pi, aa
     return bits, cls, mb - delta, mf - delta
 
 
-@numba.njit(cache=True, parallel=True)
+@numba.njit(cache=True, nogil=True)
+def _out_of_model_range(start, stop, pred_model, v_min, v_max, a_min, a_max, delta, dt, v,
+                        gap, vp, a_ahead, a, status, cond, out_bits, out_class,
+                        out_margin_brake, out_margin_filter):
+    """:func:`out_of_model_kernel` on the states ``start <= i < stop``."""
+    for i in range(start, stop):
+        r = _judge_one(pred_model, v_min, v_max, a_min, a_max, delta, dt, v[i], gap[i],
+                       vp[i], a_ahead[i], a[i], status[i], cond[i])
+        out_bits[i] |= r[0]
+        out_class[i] = r[1]
+        out_margin_brake[i] = r[2]
+        out_margin_filter[i] = r[3]
+
+
 def out_of_model_kernel(pred_model, v_min, v_max, a_min, a_max, delta, dt, v, gap, vp,
                         a_ahead, a, status, cond, out_bits, out_class, out_margin_brake,
                         out_margin_filter):
@@ -517,15 +542,13 @@ def out_of_model_kernel(pred_model, v_min, v_max, a_min, a_max, delta, dt, v, ga
     keeps, the state is flagged ``emergency_keeps_speed_min`` (a finding, not a
     violation). ``out_margin_brake`` / ``out_margin_filter``: the smallest
     ``gap - delta`` [m] over the period with ``max(a_min, -v/dt)`` / the filter's action.
-    ``out_bits`` is or-ed into (it may hold ``raised`` already).
+    ``out_bits`` is or-ed into (it may hold ``raised`` already). The compiled
+    ``_out_of_model_range`` over index ranges on threads
+    (:func:`cdqp._infra.threads.run_ranges`; per-state outputs).
     """
-    for i in numba.prange(v.shape[0]):
-        r = _judge_one(pred_model, v_min, v_max, a_min, a_max, delta, dt, v[i], gap[i],
-                       vp[i], a_ahead[i], a[i], status[i], cond[i])
-        out_bits[i] |= r[0]
-        out_class[i] = r[1]
-        out_margin_brake[i] = r[2]
-        out_margin_filter[i] = r[3]
+    run_ranges(_out_of_model_range, v.shape[0], pred_model, v_min, v_max, a_min, a_max,
+               delta, dt, v, gap, vp, a_ahead, a, status, cond, out_bits, out_class,
+               out_margin_brake, out_margin_filter)
 
 
 def sample_out_of_model(n, params, *, seed=0):

@@ -27,6 +27,7 @@ import numpy as np
 
 from .. import kernel as K
 from .._infra.numba_cache import invalidate_stale_cache
+from .._infra.threads import run_ranges
 from .zoh import (
     FLAG_EMERGENCY,
     FLAG_EMPTY,
@@ -127,13 +128,14 @@ def _platoon_one(s, v, gap, vp, n_steps, tol_v, tol_gap):
     formed = -1
     while k < n_steps:
         # the leader decides first (nobody ahead of it)
-        a_l = K.decide_nb(K.build_rows_nb(s, K.sample(vp)), False, leader_policy)[0]
+        a_l = K.decide_nb(K.build_rows_nb(s, K.sample(vp)), np.bool_(False),
+                          leader_policy)[0]
         if a_l > 1e-12:
             flags |= FLAG_LEMMA1
         a_comm = a_l if communicated else math.nan
         ratio = K.flow_ratio_builtin(s.drag_code, s.mp0, s.mp1, s.mp2, s.mp3, v, gap)
         rows = K.build_rows_nb(s, K.sample(v, True, gap, vp, a_comm, ratio))
-        res = K.decide_nb(rows, False, leader_policy)
+        res = K.decide_nb(rows, np.bool_(False), leader_policy)
         a = res[0]
         if res[1] == K.EMERGENCY:
             flags |= FLAG_EMERGENCY
@@ -163,10 +165,11 @@ def _platoon_one(s, v, gap, vp, n_steps, tol_v, tol_gap):
     return flags, formed, min_margin, min_vhat, v - vp, gap - delta
 
 
-@numba.njit(cache=True, parallel=True)
-def _platoon_kernel(s, v0, gap0, vp0, n_steps, tol_v, tol_gap, out_flags, out_formed,
-                    out_min_margin, out_min_vhat, out_vhat_end, out_gap_end):
-    for i in numba.prange(v0.shape[0]):
+@numba.njit(cache=True, nogil=True)
+def _platoon_kernel(start, stop, s, v0, gap0, vp0, n_steps, tol_v, tol_gap, out_flags,
+                    out_formed, out_min_margin, out_min_vhat, out_vhat_end, out_gap_end):
+    """States ``start <= i < stop`` (:func:`cdqp._infra.threads.run_ranges`)."""
+    for i in range(start, stop):
         r = _platoon_one(s, v0[i], gap0[i], vp0[i], n_steps, tol_v, tol_gap)
         out_flags[i] = r[0]
         out_formed[i] = r[1]
@@ -214,12 +217,12 @@ def check_theorem2(params, drag, v, gap, v_ahead, *, predecessor="communicated",
     s = K.make_settings(p, drag, FORMS.index("sampled"),
                         PREDECESSOR_MODELS.index(predecessor),
                         LEADER_POLICIES.index(leader_policy))
-    _platoon_kernel(s, np.ascontiguousarray(v, dtype=float),
-                    np.ascontiguousarray(gap, dtype=float),
-                    np.ascontiguousarray(v_ahead, dtype=float),
-                    math.ceil(horizon / p.dt), float(tol_v), float(tol_gap),
-                    out["flags"], out["formed"], out["min_margin"], out["min_vhat"],
-                    out["vhat_end"], out["gap_end"])
+    run_ranges(_platoon_kernel, n, s, np.ascontiguousarray(v, dtype=float),
+               np.ascontiguousarray(gap, dtype=float),
+               np.ascontiguousarray(v_ahead, dtype=float),
+               math.ceil(horizon / p.dt), float(tol_v), float(tol_gap),
+               out["flags"], out["formed"], out["min_margin"], out["min_vhat"],
+               out["vhat_end"], out["gap_end"])
     return out
 
 
@@ -271,20 +274,21 @@ def _feasible_point(bounds, mask, cands, n_c, tol):
     return False
 
 
-@numba.njit(cache=True, parallel=True)
-def bruteforce_kernel(s, v, gap, v_ahead, a_ahead, has_dl, position, exit_position,
-                      deadline, t, n_grid, out_ctl_bits, out_brute_bits, out_brute_infeasible):
-    """Per state: the controller's conflict bits, brute-force's, and brute feasibility."""
+@numba.njit(cache=True, nogil=True)
+def _bruteforce_range(start, stop, s, v, gap, v_ahead, a_ahead, has_dl, position,
+                      exit_position, deadline, t, n_grid, out_ctl_bits, out_brute_bits,
+                      out_brute_infeasible):
+    """:func:`bruteforce_kernel` on the states ``start <= i < stop``."""
     a_min = s.a_min
     a_max = s.a_max
     tol = K.FEAS_TOL
-    for i in numba.prange(v.shape[0]):
+    for i in range(start, stop):
         ratio = K.flow_ratio_builtin(s.drag_code, s.mp0, s.mp1, s.mp2, s.mp3, v[i], gap[i])
         rows = K.build_rows_nb(s, K.Sample(v[i], True, gap[i], v_ahead[i], a_ahead[i],
                                            ratio, has_dl[i], position[i], exit_position[i],
                                            deadline[i], t[i]))
         bounds = rows.bounds
-        res = K.decide_nb(rows, False, 0)
+        res = K.decide_nb(rows, np.bool_(False), np.int64(0))
         out_ctl_bits[i] = res[5] & CONFLICT_BITS
         present = 0
         for r in range(K.N_ROWS):
@@ -322,6 +326,19 @@ def bruteforce_kernel(s, v, gap, v_ahead, a_ahead, has_dl, position, exit_positi
                         bits |= pair_condition(lo_k, hi_k)
         out_brute_bits[i] = bits
         out_brute_infeasible[i] = infeasible or bits != 0
+
+
+def bruteforce_kernel(s, v, gap, v_ahead, a_ahead, has_dl, position, exit_position,
+                      deadline, t, n_grid, out_ctl_bits, out_brute_bits, out_brute_infeasible):
+    """Per state: the controller's conflict bits, brute-force's, and brute feasibility.
+
+    The compiled ``_bruteforce_range`` over index ranges on threads
+    (:func:`cdqp._infra.threads.run_ranges`; per-state outputs: the same bits whatever
+    the thread count).
+    """
+    run_ranges(_bruteforce_range, v.shape[0], s, v, gap, v_ahead, a_ahead, has_dl,
+               position, exit_position, deadline, t, n_grid, out_ctl_bits, out_brute_bits,
+               out_brute_infeasible)
 
 
 def _deadline_states(n, params, rng, v):

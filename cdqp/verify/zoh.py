@@ -1,7 +1,8 @@
 r"""Compiled sampled-time rollouts: the controller's rows applied under zero-order hold.
 
 One call rolls N two-vehicle states (a follower and the vehicle ahead) forward for up to
-``n_steps`` control periods, in parallel over the cores (``numba.prange``). Each period:
+``n_steps`` control periods, in parallel over the cores (a ``nogil`` kernel over index
+ranges on threads, :func:`cdqp._infra.threads.run_ranges`). Each period:
 
 1. the vehicle ahead picks its motion over the period (a *profile*: acceleration ``a1``
    for ``s`` seconds then ``a2`` for ``dt - s``; the scenario says how, see
@@ -38,6 +39,7 @@ from numba.extending import register_jitable
 
 from .. import kernel as K
 from .._infra.numba_cache import invalidate_stale_cache
+from .._infra.threads import run_ranges
 
 # numba's cache does not see changes in the functions a kernel calls from other modules;
 # drop this module's cache when cdqp/kernel.py (or this file) changed since it was built
@@ -98,7 +100,8 @@ def filter_decide_nb(rows, nominal):
     """The safety filter of ``nominal`` [m/s^2] on built rows: hard rows only, no
     deadline (:func:`cdqp.kernel.decide_filter`, ``tasks = 0``), with the out-of-model
     conditions folded in (:func:`cdqp.kernel.with_out_of_model`)."""
-    return K.with_out_of_model(K.decide_filter_nb(rows, False, 0, nominal), rows.oom)
+    return K.with_out_of_model(K.decide_filter_nb(rows, np.bool_(False), np.int64(0), nominal),
+                               rows.oom)
 
 
 @register_jitable
@@ -412,7 +415,7 @@ def _roll_one(i, form, pred_model, scenario, leader_policy, v_min, v_max, a_min,
                 step_flags |= FLAG_STATUS
         else:
             a, status, _role, _act, _dropped, _cond, _violated, _lo, _hi, _rel = \
-                K.decide_nb(K.with_bounds(rows, bounds), False, leader_policy)
+                K.decide_nb(K.with_bounds(rows, bounds), np.bool_(False), leader_policy)
             if a > 1e-12:
                 step_flags |= FLAG_LEMMA1
         if status == K.EMERGENCY:
@@ -455,16 +458,15 @@ def _roll_one(i, form, pred_model, scenario, leader_policy, v_min, v_max, a_min,
             min_width)
 
 
-@numba.njit(cache=True, parallel=True)
-def _rollout_kernel(form, pred_model, scenario, leader_policy, v_min, v_max, a_min, a_max,
-                    delta, dt, safety_eps, vehicle_length, model_code, mp0, mp1, mp2, mp3,
-                    v0, gap0, vp0, n_steps, stop_when_settled, seed, a_hi,
+@numba.njit(cache=True, nogil=True)
+def _rollout_kernel(start, stop, form, pred_model, scenario, leader_policy, v_min, v_max,
+                    a_min, a_max, delta, dt, safety_eps, vehicle_length, model_code, mp0,
+                    mp1, mp2, mp3, v0, gap0, vp0, n_steps, stop_when_settled, seed, a_hi,
                     p_exit, p_cut, p_enter, safety_offset, variant, nominal_policy,
                     a_min_ahead, adv_a_min, out_flags, out_first, out_min_margin,
                     out_max_g, out_steps, out_settled, out_events, out_min_hard_width):
-    n = v0.shape[0]
-    for i_ in numba.prange(n):
-        i = np.int64(i_)  # (one signature: a parallel loop's index is uint64)
+    """States ``start <= i < stop`` (:func:`cdqp._infra.threads.run_ranges`)."""
+    for i in range(start, stop):  # (int64 start, stop: i is int64, _roll_one one signature)
         rec = _roll_one(i, form, pred_model, scenario, leader_policy, v_min, v_max, a_min,
                         a_max, delta, dt, safety_eps, vehicle_length, model_code, mp0, mp1,
                         mp2, mp3, v0[i], gap0[i], vp0[i], n_steps, stop_when_settled, seed,
@@ -559,8 +561,8 @@ def rollout(params, drag, v, gap, v_ahead, *, form="sampled", predecessor="commu
         "settled": np.zeros(n, np.bool_), "events": np.zeros((n, 4), np.int64),
         "min_hard_width": np.zeros(n),
     }
-    _rollout_kernel(
-        FORMS.index(form), PREDECESSOR_MODELS.index(predecessor),
+    run_ranges(
+        _rollout_kernel, n, FORMS.index(form), PREDECESSOR_MODELS.index(predecessor),
         SCENARIO_NAMES.index(scenario), LEADER_POLICIES.index(leader_policy),
         p.v_min, p.v_max, p.a_min, p.a_max, p.delta, p.dt, p.safety_eps, p.vehicle_length,
         drag.kernel_code, *drag.kernel_params(), v, gap, v_ahead, n_steps,
