@@ -25,7 +25,7 @@ def controller(params) -> Controller:
 # loadgroup``, pyproject.toml), so that a cold run compiles each kernel family once
 # rather than once per worker; the others are spread over the workers.
 _COMPILE_GROUPS = {
-    # the verifier's parallel kernels (zoh, robust, lanes, theorems, rss, filter)
+    # the verifier's kernels (zoh, robust, lanes, theorems, rss, filter)
     "verify": ("test_verify.py", "test_robust.py", "test_lane_condition.py",
                "test_rss.py", "test_sampled_safety.py", "test_stop_and_go.py",
                "test_plant.py", "test_response.py", "test_control.py"),
@@ -33,18 +33,35 @@ _COMPILE_GROUPS = {
     "simulator": ("test_interpreted.py", "test_bench_cli.py"),
 }
 _GROUP_OF = {f: g for g, files in _COMPILE_GROUPS.items() for f in files}
+# Both groups compile the controller's decision kernels (build_rows, decide,
+# decide_filter: cached dispatchers, ~12 s) first thing. The verify group begins with
+# these tests, which compile none, so that by the time it needs them the other worker
+# has compiled them into numba's on-disk cache and this one loads them (a cold run).
+_VERIFY_FIRST = ("tests/test_docs.py::", "tests/test_typing.py::",
+                 "tests/test_one_signature.py::",
+                 "tests/test_startup.py::test_import_cdqp",
+                 "tests/test_startup.py::test_help_and_version",
+                 "tests/test_startup.py::test_unknown_attributes")
+
+
+def _group(item) -> str | None:
+    if item.nodeid.startswith(_VERIFY_FIRST):
+        return "verify"
+    if item.nodeid.startswith("tests/test_cli_bad_input.py::test_verify_report"):
+        return "verify"
+    if item.nodeid == "tests/test_startup.py::test_the_first_run_says_it_compiles":
+        return "simulator"  # (it runs the compiled simulator)
+    return _GROUP_OF.get(item.path.name)
 
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        group = _GROUP_OF.get(item.path.name)
-        if item.nodeid.startswith("tests/test_cli_bad_input.py::test_verify_report"):
-            group = "verify"
-        if item.nodeid == "tests/test_startup.py::test_the_first_run_says_it_compiles":
-            group = "simulator"  # (it runs the compiled simulator)
+        group = _group(item)
         if group is not None:
             item.add_marker(pytest.mark.xdist_group(group))
+    # (a worker runs its group in collection order: the kernel-free tests first)
+    items.sort(key=lambda item: not item.nodeid.startswith(_VERIFY_FIRST))
 
 
 def pytest_sessionfinish(session, exitstatus):

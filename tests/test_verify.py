@@ -48,8 +48,13 @@ def test_quick_verify_passes_and_counts_match(tmp_path):
     assert sum(c["min_margin"] < 0 for c in ctrl) >= 5
 
 
-def test_planted_bug_is_caught_with_exit_1(tmp_path, capsys):
-    # a safety row 0.5 m/s^2 too permissive: the follower brakes too late
+def test_planted_bug_is_caught_with_exit_1(tmp_path, capsys, monkeypatch):
+    # a safety row 0.5 m/s^2 too permissive: the follower brakes too late (the check
+    # that must catch it alone: the whole registry runs in the test above)
+    from cdqp.verify import checks
+
+    monkeypatch.setattr(checks, "CHECKS", tuple(c for c in checks.CHECKS
+                                                if c.name == "theorem1/sampled"))
     rc = main(["verify", *SMALL, "--inject-safety-offset", "0.5", "--report", str(tmp_path)])
     assert rc == 1
     report = json.loads((tmp_path / "report.json").read_text())
