@@ -1542,7 +1542,8 @@ PARALLEL_MIN = 20_000
 
 
 def _run_chunked(kernel, n: int, args: tuple) -> list:
-    """Run a GIL-free ``kernel(start, stop, *args)`` over ``[0, n)`` on all cores
+    """Run a GIL-free ``kernel(start, stop, *args)`` over ``[0, n)`` on
+    ``NUMBA_NUM_THREADS`` threads (default: the cores; 1 in a sweep's worker processes)
     (:func:`cdqp._infra.threads.run_ranges`; inline below :data:`PARALLEL_MIN`).
 
     Returns the kernel's return values, one per chunk, in index order.

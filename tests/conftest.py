@@ -37,9 +37,9 @@ _GROUP_OF = {f: g for g, files in _COMPILE_GROUPS.items() for f in files}
 # decide_filter: cached dispatchers, ~12 s) first thing. The verify group begins with
 # these tests, which compile none, so that by the time it needs them the other worker
 # has compiled them into numba's on-disk cache and this one loads them (a cold run).
+# (not test_startup's import test: its subprocess solves, which compiles them)
 _VERIFY_FIRST = ("tests/test_docs.py::", "tests/test_typing.py::",
                  "tests/test_one_signature.py::",
-                 "tests/test_startup.py::test_import_cdqp",
                  "tests/test_startup.py::test_help_and_version",
                  "tests/test_startup.py::test_unknown_attributes")
 

@@ -1,12 +1,14 @@
 """Compiled code calls cdqp's cached numba dispatchers with the types Python callers use.
 
-numba types a call from compiled code with the literal ``False``, ``True`` or ``0`` as
+numba types a call from compiled code with the literal ``False``, ``True``, ``0`` or ``-1`` as
 ``Literal[bool](False)`` (etc.) and an argument left to its default as ``omitted``: the
 callee is then compiled a second time for those types, beside the ``bool``/``int64``/
 ``float64`` of every other caller (a 2-5 s compile each, on every first run). So a call
 from a compiled function to a cdqp dispatcher passes every argument, and no bare bool or
 integer literal (``np.bool_(False)``, ``np.int64(0)`` instead). Checked statically, on
-the source: a cold compile to look at the signatures would take a minute.
+the source: a cold compile to look at the signatures would take a minute. (Not seen
+here: a literal reaching the call through a variable, ``n = 0; f(n)``, and callers
+compiled through an alias; ``np.int64``/``np.bool_`` at the binding fixes those too.)
 """
 
 from __future__ import annotations
@@ -72,6 +74,15 @@ def _n_params(candidates: dict[str, ast.FunctionDef], path: str) -> int:
     return min(len(f.args.posonlyargs) + len(f.args.args) for f in fns)
 
 
+def _int_or_bool_literal(node: ast.expr) -> object | None:
+    """The value of a bare bool or integer literal (``-1`` included), else None."""
+    if isinstance(node, ast.UnaryOp) and isinstance(node.op, (ast.USub, ast.UAdd)):
+        node = node.operand
+    if isinstance(node, ast.Constant) and isinstance(node.value, (bool, int)):
+        return node.value
+    return None
+
+
 def _callee(call: ast.Call) -> str | None:
     if isinstance(call.func, ast.Name):
         return call.func.id
@@ -95,9 +106,10 @@ def _findings() -> list[str]:
                 if name not in disp:
                     continue
                 where = f"{path}:{call.lineno} {fn.name} -> {name}"
-                for a in call.args:
-                    if isinstance(a, ast.Constant) and isinstance(a.value, (bool, int)):
-                        found.append(f"{where}: literal {a.value!r}")
+                for a in [*call.args, *(k.value for k in call.keywords)]:
+                    value = _int_or_bool_literal(a)
+                    if value is not None:
+                        found.append(f"{where}: literal {ast.unparse(a)}")
                 if any(isinstance(a, ast.Starred) for a in call.args):
                     continue  # (a tuple unpacked: its length is not known here)
                 n_params = _n_params(disp[name], path)
@@ -116,11 +128,12 @@ def test_the_check_sees_a_literal_and_an_omitted_default(tmp_path, monkeypatch):
     its default is reported twice."""
     bad = ("import numba\n\n@numba.njit(cache=True)\ndef callee(x, flag, y=0.0):\n"
            "    return x\n\n@numba.njit(cache=True)\ndef caller(x):\n"
-           "    return callee(x, False)\n")
+           "    return callee(x, False) + callee(x, -1, y=2) + callee(x, 0.5, y=0.0)\n")
     pkg = tmp_path / "cdqp"
     pkg.mkdir()
     (pkg / "m.py").write_text(bad, encoding="utf-8")
     monkeypatch.setattr(__import__(__name__, fromlist=["SRC"]), "SRC", pkg)
     found = _findings()
-    assert len(found) == 2, found
-    assert "literal False" in found[0] and "default" in found[1]
+    assert [f.split(": ", 1)[1] for f in found] == [
+        "literal False", "1 argument(s) left to their defaults", "literal -1",
+        "literal 2"], found  # (a keyword literal too; 0.5 and 0.0 are floats: fine)

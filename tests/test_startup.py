@@ -86,9 +86,11 @@ def test_kernel_cache_probe_reads_numba_index(tmp_path):
 
     src = tmp_path / "probe_mod.py"
 
-    def load(body: str):
+    def load(body: str, later_ns: int = 0):
         src.write_text("import numba\n\n@numba.njit(cache=True)\ndef f(x):\n"
                        f"    return {body}\n", encoding="utf-8")
+        if later_ns:  # (numba stamps the source when the module loads)
+            os.utime(src, ns=(later_ns, later_ns))
         spec = importlib.util.spec_from_file_location("probe_mod", src)
         mod = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(mod)
@@ -99,9 +101,8 @@ def test_kernel_cache_probe_reads_numba_index(tmp_path):
     assert mod.f(1.0) == 2.0
     assert _kernel_cached(mod.f)
     index = sorted(p.name for p in (tmp_path / "__pycache__").glob("*.nbi"))
-    st = src.stat()
-    mod = load("x + 2.0 * 1.0")  # another source, the same function name and line
-    os.utime(src, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    mod = load("x + 2.0 * 1.0",  # another source, the same function name and line
+               later_ns=src.stat().st_mtime_ns + 10**9)
     assert sorted(p.name for p in (tmp_path / "__pycache__").glob("*.nbi")) == index
     assert not _kernel_cached(mod.f)
     assert mod.f(1.0) == 3.0

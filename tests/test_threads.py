@@ -96,3 +96,13 @@ def test_a_compiled_kernel_on_threads_is_the_sequential_call():
     one = np.empty(n)
     VR._backup_min_margin_range(0, n, v, gap, vf, brake, brake_ahead, dt, delta, one)
     assert threaded.tobytes() == one.tobytes()
+
+
+def test_the_pool_grows_when_more_threads_are_allowed():
+    """A call allowed more threads than the pool has gets them (the pool is made again,
+    larger), so a first call with few threads does not cap the later ones."""
+    small = T._pool(1)
+    assert T._POOL_SIZE >= 1 and T._pool(1) is small  # (reused while large enough)
+    big = T._pool(T._POOL_SIZE + 2)
+    assert big is not small and T._POOL_SIZE >= 3 and T._pool(2) is big
+    assert big.submit(lambda: 7).result() == 7

@@ -34,11 +34,15 @@ CHUNKS_PER_THREAD = 4
 MIN_CHUNK = 16
 
 _POOL: ThreadPoolExecutor | None = None
+_POOL_SIZE = 0
 _POOL_LOCK = threading.Lock()
 
 
 def num_threads() -> int:
-    """The number of threads a kernel may use: ``numba.config.NUMBA_NUM_THREADS``.
+    """The number of threads a kernel may use: ``numba.config.NUMBA_NUM_THREADS`` (the
+    environment variable of that name; default, the cores). ``numba.set_num_threads``
+    does not change it: that sets the threads of numba's own parallel loops, which cdqp
+    does not use.
 
     Returns
     -------
@@ -51,14 +55,17 @@ def num_threads() -> int:
     return max(1, int(cfg.NUMBA_NUM_THREADS))
 
 
-def _pool() -> ThreadPoolExecutor:
-    """The shared pool of ``num_threads() - 1`` helper threads (created on first use;
-    the calling thread is the last one)."""
-    global _POOL
+def _pool(helpers: int) -> ThreadPoolExecutor:
+    """The shared pool, with at least ``helpers`` threads (created on first use, and
+    again, larger, when a call needs more; the calling thread is the last one)."""
+    global _POOL, _POOL_SIZE
     with _POOL_LOCK:
-        if _POOL is None:
-            _POOL = ThreadPoolExecutor(max_workers=max(1, num_threads() - 1),
+        if _POOL is None or _POOL_SIZE < helpers:
+            if _POOL is not None:
+                _POOL.shutdown(wait=False)  # (its threads end once idle)
+            _POOL = ThreadPoolExecutor(max_workers=helpers,
                                        thread_name_prefix="cdqp-ranges")
+            _POOL_SIZE = helpers
         return _POOL
 
 
@@ -132,12 +139,17 @@ def run_ranges(kernel: Callable[..., Any], n: int, *args: Any,
                 with lock:
                     failed = True
 
-    pool = _pool()
-    helpers = [pool.submit(work) for _ in range(min(threads, chunks) - 1)]
+    n_helpers = min(threads, chunks) - 1
+    pool = _pool(n_helpers)
+    helpers = [pool.submit(work) for _ in range(n_helpers)]
     try:
         work()
     finally:
-        # every chunk is taken: a helper that has not started is not needed
+        # no chunk starts after this (on the normal path every chunk is taken already;
+        # after an interrupt of the calling thread, the helpers finish the chunk they
+        # run and stop); a helper that has not started is not needed
+        with lock:
+            failed = True
         wait([f for f in helpers if not f.cancel()])
     for exc in errors:
         if exc is not None:

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from .._infra.threads import num_threads
 from ..errors import ConfigError, ParameterError
 from ..params import Params
 from ..uncertainty import Uncertainty
@@ -345,7 +346,7 @@ def run_verification(config: VerifyConfig) -> dict[str, Any]:
     return {
         "meta": {"config": config.as_dict(),
                  "time_s": round(time.perf_counter() - t_start, 2),
-                 "threads": numba.get_num_threads(), "cpu_count": os.cpu_count(),
+                 "threads": num_threads(), "cpu_count": os.cpu_count(),
                  "python": platform.python_version(), "numba": numba.__version__},
         "summary": {"checks": len(checks), "violations": total_viol,
                     "failed_checks": [c["name"] for c in checks if c["violations"]],
