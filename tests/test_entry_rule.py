@@ -121,22 +121,24 @@ def test_feasible_entry_speed_is_the_nearest_admissible_speed(form, pred):
 def test_feasible_entry_speed_simple_cases():
     p = Params()
     s = K.make_settings(p, ZabatDrag())
-    none = (False, 0.0, 0.0, False, 0.0, 0.0)
+    none = (False, 0.0, 0.0, False, 0.0, 0.0, 0.0, 0.0)
     assert feasible_entry_speed(s, 0.0, 100.0, 25.0, *none) == 25.0
     assert feasible_entry_speed(s, 0.0, 100.0, 40.0, *none) == p.v_max  # clamped
     assert feasible_entry_speed(s, 0.0, 100.0, 10.0, *none) == p.v_min
     assert math.isnan(feasible_entry_speed(s, 0.0, 100.0, math.nan, *none))
     # too close behind a vehicle ahead: slower; too close ahead of one behind: faster
-    w = feasible_entry_speed(s, 0.0, 100.0, 33.0, True, 110.0, 20.0, False, 0.0, 0.0)
+    w = feasible_entry_speed(s, 0.0, 100.0, 33.0, True, 110.0, 20.0, False, 0.0, 0.0,
+                             0.0, 0.0)
     assert p.v_min <= w < 33.0 and entry_code(s, 0.0, 100.0, w, True, 110.0, 20.0,
-                                              False, 0.0, 0.0) == 0
-    w = feasible_entry_speed(s, 0.0, 100.0, 20.0, False, 0.0, 0.0, True, 90.0, 33.0)
+                                              False, 0.0, 0.0, 0.0, 0.0) == 0
+    w = feasible_entry_speed(s, 0.0, 100.0, 20.0, False, 0.0, 0.0, True, 90.0, 33.0,
+                             0.0, 0.0)
     assert 20.0 < w <= p.v_max
     # closer than delta, or squeezed from both sides: none
     assert math.isnan(feasible_entry_speed(s, 0.0, 100.0, 25.0, True, 101.0, 33.0,
-                                           False, 0.0, 0.0))
+                                           False, 0.0, 0.0, 0.0, 0.0))
     assert math.isnan(feasible_entry_speed(s, 0.0, 100.0, 25.0, True, 105.0, 20.0,
-                                           True, 95.0, 33.0))
+                                           True, 95.0, 33.0, 0.0, 0.0))
 
 
 def test_entry_speed_python_api():

@@ -99,16 +99,16 @@ def test_pairs_that_must_be_refused():
     L, v = 5.0, 30.0
     ok_gap = 2.5 + 1.0 + L  # a comfortable gap at equal speeds
     # admitted: equal speeds, safe gaps both sides
-    assert entry_code(s, L, 0.0, v, True, 50.0, v, True, -50.0, v) == 0
+    assert entry_code(s, L, 0.0, v, True, 50.0, v, True, -50.0, v, 0.0, 0.0) == 0
     # a follower too close behind (at equal speed, bumper gap 2 m < delta)
-    assert entry_code(s, L, 0.0, v, True, 50.0, v, True, -L - 2.0, v) == 3
+    assert entry_code(s, L, 0.0, v, True, 50.0, v, True, -L - 2.0, v, 0.0, 0.0) == 3
     # a follower far enough for delta, but much faster: its braking distance decides
-    assert entry_code(s, L, 0.0, 20.0, True, 50.0, 20.0, True, -L - 10.0, 33.0) == 3
+    assert entry_code(s, L, 0.0, 20.0, True, 50.0, 20.0, True, -L - 10.0, 33.0, 0.0, 0.0) == 3
     # the changer itself too close to the new vehicle ahead
-    assert entry_code(s, L, 0.0, v, True, L + 2.0, v, True, -50.0, v) == 2
+    assert entry_code(s, L, 0.0, v, True, L + 2.0, v, True, -50.0, v, 0.0, 0.0) == 2
     # no vehicle ahead / behind: only the other pair counts
-    assert entry_code(s, L, 0.0, v, False, 0.0, 0.0, True, -ok_gap, v) == 0
-    assert entry_code(s, L, 0.0, 40.0, False, 0.0, 0.0, False, 0.0, 0.0) == 1
+    assert entry_code(s, L, 0.0, v, False, 0.0, 0.0, True, -ok_gap, v, 0.0, 0.0) == 0
+    assert entry_code(s, L, 0.0, 40.0, False, 0.0, 0.0, False, 0.0, 0.0, 0.0, 0.0) == 1
     # the gate refuses what only the set with a_min_ahead refuses
     pb = Params(**B2)
     sb = _settings(pb)
@@ -116,8 +116,8 @@ def test_pairs_that_must_be_refused():
     gap = 2.5 + K.sampled_margin(x, 3.0, pb.dt) + x * x / (8 * 3.0)  # g_A < 0 < g_B
     assert K.rear_safety_sampled(20 + x, gap, 20 + x, 20, -3, 2.5, 0.1) < 0
     assert K.rear_safety_sampled(20 + x, gap, 20 + x, 20, -3, 2.5, 0.1, -6.0) > 0
-    assert entry_code(s, L, 0.0, 20 + x, True, L + gap, 20 + x, False, 0.0, 0.0) == 0
-    assert entry_code(sb, L, 0.0, 20 + x, True, L + gap, 20 + x, False, 0.0, 0.0) == 2
+    assert entry_code(s, L, 0.0, 20 + x, True, L + gap, 20 + x, False, 0.0, 0.0, 0.0, 0.0) == 0
+    assert entry_code(sb, L, 0.0, 20 + x, True, L + gap, 20 + x, False, 0.0, 0.0, 0.0, 0.0) == 2
 
 
 # ---- Lemma L1 ----------------------------------------------------------------------------

@@ -1,7 +1,7 @@
 """Compiled code calls cdqp's cached numba dispatchers with the types Python callers use.
 
-numba types a call from compiled code with the literal ``False``, ``True``, ``0`` or ``-1`` as
-``Literal[bool](False)`` (etc.) and an argument left to its default as ``omitted``: the
+numba types a call from compiled code with a literal ``False``, ``True``, ``0`` or ``-1``
+as ``Literal[bool](False)`` (etc.) and an argument left to its default as ``omitted``: the
 callee is then compiled a second time for those types, beside the ``bool``/``int64``/
 ``float64`` of every other caller (a 2-5 s compile each, on every first run). So a call
 from a compiled function to a cdqp dispatcher passes every argument, and no bare bool or
@@ -124,8 +124,8 @@ def test_compiled_callers_pass_no_literal_and_no_default():
 
 
 def test_the_check_sees_a_literal_and_an_omitted_default(tmp_path, monkeypatch):
-    """The check itself: a compiled caller passing ``False`` and leaving an argument to
-    its default is reported twice."""
+    """The check itself: a compiled caller passing ``False``, ``-1`` or a keyword ``2``,
+    or leaving an argument to its default, is reported for each; floats are not."""
     bad = ("import numba\n\n@numba.njit(cache=True)\ndef callee(x, flag, y=0.0):\n"
            "    return x\n\n@numba.njit(cache=True)\ndef caller(x):\n"
            "    return callee(x, False) + callee(x, -1, y=2) + callee(x, 0.5, y=0.0)\n")

@@ -152,11 +152,12 @@ def _pair_ok(s, v, gap, v_ahead, lag, a):
 
 @numba.njit(cache=True)
 def entry_code(s, length, p0, v0, has_ahead, p_ahead, v_ahead, has_behind, p_behind,
-               v_behind, lag=0.0, a_behind=0.0):
+               v_behind, lag, a_behind):
     """Compiled discard test (:class:`cdqp.kernel.Settings` ``s``, vehicle length [m]);
     returns an index into ``ENTRY_REASONS`` (0 = admit). With an actuator lag ``lag``
     [s] the pairs are judged in the lag's safe set (the newcomer enters with actual
-    acceleration 0, the vehicle behind has ``a_behind``)."""
+    acceleration 0, the vehicle behind has ``a_behind`` [m/s^2]); no lag: ``0.0, 0.0``.
+    (No defaults: an omitted argument would compile a second signature.)"""
     if not (s.v_min - 1e-9 <= v0 <= s.v_max + 1e-9):
         return 1
     if has_ahead:
@@ -215,7 +216,7 @@ ENTRY_SPEED_MARGIN = 1e-3
 
 @numba.njit(cache=True)
 def feasible_entry_speed(s, length, p0, v_draw, has_ahead, p_ahead, v_ahead, has_behind,
-                         p_behind, v_behind, lag=0.0, a_behind=0.0):
+                         p_behind, v_behind, lag, a_behind):
     r"""The speed [m/s] nearest to ``v_draw`` in ``[v_min, v_max]`` at which
     :func:`entry_code` (same arguments) admits the newcomer; NaN if there is none.
 

@@ -770,7 +770,6 @@ def entry_feasible(scenario: Scenario | Params, position: float, speed: float,
     EntryDecision
     """
     p, settings = _entry_settings(scenario, form)
-    # (lag and a_behind passed, as the compiled callers do: one compiled signature)
     code = entry_code(settings, float(p.vehicle_length), float(position), float(speed),
                       ahead is not None, *(ahead or (0.0, 0.0)), behind is not None,
                       *(behind or (0.0, 0.0)), 0.0, 0.0)

@@ -104,137 +104,6 @@ def _record(out, i, values):
         out[i, j] = values[j]
 
 
-@numba.njit(cache=True)
-def _roll_state(i, s, u_model, gap_err, speed_err, own_err, delay, lag, loss, err_mode,
-                delay_worst, robust, bias, v0, a0, vp0, ap0, gap0, n_steps, seed, nbuf,
-                min_slack, n_viol, n_empty, n_yield, n_done, first_bad, min_speed, n_emerg,
-                n_left):
-    """State ``i`` of :func:`_rollouts` (``nbuf``: message slots), its results written
-    at index ``i`` of the output arrays."""
-    dt = s.dt
-    v = v0[i]
-    a = a0[i]
-    vp = vp0[i]
-    ap = ap0[i]
-    gap = gap0[i]
-    up = ap
-    mode = int(N_MODES * _u01(seed, i, 0, 0))
-    # message ring: send time, arrival time, command, actual acceleration
-    m_sent = np.full(nbuf, -np.inf)
-    m_arr = np.full(nbuf, np.inf)
-    m_cmd = np.zeros(nbuf)
-    m_act = np.zeros(nbuf)
-    worst_slack = np.inf
-    slowest = v
-    viol = 0
-    empty = 0
-    yields = 0
-    emerg = 0
-    left = 0
-    t = 0.0
-    for k in range(n_steps):
-        # the vehicle ahead decides and broadcasts (command, actual acceleration)
-        if _u01(seed, i, k, 1) < 0.15:
-            mode = int(N_MODES * _u01(seed, i, k, 2))
-        up = _predecessor_command(mode, up, vp + lag * ap, s, _u01(seed, i, k, 3), k)
-        slot = k % nbuf
-        m_sent[slot] = t
-        d = delay if delay_worst else delay * _u01(seed, i, k, 4)
-        m_arr[slot] = t + d if _u01(seed, i, k, 5) >= loss else np.inf
-        m_cmd[slot] = up + bias  # bias > 0: an optimistic (dishonest) announcement
-        m_act[slot] = ap
-        # the newest message received by now
-        best = -1
-        for j in range(nbuf):
-            if m_arr[j] <= t + 1e-12 and (best < 0 or m_sent[j] > m_sent[best]):
-                best = j
-        a_msg = math.nan
-        age = 0.0
-        a_act = math.nan
-        if best >= 0:
-            a_msg = m_cmd[best]
-            age = t - m_sent[best]
-            if age < 1e-12:
-                age = 0.0
-            a_act = m_act[best]
-        # measurements
-        v_m = v + _err(own_err, err_mode, -1.0, _u01(seed, i, k, 6))
-        if v_m < 0.0:
-            v_m = 0.0
-        vp_m = vp + _err(speed_err, err_mode, 1.0, _u01(seed, i, k, 7))
-        if vp_m < 0.0:
-            vp_m = 0.0
-        gap_m = gap + _err(gap_err, err_mode, 1.0, _u01(seed, i, k, 8))
-        nominal = s.a_max if _u01(seed, i, k, 9) < 0.7 else (
-            s.a_min + (s.a_max - s.a_min) * _u01(seed, i, k, 10))
-        x = K.Sample(v_m, True, gap_m, vp_m, a_msg, 0.0, False, 0.0, 0.0, 0.0, 0.0)
-        if robust:
-            res = R.decide_robust(s, u_model, x, a, age, a_act, np.bool_(False), np.int64(0),
-                                  nominal)
-        else:
-            res = K.decide_sample(s, x, np.bool_(False), np.int64(0), nominal)
-        u_f = res[0]
-        cond = res[5]
-        if (cond >> K.HARD_INFEASIBLE) & 1:
-            empty += 1
-            if math.isnan(first_bad[i, 0]):
-                _record(first_bad, i, (float(k), v_m, gap_m, vp_m, a, a_msg, age,
-                                       a_act, v, gap, vp))
-        if (cond >> K.SPEED_FLOOR_YIELDS) & 1:
-            yields += 1
-        if res[1] == K.EMERGENCY:
-            emerg += 1
-        # the true motion over the period, checked inside it
-        bad = False
-        a0_k = a
-        v0_k = v
-        g0_k = gap
-        vp0_k = vp
-        g_min = R.lag_min_gap(gap, vp, ap, up, v, a, u_f, dt, lag, SUB)
-        # the follower's slowest speed, on the same grid (the floor's dip)
-        for j in range(1, SUB + 1):
-            _p1, vfj, _a1 = R.lag_step(0.0, v, a, u_f, dt * j / SUB, lag)
-            if vfj < slowest:
-                slowest = vfj
-        dpp, vp_end, ap_end = R.lag_step(0.0, vp, ap, up, dt, lag)
-        dpf, v_end, a_end = R.lag_step(0.0, v, a, u_f, dt, lag)
-        g_end = gap + dpp - dpf
-        sl = g_min - s.delta
-        if sl < worst_slack:
-            worst_slack = sl
-        if sl < -GAP_TOL:
-            bad = True
-        gap = g_end
-        vp = vp_end
-        ap = ap_end
-        v = v_end
-        a = a_end
-        # the next true state in the lag's safe set (Theorem R's invariant)
-        z = v + lag * a
-        sig = gap - lag * max(v - s.v_min, 0.0)
-        if K.rear_safety_sampled(z, sig, vp, s.v_min, s.a_min, s.delta, s.dt) \
-                > K.SAFE_TOL or z < s.v_min - K.SPEED_TOL_K:
-            left += 1
-        if bad:
-            viol += 1
-            if math.isnan(first_bad[i, 0]):
-                _record(first_bad, i, (float(k), v_m, gap_m, vp_m, a0_k, a_msg, age,
-                                       a_act, v0_k, g0_k, vp0_k))
-        if v < 0.0:
-            v = 0.0
-        if vp < 0.0:
-            vp = 0.0
-        t = (k + 1) * dt
-    min_slack[i] = worst_slack
-    min_speed[i] = slowest
-    n_emerg[i] = emerg
-    n_left[i] = left
-    n_viol[i] = viol
-    n_empty[i] = empty
-    n_yield[i] = yields
-    n_done[i] = n_steps
-
-
 @numba.njit(cache=True, nogil=True)
 def _rollouts(start, stop, s, u_model, gap_err, speed_err, own_err, delay, lag, loss,
               err_mode, delay_worst, robust, bias, v0, a0, vp0, ap0, gap0, n_steps, seed,
@@ -249,15 +118,130 @@ def _rollouts(start, stop, s, u_model, gap_err, speed_err, own_err, delay, lag, 
     own ``a``, message command, age, actual, true ``v, gap, v_ahead``; NaN if none), to
     replay it. The states ``start <= i < stop`` (:func:`cdqp._infra.threads.run_ranges`
     runs the ranges on threads)."""
-    # (a longer delay than the buffer holds: a lost message)
-    nbuf = min(math.ceil(delay / s.dt), n_steps) + 2
+    dt = s.dt
+    nbuf = min(math.ceil(delay / dt), n_steps) + 2  # (a longer delay: a lost message)
     for i in range(start, stop):
-        # (one compiled function per state, its index int64 as start and stop are: the
-        # loop's own body stays small, and what it calls is compiled for one index type)
-        _roll_state(i, s, u_model, gap_err, speed_err, own_err, delay, lag, loss,
-                    err_mode, delay_worst, robust, bias, v0, a0, vp0, ap0, gap0, n_steps,
-                    seed, nbuf, min_slack, n_viol, n_empty, n_yield, n_done, first_bad,
-                    min_speed, n_emerg, n_left)
+        v = v0[i]
+        a = a0[i]
+        vp = vp0[i]
+        ap = ap0[i]
+        gap = gap0[i]
+        up = ap
+        mode = int(N_MODES * _u01(seed, i, 0, 0))
+        # message ring: send time, arrival time, command, actual acceleration
+        m_sent = np.full(nbuf, -np.inf)
+        m_arr = np.full(nbuf, np.inf)
+        m_cmd = np.zeros(nbuf)
+        m_act = np.zeros(nbuf)
+        worst_slack = np.inf
+        slowest = v
+        viol = 0
+        empty = 0
+        yields = 0
+        emerg = 0
+        left = 0
+        t = 0.0
+        for k in range(n_steps):
+            # the vehicle ahead decides and broadcasts (command, actual acceleration)
+            if _u01(seed, i, k, 1) < 0.15:
+                mode = int(N_MODES * _u01(seed, i, k, 2))
+            up = _predecessor_command(mode, up, vp + lag * ap, s, _u01(seed, i, k, 3), k)
+            slot = k % nbuf
+            m_sent[slot] = t
+            d = delay if delay_worst else delay * _u01(seed, i, k, 4)
+            m_arr[slot] = t + d if _u01(seed, i, k, 5) >= loss else np.inf
+            m_cmd[slot] = up + bias  # bias > 0: an optimistic (dishonest) announcement
+            m_act[slot] = ap
+            # the newest message received by now
+            best = -1
+            for j in range(nbuf):
+                if m_arr[j] <= t + 1e-12 and (best < 0 or m_sent[j] > m_sent[best]):
+                    best = j
+            a_msg = math.nan
+            age = 0.0
+            a_act = math.nan
+            if best >= 0:
+                a_msg = m_cmd[best]
+                age = t - m_sent[best]
+                if age < 1e-12:
+                    age = 0.0
+                a_act = m_act[best]
+            # measurements
+            v_m = v + _err(own_err, err_mode, -1.0, _u01(seed, i, k, 6))
+            if v_m < 0.0:
+                v_m = 0.0
+            vp_m = vp + _err(speed_err, err_mode, 1.0, _u01(seed, i, k, 7))
+            if vp_m < 0.0:
+                vp_m = 0.0
+            gap_m = gap + _err(gap_err, err_mode, 1.0, _u01(seed, i, k, 8))
+            nominal = s.a_max if _u01(seed, i, k, 9) < 0.7 else (
+                s.a_min + (s.a_max - s.a_min) * _u01(seed, i, k, 10))
+            x = K.Sample(v_m, True, gap_m, vp_m, a_msg, 0.0, False, 0.0, 0.0, 0.0, 0.0)
+            if robust:
+                res = R.decide_robust(s, u_model, x, a, age, a_act, np.bool_(False), np.int64(0),
+                                      nominal)
+            else:
+                res = K.decide_sample(s, x, np.bool_(False), np.int64(0), nominal)
+            u_f = res[0]
+            cond = res[5]
+            if (cond >> K.HARD_INFEASIBLE) & 1:
+                empty += 1
+                if math.isnan(first_bad[i, 0]):
+                    _record(first_bad, i, (float(k), v_m, gap_m, vp_m, a, a_msg, age,
+                                           a_act, v, gap, vp))
+            if (cond >> K.SPEED_FLOOR_YIELDS) & 1:
+                yields += 1
+            if res[1] == K.EMERGENCY:
+                emerg += 1
+            # the true motion over the period, checked inside it
+            bad = False
+            a0_k = a
+            v0_k = v
+            g0_k = gap
+            vp0_k = vp
+            g_min = R.lag_min_gap(gap, vp, ap, up, v, a, u_f, dt, lag, SUB)
+            # the follower's slowest speed, on the same grid (the floor's dip)
+            for j in range(1, SUB + 1):
+                _p1, vfj, _a1 = R.lag_step(0.0, v, a, u_f, dt * j / SUB, lag)
+                if vfj < slowest:
+                    slowest = vfj
+            dpp, vp_end, ap_end = R.lag_step(0.0, vp, ap, up, dt, lag)
+            dpf, v_end, a_end = R.lag_step(0.0, v, a, u_f, dt, lag)
+            g_end = gap + dpp - dpf
+            sl = g_min - s.delta
+            if sl < worst_slack:
+                worst_slack = sl
+            if sl < -GAP_TOL:
+                bad = True
+            gap = g_end
+            vp = vp_end
+            ap = ap_end
+            v = v_end
+            a = a_end
+            # the next true state in the lag's safe set (Theorem R's invariant)
+            z = v + lag * a
+            sig = gap - lag * max(v - s.v_min, 0.0)
+            if K.rear_safety_sampled(z, sig, vp, s.v_min, s.a_min, s.delta, s.dt) \
+                    > K.SAFE_TOL or z < s.v_min - K.SPEED_TOL_K:
+                left += 1
+            if bad:
+                viol += 1
+                if math.isnan(first_bad[i, 0]):
+                    _record(first_bad, i, (float(k), v_m, gap_m, vp_m, a0_k, a_msg, age,
+                                           a_act, v0_k, g0_k, vp0_k))
+            if v < 0.0:
+                v = 0.0
+            if vp < 0.0:
+                vp = 0.0
+            t = (k + 1) * dt
+        min_slack[i] = worst_slack
+        min_speed[i] = slowest
+        n_emerg[i] = emerg
+        n_left[i] = left
+        n_viol[i] = viol
+        n_empty[i] = empty
+        n_yield[i] = yields
+        n_done[i] = n_steps
 
 
 @dataclass(frozen=True, eq=False)
